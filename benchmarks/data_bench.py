@@ -1,0 +1,108 @@
+"""Samples/s of PairDataModule (verify, decode, shuffle, collate) against raw tar reading of the same shards.
+
+Usage: ``python benchmarks/data_bench.py [--shards DIR] [--num-shards 4] [--samples-per-shard 256]
+[--image-size 128] [--batch-size 16] [--num-workers 2] [--repeats 3]``. Without ``--shards`` it writes synthetic
+pair shards (smooth images with noise, so the PNGs compress like renders rather than like white noise) into a
+temporary directory. Prints the best of ``--repeats`` epochs for both readers and their ratio; the raw reader
+only walks the tar and touches every member's bytes, so the ratio is the price of decoding and verification.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from scvc_lightning.data import schema
+from scvc_lightning.data.datamodule import PairDataModule
+from scvc_lightning.data.samples import encode_sample
+from scvc_lightning.data.shards import load_index, update_index, write_shard_atomic
+
+
+def _image(rng: np.random.Generator, size: int) -> np.ndarray:
+    coarse = rng.integers(0, 256, size=(8, 8, 3)).astype(np.float32)
+    smooth = np.kron(coarse, np.ones((size // 8, size // 8, 1), dtype=np.float32))  # blocky scene
+    return np.clip(smooth + rng.normal(0.0, 4.0, size=smooth.shape), 0, 255).astype(np.uint8)
+
+
+def write_synthetic_shards(shard_dir: Path, num_shards: int, samples_per_shard: int, image_size: int) -> None:
+    rng = np.random.default_rng(0)
+    for s in range(num_shards):
+        samples = []
+        for i in range(samples_per_shard):
+            n = s * samples_per_shard + i
+            meta = {"task": "lift", "language": "lift the cube", "episode": n // 50, "timestep": n % 50,
+                    "kind": schema.KIND_DEMO, "split": schema.SPLIT_TRAIN,
+                    "camera_nominal": list(schema.NOMINAL_CAMERA), "camera_perturbed": [10.0, 5.0, 100.0, 0.0, 0.0]}
+            samples.append(encode_sample(
+                f"s{n:07d}", nominal_current=_image(rng, image_size), nominal_future=_image(rng, image_size),
+                perturbed_current=_image(rng, image_size), perturbed_future=_image(rng, image_size),
+                proprio=rng.normal(size=8), proprio_future=rng.normal(size=8), actions=rng.normal(size=(16, 7)),
+                value=0.5, meta=meta))
+        update_index(shard_dir, write_shard_atomic(shard_dir / f"train-{s:04d}.tar", samples, "train"))
+
+
+def raw_tar_epoch(shard_dir: Path) -> int:
+    """Read every member of every training shard with tarfile; returns the number of samples."""
+    num_samples = 0
+    for entry in load_index(shard_dir).entries("train"):
+        with tarfile.open(shard_dir / entry["name"], mode="r|") as tar:
+            for member in tar:
+                data = tar.extractfile(member).read()
+                num_samples += member.name.endswith(schema.CHECKSUM_TXT) and len(data) > 0
+    return num_samples
+
+
+def datamodule_epoch(loader) -> int:
+    return sum(len(batch[schema.KEY]) for batch in loader)
+
+
+def best_rate(run, repeats: int) -> tuple[float, int]:
+    best = 0.0
+    count = 0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        count = run()
+        best = max(best, count / (time.perf_counter() - start))
+    return best, count
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="data_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--shards", type=Path, default=None, help="existing shard dir (default: synthetic shards)")
+    parser.add_argument("--num-shards", type=int, default=4)
+    parser.add_argument("--samples-per-shard", type=int, default=256)
+    parser.add_argument("--image-size", type=int, default=128, help="synthetic image side in pixels")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="timed epochs per reader; the best is reported")
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.num_shards < 1 or args.samples_per_shard < 1:
+        parser.error("--repeats, --num-shards and --samples-per-shard must be >= 1")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        shard_dir = args.shards
+        if shard_dir is None:
+            shard_dir = Path(tmp) / "shards"
+            write_synthetic_shards(shard_dir, args.num_shards, args.samples_per_shard, args.image_size)
+        num_bytes = sum(e["num_bytes"] for e in load_index(shard_dir).entries("train"))
+        raw_rate, raw_count = best_rate(lambda: raw_tar_epoch(shard_dir), args.repeats)
+        dm = PairDataModule(str(shard_dir), batch_size=args.batch_size, num_workers=args.num_workers)
+        dm.setup("fit")
+        loader = dm.train_dataloader()
+        dm_rate, dm_count = best_rate(lambda: datamodule_epoch(loader), args.repeats)
+    print(f"shards: {raw_count} samples, {num_bytes / 2 ** 20:.1f} MiB, {num_bytes / raw_count / 1024:.1f} KiB/sample")
+    print(f"raw tar reading:  {raw_rate:9.0f} samples/s")
+    print(f"PairDataModule:   {dm_rate:9.0f} samples/s  ({dm_count} samples/epoch, batch {args.batch_size}, "
+          f"{args.num_workers} workers)")
+    print(f"ratio (PairDataModule / raw): {dm_rate / raw_rate:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

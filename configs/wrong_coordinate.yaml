@@ -1,0 +1,61 @@
+# SCVC arm: the wrong-coordinate ablation: consistency also on the covariant future scene, which ghosts it toward 1/(1+4 lambda) (Proposition 2).
+# Identical to configs/method.yaml except for the `# arm` lines:  scvc fit --config configs/wrong_coordinate.yaml
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  max_steps: 300
+  log_every_n_steps: 10
+  val_check_interval: 100
+  check_val_every_n_epoch: null
+  gradient_clip_val: 1.0
+  default_root_dir: runs
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs
+        name: ${model.frames}-${model.noise}-${model.pairing}-lambda${model.lambda_cv}
+    - class_path: lightning.pytorch.loggers.TensorBoardLogger
+      init_args:
+        save_dir: runs
+        name: ${model.frames}-${model.noise}-${model.pairing}-lambda${model.lambda_cv}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+      init_args:
+        decay: 0.995
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        every_n_train_steps: 100
+        save_top_k: -1
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  block_spec: cosmos_scene_only
+  lambda_cv: 2.0          # arm
+  ramp_fraction: 0.02     # arm
+  frames: invariant_and_covariant  # arm
+  noise: shared           # arm
+  pairing: matched        # arm
+  optimizer:
+    class_path: torch.optim.AdamW
+    init_args:
+      lr: 0.0003
+      weight_decay: 0.01
+  denoiser:
+    class_path: scvc_lightning.denoisers.ReferenceDenoiser
+    init_args:
+      num_frames: 7
+      frame_channels: 192
+      frame_height: 8
+      frame_width: 8
+      patch_size: 2
+      dim: 128
+      depth: 4
+      num_heads: 4
+data:
+  shards: shards
+  batch_size: 16
+  num_workers: 1
+  shuffle_buffer: 256

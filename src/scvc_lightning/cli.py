@@ -1,0 +1,73 @@
+"""The ``scvc`` command.
+
+``scvc fit|validate|test|predict`` is Lightning's own ``LightningCLI`` over :class:`SCVCModule` and
+:class:`PairDataModule` (omegaconf parser mode, so configs can interpolate). Every other subcommand lives in the
+module that owns its concept and exposes ``main(argv: list[str] | None) -> int``; this file only dispatches, and
+imports each lazily so that ``scvc protocol buckets`` never imports robosuite or Lightning.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+# subcommand -> (module, one-line help)
+TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "render": ("scvc_lightning.sim.render", "render episodes and same-state pair shards from robosuite"),
+    "protocol": ("scvc_lightning.protocol.cli", "carve spec, official buckets, leak guard"),
+    "eval": ("scvc_lightning.evaluation.cli", "closed-loop bucketed evaluation of a checkpoint"),
+    "compare": ("scvc_lightning.evaluation.compare", "paired task bootstrap of two evaluation runs"),
+    "report": ("scvc_lightning.report.cli", "guard dashboard and ghosting figure"),
+    "verify": ("scvc_lightning.verify.cli", "runnable checks of the paper's claims"),
+    "bench": ("scvc_lightning.bench", "performance benchmarks"),
+    "experiment": ("scvc_lightning.experiment", "the held-out viewpoint experiment end to end"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: scvc <subcommand> [options]", "", "training (LightningCLI):"]
+    lines += [f"  {name:<11}Lightning's {name} on SCVCModule + PairDataModule" for name in LIGHTNING_SUBCOMMANDS]
+    lines += ["", "tools:"]
+    lines += [f"  {name:<11}{help_}" for name, (_, help_) in TOOL_SUBCOMMANDS.items()]
+    lines += ["", "Run `scvc <subcommand> --help` for its options."]
+    return "\n".join(lines)
+
+
+def lightning_cli(args: list[str] | None = None, run: bool = True):
+    """Build the LightningCLI; ``args`` as LightningCLI takes them (subcommand first when ``run``)."""
+    from lightning.pytorch.cli import LightningCLI
+
+    from scvc_lightning.data.datamodule import PairDataModule
+    from scvc_lightning.module import SCVCModule
+
+    return LightningCLI(
+        SCVCModule,
+        PairDataModule,
+        args=args,
+        run=run,
+        parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_kwargs={"overwrite": True},
+        seed_everything_default=0,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    name = argv[0]
+    if name in LIGHTNING_SUBCOMMANDS:
+        lightning_cli(argv)
+        return 0
+    if name not in TOOL_SUBCOMMANDS:
+        print(f"scvc: unknown subcommand {name!r}.\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(TOOL_SUBCOMMANDS[name][0])
+    return int(module.main(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

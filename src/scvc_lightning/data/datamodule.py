@@ -1,0 +1,559 @@
+"""PairDataModule: stream same-state pair shards into the two-branch batches of :mod:`scvc_lightning.data.schema`.
+
+Equal batches on every rank (DDP hangs at the epoch end otherwise; method-notes, "WebDataset facts"): every rank
+produces exactly ``num_batches`` training batches per epoch, fixed from ``samples_per_epoch`` (all ranks
+together; default: the number of training samples in the index) as
+``num_batches = samples_per_epoch // world_size // batch_size``. Without resampling the shards are split
+disjointly over ranks (an epoch-seeded permutation shared by all ranks, then every ``world_size``-th shard) and
+within a rank over its DataLoader workers; a rank whose shards hold fewer samples than its quota starts another
+seeded pass over its own shards, one with more stops at the quota (the rest is seen in later epochs, whose
+permutations differ). With ``resample=True`` every worker draws shards with replacement. Either way each
+worker's share of the quota is fixed before reading, so the count never depends on the data.
+
+Rank and world size are passed into the datasets explicitly at ``setup`` (from the trainer), not read inside the
+DataLoader workers: webdataset's ``split_by_node`` asks ``torch.distributed`` in the worker, which is right for
+fork-started workers under ``ddp`` but sees world size 1 in spawn-started workers (``ddp_spawn``,
+``worker_start_method="spawn"``), where every rank would read every shard.
+
+Faults (``on_corrupt``): ``"strict"`` raises naming the shard and the sample; ``"skip"`` drops the sample and
+records ``(key, shard, reason)``, collected in :attr:`PairDataModule.skipped_samples` and reported in one warning
+at the end of each epoch. The tar reader misses two faults by itself, so each shard's sample count and keys are
+compared with the index (a corrupted header in mid-shard ends the tar silently) and every sample is verified by
+its checksum in :func:`~scvc_lightning.data.samples.decode_sample` (which also refuses members that would need
+unpickling). Decoding happens only there, on raw bytes; webdataset contributes tar reading and the shuffle buffer.
+
+Held-out batches: the held-out samples (index order) are padded cyclically to a multiple of ``world_size``, as
+``DistributedSampler`` does, and dealt round-robin, so every rank gets ``ceil(N / world_size)`` samples (with
+one rank there is no padding) and every sample exactly once per validation pass, unshuffled.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import tarfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Literal, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from scvc_lightning.data import schema
+from scvc_lightning.data.samples import SampleError, decode_sample
+from scvc_lightning.data.shards import (REGENERATE_HINT, ShardError, ShardIndex, iter_raw_samples, load_index,
+                                        merge_stats, verify_shards)
+
+log = logging.getLogger(__name__)
+
+OnCorrupt = Literal["strict", "skip"]
+SKIPPED_BATCH_KEY = "__skipped__"  # carries skip records from a worker to the main process; removed by the loader
+
+
+class CorruptSampleError(ShardError):
+    """A shard fault under ``on_corrupt="strict"``; the message names the shard, the sample and the fix."""
+
+
+@dataclass(frozen=True)
+class SkippedSample:
+    """One sample dropped under ``on_corrupt="skip"``."""
+
+    key: str
+    shard: str
+    reason: str
+
+
+class SkippedSamplesWarning(UserWarning):
+    """Emitted at the end of an epoch in which ``on_corrupt="skip"`` dropped samples."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Collation
+
+
+def _chw(image: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(image.transpose(2, 0, 1))  # (H, W, 3) -> (3, H, W)
+
+
+def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False) -> dict[str, Any]:
+    """Stack decoded samples into the batch dict of :mod:`~scvc_lightning.data.schema`.
+
+    View 0 is the nominal camera, view 1 the perturbed one; a rollout row gets a copy of its nominal view (and
+    camera) in slot 1 and ``is_pair`` False. The wrist camera is fixed by a third-person move, so its one image
+    fills both view slots.
+    """
+    if not samples:
+        raise ValueError("collate_pairs needs at least one sample")
+    current, future, wrist_current, wrist_future, cameras = [], [], [], [], []
+    for s in samples:
+        pair = s["meta"]["kind"] == schema.KIND_DEMO
+        nominal_cam = s["meta"]["camera_nominal"]
+        perturbed_cam = s["meta"]["camera_perturbed"] if pair else nominal_cam
+        if len(nominal_cam) != len(schema.CAMERA_FIELDS) or len(perturbed_cam) != len(schema.CAMERA_FIELDS):
+            raise SampleError(f"sample {s['key']}: cameras must list {schema.CAMERA_FIELDS}, got {nominal_cam} and "
+                              f"{perturbed_cam}")
+        cameras.append([nominal_cam, perturbed_cam])
+        other = "perturbed" if pair else "nominal"
+        current.append(np.stack([_chw(s["nominal_current"]), _chw(s[f"{other}_current"])]))  # (V, 3, H, W)
+        future.append(np.stack([_chw(s["nominal_future"]), _chw(s[f"{other}_future"])]))
+        if include_wrist:
+            if "wrist_current" not in s:
+                raise SampleError(f"sample {s['key']}: include_wrist=True but the sample has no wrist images; "
+                                  "render the shards with the wrist camera or set include_wrist=False")
+            wrist_current.append(np.stack([_chw(s["wrist_current"])] * 2))
+            wrist_future.append(np.stack([_chw(s["wrist_future"])] * 2))
+
+    def stack(name: str, arrays: list[np.ndarray]) -> torch.Tensor:
+        shapes = {a.shape for a in arrays}
+        if len(shapes) > 1:
+            raise SampleError(f"samples {[s['key'] for s in samples]} disagree on the shape of {name}: "
+                              f"{sorted(shapes)}; shards rendered with different settings cannot share a batch")
+        return torch.from_numpy(np.stack(arrays))
+
+    batch: dict[str, Any] = {
+        schema.IMAGE_CURRENT: stack("image_current", current),  # uint8 (B, V, 3, H, W)
+        schema.IMAGE_FUTURE: stack("image_future", future),
+        schema.PROPRIO: stack("proprio", [s["proprio"] for s in samples]),  # (B, P)
+        schema.PROPRIO_FUTURE: stack("proprio_future", [s["proprio_future"] for s in samples]),
+        schema.ACTIONS: stack("actions", [s["actions"] for s in samples]),  # (B, K, A)
+        schema.VALUE: stack("value", [s["value"] for s in samples]),  # (B, 1)
+        schema.IS_PAIR: torch.tensor([s["meta"]["kind"] == schema.KIND_DEMO for s in samples], dtype=torch.bool),
+        schema.CAMERA: torch.tensor(cameras, dtype=torch.float32),  # (B, V, 5)
+        schema.KEY: [s["key"] for s in samples],
+        schema.TASK: [s["meta"]["task"] for s in samples],
+        schema.LANGUAGE: [s["meta"]["language"] for s in samples],
+        schema.EPISODE: torch.tensor([int(s["meta"]["episode"]) for s in samples], dtype=torch.int64),
+        schema.TIMESTEP: torch.tensor([int(s["meta"]["timestep"]) for s in samples], dtype=torch.int64),
+    }
+    if include_wrist:
+        batch[schema.WRIST_CURRENT] = stack("wrist_current", wrist_current)
+        batch[schema.WRIST_FUTURE] = stack("wrist_future", wrist_future)
+    return batch
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reading one shard with the fault policy
+
+
+class _FaultPolicy:
+    """Applies ``on_corrupt`` to the faults of one worker and buffers skip records until the next batch."""
+
+    def __init__(self, on_corrupt: OnCorrupt) -> None:
+        self.on_corrupt = on_corrupt
+        self.pending: list[tuple[str, str, str]] = []
+
+    def fault(self, key: str, shard: Path, reason: str) -> None:
+        if self.on_corrupt == "strict":
+            raise CorruptSampleError(f"shard {shard}, sample {key}: {reason}. Fix: {REGENERATE_HINT}, or set "
+                                     "on_corrupt='skip' to drop and report bad samples")
+        self.pending.append((key, str(shard), reason))
+
+    def take(self) -> list[tuple[str, str, str]]:
+        records, self.pending = self.pending, []
+        return records
+
+
+def _iter_shard(path: Path, entry: dict, policy: _FaultPolicy, wanted: set[str] | None = None
+                ) -> Iterator[dict[str, Any]]:
+    """Decoded samples of one shard (only ``wanted`` keys when given); every fault goes through ``policy``.
+
+    After the tar ends, the keys read are compared with the index entry: samples lost to truncation or to a
+    corrupted header (which tarfile reads as the end of the archive) are faults too.
+    """
+    seen: set[str] = set()
+    end_reason = None
+    try:
+        for raw in iter_raw_samples(path):
+            key = raw["__key__"]
+            seen.add(key)
+            if wanted is not None and key not in wanted:
+                continue
+            try:
+                yield decode_sample(raw)
+            except SampleError as exc:
+                policy.fault(key, path, str(exc))
+    except (tarfile.TarError, EOFError, OSError) as exc:
+        end_reason = f"the tar is unreadable after {len(seen)} sample(s) ({type(exc).__name__}: {exc})"
+    except SampleError as exc:
+        end_reason = f"the tar is malformed after {len(seen)} sample(s) ({exc})"
+    lost = [k for k in entry["keys"] if k not in seen and (wanted is None or k in wanted)]
+    if lost or end_reason:
+        reason = end_reason or (f"the shard ended after {len(seen)} of {entry['num_samples']} indexed samples "
+                                "(a corrupted tar header ends the archive silently)")
+        for key in lost or ["<after the last sample read>"]:
+            policy.fault(key, path, reason)
+
+
+def _worker_slot() -> tuple[int, int]:
+    info = get_worker_info()
+    return (0, 1) if info is None else (info.id, info.num_workers)
+
+
+def _split_quota(total: int, weights: Sequence[int]) -> list[int]:
+    """Split ``total`` into integers proportional to ``weights`` (largest remainder, ties to the lower index)."""
+    weight_sum = sum(weights)
+    if weight_sum == 0:
+        return [0] * len(weights)
+    exact = [total * w / weight_sum for w in weights]
+    parts = [int(x) for x in exact]
+    order = sorted(range(len(weights)), key=lambda i: (-(exact[i] - parts[i]), i))
+    for i in order[: total - sum(parts)]:
+        parts[i] += 1
+    return parts
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Datasets
+
+
+class PairTrainStream(IterableDataset):
+    """Training batches of one rank: exactly ``num_batches`` collated batches per epoch (see the module doc).
+
+    Args:
+        index: the shard index; its ``"train"`` entries are streamed.
+        rank, world_size: this process's place in DDP, passed explicitly so spawn-started workers are correct.
+        batch_size: samples per batch (every batch is full).
+        num_batches: batches this rank yields per epoch, summed over its DataLoader workers.
+        shuffle_buffer: webdataset sample shuffle buffer per worker (0 or 1: no sample shuffle).
+        seed: integer seed of the shard permutation, resampling and shuffle buffer (with the epoch).
+        resample: draw shards with replacement per worker instead of a disjoint split over ranks and workers.
+        on_corrupt: "strict" or "skip" (module doc).
+        include_wrist: add the wrist-camera batch keys.
+    """
+
+    def __init__(self, index: ShardIndex, *, rank: int, world_size: int, batch_size: int, num_batches: int,
+                 shuffle_buffer: int = 256, seed: int = 0, resample: bool = False, on_corrupt: OnCorrupt = "strict",
+                 include_wrist: bool = False) -> None:
+        super().__init__()
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        if num_batches < 1:
+            raise ValueError(f"num_batches must be >= 1, got {num_batches}")
+        self.entries = index.entries(schema.SPLIT_TRAIN)
+        if not self.entries:
+            raise ShardError(f"{index.root}: the index lists no 'train' shards; {REGENERATE_HINT}")
+        if not resample and len(self.entries) < world_size:
+            raise ShardError(f"{index.root}: {len(self.entries)} train shard(s) cannot be split disjointly over "
+                             f"world_size={world_size} ranks; write at least {world_size} shards or set "
+                             "resample=True")
+        self.root = index.root
+        self.rank, self.world_size = rank, world_size
+        self.batch_size, self.num_batches = batch_size, num_batches
+        self.shuffle_buffer, self.seed, self.resample = shuffle_buffer, seed, resample
+        self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
+        self.epoch = 0  # set by PairLoader before each epoch's workers start
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def rank_shards(self) -> list[dict]:
+        """This rank's shards for the current epoch when not resampling (identical permutation on every rank)."""
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.entries))
+        return [self.entries[i] for i in order[self.rank::self.world_size]]
+
+    def worker_plan(self, worker: int, num_workers: int) -> tuple[list[dict], int]:
+        """(shards, number of batches) of one DataLoader worker of this rank in the current epoch."""
+        if self.resample:
+            return self.entries, _split_quota(self.num_batches, [1] * num_workers)[worker]
+        shards = self.rank_shards()
+        per_worker = [shards[w::num_workers] for w in range(num_workers)]
+        quotas = _split_quota(self.num_batches, [sum(e["num_samples"] for e in s) for s in per_worker])
+        return per_worker[worker], quotas[worker]
+
+    def _samples(self, shards: list[dict], rng: np.random.Generator, policy: _FaultPolicy
+                 ) -> Iterator[dict[str, Any]]:
+        """An endless stream of decoded samples: seeded passes over ``shards``, or draws with replacement.
+
+        The shuffle buffer runs within one pass and drains at its end, so a sample never meets its own repeat
+        in the buffer (which would happen when a worker's shards hold fewer samples than the buffer).
+        """
+        from webdataset.filters import shuffle
+
+        num_pass = 0
+        while True:
+            if self.resample:
+                chosen = [shards[int(i)] for i in rng.integers(len(shards), size=len(shards))]
+            else:
+                chosen = [shards[int(i)] for i in rng.permutation(len(shards))]
+            one_pass: Iterator[dict[str, Any]] = (sample for entry in chosen
+                                                  for sample in _iter_shard(self.root / entry["name"], entry, policy))
+            if self.shuffle_buffer > 1:
+                py_rng = random.Random(int(rng.integers(2 ** 63)))
+                one_pass = shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, rng=py_rng)(one_pass)
+            num_good = 0
+            for sample in one_pass:
+                num_good += 1
+                yield sample
+            num_pass += 1
+            if num_good == 0 and (not self.resample or num_pass >= 8):
+                raise ShardError(f"no readable sample in {sorted(e['name'] for e in shards)} of {self.root} "
+                                 f"after {num_pass} pass(es) (on_corrupt={self.on_corrupt!r}); {REGENERATE_HINT}")
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        worker, num_workers = _worker_slot()
+        shards, num_batches = self.worker_plan(worker, num_workers)
+        if num_batches == 0:
+            return
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank, worker])
+        policy = _FaultPolicy(self.on_corrupt)
+        stream = self._samples(shards, rng, policy)
+        for _ in range(num_batches):
+            samples = [next(stream) for _ in range(self.batch_size)]
+            batch = collate_pairs(samples, self.include_wrist)
+            batch[SKIPPED_BATCH_KEY] = policy.take()
+            yield batch
+
+
+class PairHeldoutStream(IterableDataset):
+    """Held-out batches of one rank: every held-out sample once per pass, in index order (see the module doc)."""
+
+    def __init__(self, index: ShardIndex, *, rank: int, world_size: int, batch_size: int,
+                 on_corrupt: OnCorrupt = "strict", include_wrist: bool = False) -> None:
+        super().__init__()
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        self.root = index.root
+        self.entries = {e["name"]: e for e in index.entries(schema.SPLIT_HELDOUT)}
+        items = [(e["name"], k) for e in index.entries(schema.SPLIT_HELDOUT) for k in e["keys"]]
+        if not items:
+            raise ShardError(f"{index.root}: the index lists no 'heldout' samples; {REGENERATE_HINT}")
+        num_padded = -(-len(items) // world_size) * world_size
+        rank_items = [items[i % len(items)] for i in range(num_padded)][rank::world_size]
+        self.batches = [rank_items[i:i + batch_size] for i in range(0, len(rank_items), batch_size)]
+        self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        worker, num_workers = _worker_slot()
+        # Worker w takes batches w, w + W, ...: the DataLoader's round-robin then keeps the index order.
+        batches = self.batches[worker::num_workers]
+        policy = _FaultPolicy(self.on_corrupt)
+        shard_names = list(dict.fromkeys(name for b in batches for name, _ in b))
+        decoded: dict[tuple[str, str], dict[str, Any]] = {}
+        done: set[str] = set()
+        next_batch = 0
+        for name in shard_names:
+            wanted = {k for b in batches for n, k in b if n == name}
+            for sample in _iter_shard(self.root / name, self.entries[name], policy, wanted):
+                decoded[(name, sample["key"])] = sample
+            done.add(name)
+            while next_batch < len(batches) and all(n in done for n, _ in batches[next_batch]):
+                items = batches[next_batch]
+                samples = [decoded[i] for i in items if i in decoded]
+                if not samples:
+                    raise ShardError(f"every sample of held-out batch {items} is unreadable "
+                                     f"(on_corrupt='skip'); {REGENERATE_HINT}")
+                batch = collate_pairs(samples, self.include_wrist)
+                batch[SKIPPED_BATCH_KEY] = policy.take()
+                yield batch
+                next_batch += 1
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Loader and DataModule
+
+
+class PairLoader(DataLoader):
+    """A DataLoader over a pair stream that sets the epoch before its workers start and collects skip records.
+
+    The batches arrive collated (``batch_size=None``). Skip records travel inside each batch from the worker
+    process (fork or spawn alike) and are moved into ``skipped``; at the end of an epoch that dropped samples a
+    :class:`SkippedSamplesWarning` lists every one of them.
+    """
+
+    def __init__(self, dataset: PairTrainStream | PairHeldoutStream, *, skipped: list[SkippedSample],
+                 epoch_fn: Callable[[], int] | None = None, **kwargs: Any) -> None:
+        super().__init__(dataset, batch_size=None, persistent_workers=False, **kwargs)
+        self.skipped = skipped
+        self.epoch_fn = epoch_fn
+        self._num_iters = 0
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        # Workers are not persistent, so each epoch's workers receive the dataset with this epoch in it.
+        self.dataset.epoch = self.epoch_fn() if self.epoch_fn is not None else self._num_iters
+        self._num_iters += 1
+        return self._collect(super().__iter__())
+
+    def _collect(self, batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+        known = set(self.skipped)
+        this_epoch: list[SkippedSample] = []
+        for batch in batches:
+            for record in batch.pop(SKIPPED_BATCH_KEY, []):
+                record = SkippedSample(*record)
+                if record not in known:
+                    known.add(record)
+                    self.skipped.append(record)
+                    this_epoch.append(record)
+            yield batch
+        if this_epoch:
+            lines = "\n  ".join(f"key={r.key} shard={r.shard} reason={r.reason}" for r in this_epoch)
+            message = f"on_corrupt='skip' dropped {len(this_epoch)} sample(s) this epoch:\n  {lines}"
+            log.warning(message)
+            warnings.warn(message, SkippedSamplesWarning, stacklevel=2)
+
+
+class PairDataModule(L.LightningDataModule):
+    """Same-state pair shards (``index.json`` + tars) as training and held-out batches.
+
+    Args:
+        shards: directory holding ``index.json`` and the shards (written by ``scvc render``).
+        batch_size: training samples per batch and rank. Default 16 fits the reference transformer on one GPU.
+        num_workers: DataLoader worker processes per rank (0: read in the main process).
+        shuffle_buffer: per-worker sample shuffle buffer (webdataset ``shuffle``); 0 or 1 turns it off.
+        samples_per_epoch: training samples per epoch over all ranks; None uses the number of training samples
+            in the index. Each rank yields ``samples_per_epoch // world_size // batch_size`` batches.
+        resample: draw training shards with replacement in every worker (webdataset's resampled-shards style)
+            instead of splitting them disjointly over ranks and workers.
+        on_corrupt: ``"strict"`` stops at the first bad sample naming shard and sample; ``"skip"`` drops bad
+            samples and reports every one (``skipped_samples``, plus a warning at each epoch end).
+        heldout_batch_size: held-out batch size; None uses ``batch_size``.
+        seed: integer seed of shard order and sample shuffling (never ``shardshuffle=True``).
+        pin_memory: pin batches for faster host-to-GPU copies.
+        include_wrist: add the ``wrist_current`` / ``wrist_future`` keys (every sample must carry them).
+        verify: check at ``setup``: ``"counts"`` (default) stats each shard against its indexed size, cheap;
+            ``"full"`` also hashes every file and verifies every sample; ``"none"`` skips the check. Streaming
+            always checks per-sample checksums and per-shard sample counts.
+        worker_start_method: DataLoader multiprocessing context ("fork", "spawn", "forkserver"); None is the
+            platform default. Both are correct here, because rank and world size are passed explicitly.
+    """
+
+    def __init__(
+        self,
+        shards: str = "shards",
+        batch_size: int = 16,
+        num_workers: int = 2,
+        shuffle_buffer: int = 256,
+        samples_per_epoch: int | None = None,
+        resample: bool = False,
+        on_corrupt: Literal["strict", "skip"] = "strict",
+        heldout_batch_size: int | None = None,
+        seed: int = 0,
+        pin_memory: bool = False,
+        include_wrist: bool = False,
+        verify: Literal["counts", "full", "none"] = "counts",
+        worker_start_method: Literal["fork", "spawn", "forkserver"] | None = None,
+    ) -> None:
+        super().__init__()
+        checks = {"batch_size": batch_size >= 1, "num_workers": num_workers >= 0, "shuffle_buffer": shuffle_buffer >= 0,
+                  "samples_per_epoch": samples_per_epoch is None or samples_per_epoch >= 1,
+                  "heldout_batch_size": heldout_batch_size is None or heldout_batch_size >= 1}
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"PairDataModule: {name}={locals()[name]!r} is out of range "
+                                 "(sizes >= 1, num_workers and shuffle_buffer >= 0)")
+        if on_corrupt not in ("strict", "skip"):
+            raise ValueError(f"PairDataModule: on_corrupt must be 'strict' or 'skip', got {on_corrupt!r}")
+        if verify not in ("counts", "full", "none"):
+            raise ValueError(f"PairDataModule: verify must be 'counts', 'full' or 'none', got {verify!r}")
+        self.save_hyperparameters()
+        self.shards = shards
+        self.batch_size, self.num_workers, self.shuffle_buffer = batch_size, num_workers, shuffle_buffer
+        self.samples_per_epoch, self.resample, self.on_corrupt = samples_per_epoch, resample, on_corrupt
+        self.heldout_batch_size = heldout_batch_size or batch_size
+        self.seed, self.pin_memory, self.include_wrist = seed, pin_memory, include_wrist
+        self.verify, self.worker_start_method = verify, worker_start_method
+        self.skipped_samples: list[SkippedSample] = []
+        self._index: ShardIndex | None = None
+        self._verified = False
+        self._train: PairTrainStream | None = None
+        self._heldout: PairHeldoutStream | None = None
+
+    @property
+    def index(self) -> ShardIndex:
+        """The shard index (read on first use); a missing directory or index raises with the render command."""
+        if self._index is None:
+            self._index = load_index(Path(self.shards))
+        return self._index
+
+    def normalization_stats(self) -> dict[str, dict[str, np.ndarray]]:
+        """min / max / mean / std per vector key over the training shards only (from the index)."""
+        return merge_stats(self.index.entries(schema.SPLIT_TRAIN))
+
+    def _rank_and_world(self) -> tuple[int, int]:
+        trainer = self.trainer
+        if trainer is not None:
+            return trainer.global_rank, trainer.world_size
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            return torch.distributed.get_rank(), torch.distributed.get_world_size()
+        return 0, 1
+
+    def _verify(self) -> None:
+        if self._verified or self.verify == "none":
+            return
+        report = verify_shards(Path(self.shards), level=self.verify)
+        if not report.ok:
+            if self.on_corrupt == "strict":
+                report.raise_if_failed()
+            message = "; ".join(report.problems)
+            log.warning("shard verification found problems; on_corrupt='skip' will drop the affected samples: %s",
+                        message)
+            warnings.warn(f"shard verification ({self.verify}): {message}", SkippedSamplesWarning, stacklevel=2)
+        self._verified = True
+
+    def train_num_batches(self, world_size: int) -> int:
+        """Training batches per rank and epoch for ``world_size`` ranks."""
+        total = self.samples_per_epoch if self.samples_per_epoch is not None else self.index.num_samples("train")
+        num_batches = total // world_size // self.batch_size
+        if num_batches < 1:
+            raise ValueError(f"PairDataModule: samples_per_epoch={total} over world_size={world_size} ranks gives "
+                             f"no full batch of batch_size={self.batch_size}; raise samples_per_epoch or lower "
+                             "batch_size")
+        return num_batches
+
+    def build_train_dataset(self, rank: int, world_size: int) -> PairTrainStream:
+        return PairTrainStream(self.index, rank=rank, world_size=world_size, batch_size=self.batch_size,
+                               num_batches=self.train_num_batches(world_size), shuffle_buffer=self.shuffle_buffer,
+                               seed=self.seed, resample=self.resample, on_corrupt=self.on_corrupt,
+                               include_wrist=self.include_wrist)
+
+    def build_heldout_dataset(self, rank: int, world_size: int) -> PairHeldoutStream:
+        return PairHeldoutStream(self.index, rank=rank, world_size=world_size, batch_size=self.heldout_batch_size,
+                                 on_corrupt=self.on_corrupt, include_wrist=self.include_wrist)
+
+    def setup(self, stage: str | None = None) -> None:
+        self._verify()
+        rank, world_size = self._rank_and_world()
+        if stage in (None, "fit"):
+            self._train = self.build_train_dataset(rank, world_size)
+        if stage in (None, "fit", "validate", "test", "predict") and self.index.entries(schema.SPLIT_HELDOUT):
+            self._heldout = self.build_heldout_dataset(rank, world_size)
+
+    def _epoch(self) -> int:
+        trainer = self.trainer
+        return trainer.current_epoch if trainer is not None else 0
+
+    def _loader(self, dataset: PairTrainStream | PairHeldoutStream, epoch_fn: Callable[[], int] | None
+                ) -> PairLoader:
+        context = self.worker_start_method if self.num_workers > 0 else None
+        return PairLoader(dataset, skipped=self.skipped_samples, epoch_fn=epoch_fn, num_workers=self.num_workers,
+                          pin_memory=self.pin_memory, multiprocessing_context=context)
+
+    def train_dataloader(self) -> PairLoader:
+        if self._train is None:
+            self.setup("fit")
+        assert self._train is not None
+        return self._loader(self._train, self._epoch if self.trainer is not None else None)
+
+    def val_dataloader(self) -> PairLoader | list:
+        if self._heldout is None:
+            if not self.index.entries(schema.SPLIT_HELDOUT):
+                warnings.warn(f"{self.shards}: no held-out shards in the index, so there is no validation set",
+                              UserWarning, stacklevel=2)
+                return []
+            self.setup("validate")
+        assert self._heldout is not None
+        return self._loader(self._heldout, None)
+
+    def test_dataloader(self) -> PairLoader | list:
+        """The held-out pairs (``scvc test`` reports the objective and guard on them)."""
+        return self.val_dataloader()
+
+    def predict_dataloader(self) -> PairLoader | list:
+        """The held-out pairs (``scvc predict`` samples action chunks and future scenes for them)."""
+        return self.val_dataloader()

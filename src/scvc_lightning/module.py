@@ -1,0 +1,328 @@
+"""SCVCModule: a LightningModule that trains any Cosmos-style denoiser with the selective consistency objective.
+
+It wires a :class:`BlockSpec`, a frame codec, a denoiser and :class:`SelectiveConsistency`: per batch it builds
+both branches' latent sequences, draws one (sigma, n) per pair, runs both branches in ONE batched forward, and
+reduces the per-sample terms of Eq. (1). The constructor signature is the LightningCLI config.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Literal, Mapping
+
+import lightning as L
+import torch
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from torch import nn
+
+from scvc_lightning import guard
+from scvc_lightning.blocks import BlockSpec
+from scvc_lightning.consistency import SelectiveConsistency, check_invariant_targets
+from scvc_lightning.data import schema
+from scvc_lightning.denoisers.base import Conditioning
+from scvc_lightning.denoisers.reference import ReferenceDenoiser
+from scvc_lightning.latents import LatentAssembler, SpaceToDepthCodec, VectorNormalizer
+from scvc_lightning.sampling import replace_frames, sample
+
+CHECKPOINT_KEY = "scvc"
+
+
+class NonFiniteError(FloatingPointError):
+    """A NaN or inf in a batch or in the loss; the message names the step and the sample keys."""
+
+
+def _default_optimizer(params):
+    return torch.optim.AdamW(params, lr=3e-4, weight_decay=0.01)
+
+
+class SCVCModule(L.LightningModule):
+    """Selective Cross-View Consistency training of a world action model.
+
+    Args:
+        denoiser: any :class:`~scvc_lightning.denoisers.Denoiser` (default: :class:`ReferenceDenoiser`).
+        block_spec: a preset name (``cosmos_scene_only``, ``cosmos_wrist``, ...) or a BlockSpec dict.
+        codec: the image frame codec (default: space-to-depth with factor 8, no weights).
+        lambda_cv, ramp_fraction, frames, noise, pairing: the objective (see :class:`SelectiveConsistency`);
+            ``lambda_cv: 0.0`` is the camera-augmented control.
+        sigma_data, p_mean, p_std: EDM constants.
+        optimizer, scheduler: LightningCLI callables (``class_path`` / ``init_args``).
+        check_invariant_targets: assert bitwise-identical invariant targets across a pair's branches every step.
+        num_sample_steps: steps of the deterministic sampler used by ``predict``.
+        seed: seeds the per-step noise generator (with the global step), so a resumed run draws the same noise.
+    """
+
+    def __init__(
+        self,
+        denoiser: nn.Module | None = None,
+        block_spec: str | dict = "cosmos_scene_only",
+        codec: nn.Module | None = None,
+        lambda_cv: float = 2.0,
+        ramp_fraction: float = 0.02,
+        frames: Literal["invariant", "invariant_and_covariant"] = "invariant",
+        noise: Literal["shared", "independent"] = "shared",
+        pairing: Literal["matched", "derangement"] = "matched",
+        sigma_data: float = 0.5,
+        p_mean: float = -1.2,
+        p_std: float = 1.2,
+        optimizer: OptimizerCallable = _default_optimizer,
+        scheduler: LRSchedulerCallable | None = None,
+        check_invariant_targets: bool = True,
+        num_sample_steps: int = 8,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["denoiser", "codec", "optimizer", "scheduler"])
+        self.block_spec = BlockSpec.coerce(block_spec)
+        self.denoiser = denoiser if denoiser is not None else ReferenceDenoiser(num_frames=self.block_spec.num_frames)
+        self.codec = codec if codec is not None else SpaceToDepthCodec(8)
+        self.objective = SelectiveConsistency(self.block_spec, lambda_cv, ramp_fraction, frames, noise, pairing,
+                                              sigma_data, p_mean, p_std)
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.check_targets = check_invariant_targets
+        self.num_sample_steps = num_sample_steps
+        self.seed = seed
+        self.normalizer: VectorNormalizer | None = None
+        self.frame_shape: tuple[int, int, int] | None = None
+        self._warned_ramp = False
+
+    # ---- setup and checkpoint state -----------------------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        if self.normalizer is not None:
+            return
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if datamodule is not None and hasattr(datamodule, "normalization_stats"):
+            self.set_normalization(datamodule.normalization_stats())
+
+    def set_normalization(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
+        self.normalizer = VectorNormalizer(stats)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint[CHECKPOINT_KEY] = {
+            "block_spec": self.block_spec.to_dict(),
+            "normalization": None if self.normalizer is None else self.normalizer.to_dict(),
+            "frame_shape": None if self.frame_shape is None else list(self.frame_shape),
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        state = checkpoint.get(CHECKPOINT_KEY)
+        if state is None:
+            raise KeyError(f"checkpoint has no {CHECKPOINT_KEY!r} entry: it was not written by SCVCModule")
+        stored = BlockSpec.from_dict(state["block_spec"])
+        if stored != self.block_spec:
+            raise ValueError(f"checkpoint BlockSpec {stored.to_dict()} differs from the module's {self.block_spec.to_dict()}")
+        if state["normalization"] is not None:
+            self.set_normalization(state["normalization"])
+        if state["frame_shape"] is not None:
+            self.frame_shape = tuple(state["frame_shape"])
+
+    # ---- latent assembly ----------------------------------------------------------------------------------------
+    def assembler(self, batch: Mapping[str, Any]) -> LatentAssembler:
+        if self.normalizer is None:
+            raise RuntimeError(
+                "SCVCModule has no normalisation statistics: train with PairDataModule (they come from the "
+                "training shards' index), load a checkpoint, or call set_normalization(stats)"
+            )
+        if self.frame_shape is None:
+            h, w = batch[schema.IMAGE_CURRENT].shape[-2:]
+            self.frame_shape = tuple(self.codec.latent_shape(int(h), int(w)))
+            expected = getattr(self.denoiser, "frame_shape", None)
+            if expected is not None and tuple(expected) != self.frame_shape:
+                raise ValueError(
+                    f"images of {h}x{w} give latent frames {self.frame_shape} through the codec, but the denoiser "
+                    f"expects {tuple(expected)}; set the denoiser's frame_channels/height/width to match"
+                )
+        return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape)
+
+    def conditioning(self, batch: Mapping[str, Any], rows: torch.Tensor) -> Conditioning:
+        text = batch.get(schema.LANGUAGE)
+        emb = batch.get("text_embeddings")
+        return Conditioning(
+            frame_roles=self.block_spec.role_ids(self.device),
+            conditioning_mask=self.objective.conditioning_mask,
+            text=None if text is None else [text[i] for i in rows.tolist()],
+            text_embeddings=None if emb is None else emb[rows],
+        )
+
+    def _denoise(self, x_sigma, sigma, clean, cond):
+        mask = self.objective.conditioning_mask
+        out = self.denoiser(replace_frames(x_sigma, clean, mask), sigma, cond)
+        return replace_frames(out, clean, mask)
+
+    def _generators(self, stream: int, index: int) -> tuple[torch.Generator, torch.Generator]:
+        """Noise and permutation generators seeded by (seed, stream, index, rank): a resumed run redraws the same."""
+        rank = self.global_rank if self._trainer is not None else 0
+        seed = hash((self.seed, stream, int(index), rank)) % (2**63)
+        return torch.Generator(device=self.device).manual_seed(seed), torch.Generator().manual_seed(seed)
+
+    def _check_finite(self, batch: Mapping[str, Any]) -> None:
+        for key in schema.VECTOR_KEYS:
+            x = batch.get(key)
+            if x is not None and not bool(torch.isfinite(x).all()):
+                rows = (~torch.isfinite(x)).flatten(1).any(-1).nonzero().flatten().tolist()
+                keys = [batch[schema.KEY][r] for r in rows] if schema.KEY in batch else rows
+                raise NonFiniteError(f"step {self.global_step}: NaN/inf in batch entry {key!r} of samples {keys}")
+
+    # ---- the objective ------------------------------------------------------------------------------------------
+    def pair_forward(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
+                     total_steps: int | None = None, perm_generator: torch.Generator | None = None) -> dict[str, Any]:
+        """Both branches in one batched forward; returns the per-sample terms and what the monitors need.
+
+        ``generator`` draws the noise (on the module's device), ``perm_generator`` (CPU) the derangement."""
+        self._check_finite(batch)
+        asm = self.assembler(batch)
+        is_pair = batch[schema.IS_PAIR].to(self.device).bool()
+        batch_size = is_pair.shape[0]
+        perm = self.objective.pair_permutation(is_pair, generator=perm_generator)
+        pair_rows = is_pair.nonzero().flatten()
+        all_rows = torch.arange(batch_size, device=self.device)
+        target_0 = asm.assemble(batch, torch.zeros(batch_size, dtype=torch.long), all_rows)  # (B, T, C, H, W)
+        target_pp = asm.assemble(batch, torch.ones(pair_rows.numel(), dtype=torch.long), perm[pair_rows])  # (P, ...)
+        if self.check_targets and self.objective.pairing == "matched" and pair_rows.numel():
+            keys = batch.get(schema.KEY)
+            check_invariant_targets(target_0[pair_rows], target_pp, self.objective.invariant_mask,
+                                    torch.ones(pair_rows.numel(), dtype=torch.bool, device=self.device),
+                                    keys=None if keys is None else [keys[i] for i in pair_rows.tolist()],
+                                    frame_names=[f.name for f in self.block_spec.frames])
+        draw = self.objective.draw_noise(target_0, generator=generator)
+        sigma_pp, noise_pp = draw.sigma_p[pair_rows], draw.noise_p[pair_rows]
+        x_sigma = torch.cat([target_0 + self.objective_sigma(draw.sigma_0, target_0) * draw.noise_0,
+                             target_pp + self.objective_sigma(sigma_pp, target_pp) * noise_pp])
+        sigma = torch.cat([draw.sigma_0, sigma_pp])
+        rows = torch.cat([all_rows, perm[pair_rows]])
+        clean = torch.cat([target_0, target_pp])
+        denoised = self._denoise(x_sigma, sigma, clean, self.conditioning(batch, rows))  # ONE forward, B + P rows
+        denoised_0, denoised_pp = denoised[:batch_size], denoised[batch_size:]
+        denoised_p = denoised_0.clone()
+        denoised_p[pair_rows] = denoised_pp
+        target_p = target_0.clone()
+        target_p[pair_rows] = target_pp
+        sigma_p = draw.sigma_0.clone()
+        sigma_p[pair_rows] = sigma_pp
+        step = int(self.global_step) if self._trainer is not None else 0
+        terms = self.objective(denoised_0, target_0, denoised_p, target_p, draw.sigma_0, sigma_p, is_pair,
+                               step=step, total_steps=total_steps)
+        return {"terms": terms, "is_pair": is_pair, "pair_rows": pair_rows, "denoised_0": denoised_0,
+                "denoised_p": denoised_p, "target_0": target_0, "target_p": target_p}
+
+    @staticmethod
+    def objective_sigma(sigma: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        return sigma.reshape(-1, *([1] * (like.dim() - 1)))
+
+    def _total_steps(self) -> int | None:
+        total = self.trainer.estimated_stepping_batches if self._trainer is not None else None
+        if total is None or not math.isfinite(total):
+            if self.objective.ramp_fraction > 0 and self.objective.lambda_cv > 0 and not self._warned_ramp:
+                warnings.warn("the number of optimizer steps is unknown (set trainer.max_steps): lambda is not "
+                              "ramped", stacklevel=2)
+                self._warned_ramp = True
+            return None
+        return int(total)
+
+    def _shared_step(self, batch: Mapping[str, Any], stage: str, index: int) -> torch.Tensor:
+        stream = {"train": 0, "val": 1, "test": 2}[stage]
+        generator, perm_generator = self._generators(stream, index)
+        out = self.pair_forward(batch, generator=generator, total_steps=self._total_steps(),
+                                perm_generator=perm_generator)
+        terms = out["terms"]
+        loss = terms.loss.mean()
+        if not bool(torch.isfinite(loss)):
+            bad = (~torch.isfinite(terms.loss)).nonzero().flatten().tolist()
+            keys = [batch[schema.KEY][i] for i in bad] if schema.KEY in batch else bad
+            raise NonFiniteError(f"{stage} step {self.global_step}: non-finite loss {loss.item()} from samples {keys}")
+        batch_size = terms.loss.shape[0]
+        pr = out["pair_rows"]
+        log = dict(batch_size=batch_size, on_step=stage == "train", on_epoch=stage != "train", sync_dist=stage != "train")
+        self.log(f"{stage}/loss", loss, prog_bar=True, **log)
+        self.log(f"{stage}/loss_supervised", terms.supervised.mean(), **log)
+        self.log(f"{stage}/loss_consistency", terms.consistency.mean(), **log)
+        self.log(f"{stage}/pair_fraction", out["is_pair"].float().mean(), **log)
+        if stage == "train":
+            self.log("train/lambda_cv", terms.lambda_cv, **log)
+        if pr.numel():
+            num, den = guard.guard_sums(out["denoised_0"][pr], out["denoised_p"][pr], out["target_0"][pr],
+                                        out["target_p"][pr], self.objective.covariant_mask)
+            ratio = guard.pooled_ratio(num.detach(), den)
+            if bool(torch.isfinite(ratio)):
+                self.log(f"{stage}/covariant_guard", ratio, **log)
+        return loss
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
+        return self._shared_step(batch, "train", int(self.global_step))
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
+        return self._shared_step(batch, "val", batch_idx)  # same noise for every validation pass
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
+        return self._shared_step(batch, "test", batch_idx)
+
+    # ---- inference ------------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def denoise_pairs(self, batch: Mapping[str, Any], sigma: torch.Tensor, noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """x0 predictions of both views of every row at a given sigma (B,) and shared noise (B, T, C, H, W).
+
+        Rows that are not pairs get their nominal view in both slots. Used by the guard and the verifiers."""
+        asm = self.assembler(batch)
+        is_pair = batch[schema.IS_PAIR].to(self.device).bool()
+        b = is_pair.shape[0]
+        rows = torch.arange(b, device=self.device)
+        target_0 = asm.assemble(batch, torch.zeros(b, dtype=torch.long), rows)
+        target_p = asm.assemble(batch, is_pair.long(), rows)
+        s = self.objective_sigma(sigma.to(self.device), target_0)
+        noise = noise.to(self.device)
+        clean = torch.cat([target_0, target_p])
+        cond = self.conditioning(batch, torch.cat([rows, rows]))
+        denoised = self._denoise(torch.cat([target_0 + s * noise, target_p + s * noise]),
+                                 torch.cat([sigma, sigma]).to(self.device), clean, cond)
+        return {"denoised_0": denoised[:b], "denoised_p": denoised[b:], "target_0": target_0, "target_p": target_p,
+                "is_pair": is_pair}
+
+    @torch.no_grad()
+    def predict_latents(self, batch: Mapping[str, Any], view: int = 0, generator: torch.Generator | None = None,
+                        num_steps: int | None = None) -> torch.Tensor:
+        """Sample the latent sequence given the conditioning frames of ``view``; (B, T, C, H, W)."""
+        asm = self.assembler(batch)
+        b = batch[schema.ACTIONS].shape[0]
+        rows = torch.arange(b, device=self.device)
+        clean = asm.assemble(batch, torch.full((b,), view, dtype=torch.long), rows)
+        return sample(self.denoiser, clean, self.conditioning(batch, rows), num_steps or self.num_sample_steps,
+                      generator=generator)
+
+    def decode_outputs(self, batch: Mapping[str, Any], latents: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Read the action chunk, future proprio, value and future scene back out of sampled latents."""
+        asm = self.assembler(batch)
+        out: dict[str, torch.Tensor] = {}
+        for f in self.block_spec.frames:
+            if f.source in ("action", "future_proprio", "value"):
+                key = {"action": schema.ACTIONS, "future_proprio": schema.PROPRIO_FUTURE, "value": schema.VALUE}[f.source]
+                out[key] = asm.read_vector(latents, f.name, tuple(batch[key].shape[1:]))
+            elif f.source in ("future_scene", "future_wrist"):
+                out[f.name] = self.codec.decode(latents[:, f.index])
+        return out
+
+    def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
+        generator, _ = self._generators(3, batch_idx)
+        latents = self.predict_latents(batch, view=0, generator=generator)
+        out = self.decode_outputs(batch, latents)
+        out[schema.KEY] = batch.get(schema.KEY)
+        return out
+
+    # ---- optimisation -----------------------------------------------------------------------------------------------
+    def configure_optimizers(self):
+        optimizer = self.optimizer_factory(self.parameters())
+        if self.scheduler_factory is None:
+            return optimizer
+        scheduler = self.scheduler_factory(optimizer)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    # ---- loading ------------------------------------------------------------------------------------------------------
+    @classmethod
+    def load_for_inference(cls, path: str, map_location: str | torch.device = "cpu", **overrides) -> "SCVCModule":
+        """Load a checkpoint written by ``scvc fit`` with ``weights_only=True``, in eval mode.
+
+        With ``EMAWeightAveraging`` in the run, the checkpoint's ``state_dict`` holds the EMA weights, so these are
+        what you get. The denoiser and codec are rebuilt from the config LightningCLI stored in the checkpoint;
+        ``overrides`` replace constructor arguments."""
+        module = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, **overrides)
+        return module.eval()

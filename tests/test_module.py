@@ -1,0 +1,136 @@
+"""SCVCModule wiring: one batched forward, camera parameters never reach the model, any denoiser plugs in."""
+
+import pytest
+import torch
+from torch import nn
+
+from scvc_testing import make_batch, make_stats
+from scvc_lightning.consistency import InvariantTargetMismatch
+from scvc_lightning.data import schema as S
+from scvc_lightning.denoisers import Conditioning, ReferenceDenoiser
+from scvc_lightning.module import NonFiniteError, SCVCModule
+
+
+def small_denoiser(num_frames=7):
+    return ReferenceDenoiser(num_frames=num_frames, frame_channels=12, frame_height=8, frame_width=8, patch_size=4,
+                             dim=32, depth=1, num_heads=2)
+
+
+def make_module(**kwargs):
+    kwargs.setdefault("denoiser", small_denoiser())
+    from scvc_lightning.latents import SpaceToDepthCodec
+
+    module = SCVCModule(codec=SpaceToDepthCodec(2), **kwargs)
+    module.set_normalization(make_stats())
+    return module
+
+
+class Recorder(nn.Module):
+    """Wraps a denoiser and records every call's inputs."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+        self.calls = []
+
+    def forward(self, x_sigma, sigma, cond):
+        self.calls.append((x_sigma.detach().clone(), sigma.detach().clone(), cond))
+        return self.inner(x_sigma, sigma, cond)
+
+
+def test_both_branches_run_in_one_batched_forward():
+    rec = Recorder(small_denoiser())
+    module = make_module(denoiser=rec)
+    batch = make_batch(batch_size=6, num_rollout=2)
+    out = module.pair_forward(batch, generator=torch.Generator().manual_seed(0))
+    assert len(rec.calls) == 1
+    x_sigma, sigma, cond = rec.calls[0]
+    assert x_sigma.shape[0] == 6 + 4  # all nominal rows + the perturbed branch of the 4 pair rows
+    # shared noise: the invariant frames of a pair's two branches get bitwise the same noisy input
+    inv = list(module.block_spec.invariant)
+    assert torch.equal(x_sigma[:4][:, inv], x_sigma[6:][:, inv])
+    assert torch.equal(sigma[:4], sigma[6:])
+    # the two branches differ where the views differ: current scene (conditioning) and future scene (covariant)
+    assert not torch.equal(x_sigma[:4, 5], x_sigma[6:, 5])
+    assert out["terms"].loss.shape == (6,)
+
+
+def test_camera_parameters_never_reach_the_model():
+    rec = Recorder(small_denoiser())
+    module = make_module(denoiser=rec)
+    batch = make_batch()
+    other = dict(batch)
+    other[S.CAMERA] = torch.full_like(batch[S.CAMERA], 123.0)
+    out_a = module.pair_forward(batch, generator=torch.Generator().manual_seed(0))
+    out_b = module.pair_forward(other, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out_a["terms"].loss, out_b["terms"].loss)
+    assert torch.equal(rec.calls[0][0], rec.calls[1][0])
+    without = {k: v for k, v in batch.items() if k != S.CAMERA}
+    out_c = module.pair_forward(without, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out_a["terms"].loss, out_c["terms"].loss)
+    cond = rec.calls[0][2]
+    assert isinstance(cond, Conditioning)
+    for value in vars(cond).values():
+        assert not (isinstance(value, torch.Tensor) and value.numel() == batch[S.CAMERA].numel()
+                    and torch.equal(value.float().flatten(), batch[S.CAMERA].flatten()))
+
+
+class UserNet(nn.Module):
+    """An arbitrary user network: a 3-D conv over (T, H, W), no EDM wrapper, ignores the text."""
+
+    def __init__(self, channels):
+        super().__init__()
+        self.conv = nn.Conv3d(channels, channels, 3, padding=1)
+
+    def forward(self, x_sigma, sigma, cond):
+        return self.conv(x_sigma.transpose(1, 2)).transpose(1, 2) / (1 + sigma.view(-1, 1, 1, 1, 1))
+
+
+def test_an_arbitrary_user_module_plugs_in_unchanged():
+    module = make_module(denoiser=UserNet(12), lambda_cv=2.0, ramp_fraction=0.0)
+    batch = make_batch()
+    opt = torch.optim.SGD(module.parameters(), lr=0.01)
+    out = module.pair_forward(batch, generator=torch.Generator().manual_seed(0))
+    loss = out["terms"].loss.mean()
+    loss.backward()
+    opt.step()
+    assert module.denoiser.conv.weight.grad is not None and bool(torch.isfinite(loss))
+    assert out["terms"].consistency[:4].gt(0).all()
+
+
+def test_invariant_target_check_fires_on_the_wrist_layout():
+    module = make_module(denoiser=small_denoiser(9), block_spec="cosmos_wrist")
+    batch = make_batch(wrist=True)
+    module.pair_forward(batch)  # third-person pairs: identical future wrist images pass
+    batch[S.WRIST_FUTURE][1, 1, 0, 0, 0] ^= 1  # a pair whose future wrist frame differs across views
+    with pytest.raises(InvariantTargetMismatch, match=r"sample1 \(frames \['future_wrist'\]\)"):
+        module.pair_forward(batch)
+    relaxed = make_module(denoiser=small_denoiser(9), block_spec="cosmos_wrist", check_invariant_targets=False)
+    relaxed.pair_forward(batch)
+
+
+def test_nan_in_a_batch_names_the_sample():
+    module = make_module()
+    batch = make_batch()
+    batch[S.ACTIONS][3, 2, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"'actions' of samples \['sample3'\]"):
+        module.pair_forward(batch)
+
+
+def test_missing_normalisation_and_shape_mismatch_are_explained():
+    module = SCVCModule(denoiser=small_denoiser())
+    with pytest.raises(RuntimeError, match="no normalisation statistics"):
+        module.pair_forward(make_batch())
+    module.set_normalization(make_stats())
+    with pytest.raises(ValueError, match=r"give latent frames \(192, 2, 2\).*expects \(12, 8, 8\)"):
+        module.pair_forward(make_batch())
+
+
+def test_predict_reads_actions_back_in_raw_units_and_is_deterministic():
+    module = make_module()
+    batch = make_batch()
+    a = module.predict_step(batch, 0)
+    b = module.predict_step(batch, 0)
+    assert a[S.ACTIONS].shape == (6, 16, 7)
+    assert torch.equal(a[S.ACTIONS], b[S.ACTIONS])
+    assert a["future_scene"].dtype == torch.uint8 and a["future_scene"].shape == (6, 3, 16, 16)

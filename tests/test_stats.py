@@ -1,0 +1,225 @@
+"""Wilson interval and paired task bootstrap against independent references, closed forms and coverage."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+from scipy import integrate
+from scipy.stats import binom, binomtest, norm
+
+from scvc_lightning.stats import (
+    bootstrap_mean_deltas,
+    normal_quantile,
+    paired_task_bootstrap,
+    wilson_interval,
+)
+
+# ---------------------------------------------------------------------------------------------------- Wilson
+
+
+@pytest.mark.parametrize("confidence", [0.9, 0.95, 0.99])
+def test_wilson_matches_scipy_binomtest(confidence):
+    for n in (1, 2, 7, 10, 50, 1200):
+        for k in sorted({0, 1, n // 3, n // 2, n - 1, n}):
+            ref = binomtest(k, n).proportion_ci(confidence_level=confidence, method="wilson")
+            low, high = wilson_interval(k, n, confidence)
+            assert low == pytest.approx(ref.low, abs=1e-12), (k, n)
+            assert high == pytest.approx(ref.high, abs=1e-12), (k, n)
+
+
+def test_wilson_solves_the_score_quadratic():
+    # Independent closed form: the bounds are the roots p of (p_hat - p)^2 = z^2 p (1 - p) / n.
+    z = norm.ppf(0.975)
+    for k, n in [(3, 10), (17, 20), (966, 1200), (1, 4)]:
+        p_hat = k / n
+        roots = np.sort(np.roots([1 + z * z / n, -(2 * p_hat + z * z / n), p_hat * p_hat]).real)
+        assert wilson_interval(k, n) == pytest.approx(tuple(roots), abs=1e-12)
+
+
+def test_wilson_exact_at_zero_and_all_successes():
+    for n in (1, 5, 10, 1200):
+        low0, high0 = wilson_interval(0, n)
+        lown, highn = wilson_interval(n, n)
+        assert low0 == 0.0 and highn == 1.0  # exactly, not up to rounding
+        assert high0 == pytest.approx(1.0 - lown, abs=1e-15)  # symmetry k <-> n - k
+        assert 0.0 < high0 < 1.0 and 0.0 < lown < 1.0
+
+
+def test_wilson_reproduces_the_paper_masking_audit():
+    # Sec. VI-B: 1,200 rollouts per condition; unmasked 80.5% [78.2, 82.6], scene black 66.6% [63.9, 69.2],
+    # scene noise 69.7% [67.0, 72.2], wrist black 0.2% [0.1, 0.7] (966, 799, 836 and 3 successes).
+    for k, expected in [(966, (78.2, 82.6)), (799, (63.9, 69.2)), (836, (67.0, 72.2)), (3, (0.1, 0.7))]:
+        low, high = wilson_interval(k, 1200)
+        assert (round(100 * low, 1), round(100 * high, 1)) == expected
+
+
+def test_wilson_vectorises_and_broadcasts():
+    k = np.array([0, 3, 10])
+    low, high = wilson_interval(k, 10)
+    assert low.shape == high.shape == (3,)
+    for i, ki in enumerate(k):
+        assert (low[i], high[i]) == wilson_interval(int(ki), 10)
+    low2, _ = wilson_interval([[1], [2]], [4, 8])  # (2, 1) with (2,) -> (2, 2)
+    assert low2.shape == (2, 2)
+
+
+@pytest.mark.parametrize(
+    "successes, trials, confidence, match",
+    [(11, 10, 0.95, "successes"), (-1, 10, 0.95, "successes"), (0, 0, 0.95, "trials"),
+     (1.5, 10, 0.95, "whole numbers"), (1, 10, 1.0, "confidence"), (float("nan"), 10, 0.95, "finite")],
+)
+def test_wilson_rejects_bad_input(successes, trials, confidence, match):
+    with pytest.raises(ValueError, match=match):
+        wilson_interval(successes, trials, confidence)
+
+
+def test_wilson_coverage_is_near_nominal():
+    # Exact coverage sum_k Binom(k; n, p) 1[p in CI(k)], averaged over p in [0.1, 0.9]: Wilson's mean coverage is
+    # close to nominal (Brown, Cai & DasGupta 2001), with oscillation of a couple of points at any one p.
+    n = 40
+    k = np.arange(n + 1)
+    low, high = wilson_interval(k, n)
+    coverage = np.array([binom.pmf(k, n, p)[(low <= p) & (p <= high)].sum() for p in np.linspace(0.1, 0.9, 161)])
+    assert 0.945 < coverage.mean() < 0.955
+    assert coverage.min() > 0.92
+    # And by simulation at one rate: 20,000 experiments of 60 episodes at p = 0.3.
+    rng = np.random.default_rng(7)
+    draws = rng.binomial(60, 0.3, size=20_000)
+    lo, hi = wilson_interval(draws, 60)
+    assert 0.935 < np.mean((lo <= 0.3) & (0.3 <= hi)) < 0.965
+
+
+def test_normal_quantile():
+    assert normal_quantile(0.95) == pytest.approx(norm.ppf(0.975), abs=1e-12)
+    assert normal_quantile(0.9) == pytest.approx(norm.ppf(0.95), abs=1e-12)
+
+
+# -------------------------------------------------------------------------------------------------- bootstrap
+
+
+def _loop_reference(control, method, num_resamples, seed, confidence):
+    """Slow reference: one resample at a time, difference of the two arms' means, hand-rolled percentile."""
+    rng = np.random.default_rng(seed)
+    n = len(control)
+    deltas = []
+    for _ in range(num_resamples):
+        idx = rng.integers(0, n, size=n)
+        deltas.append(sum(method[i] for i in idx) / n - sum(control[i] for i in idx) / n)
+    deltas.sort()
+
+    def percentile(q):
+        # numpy's default ("linear", type 7): position q (R - 1) between order statistics.
+        position = q * (num_resamples - 1)
+        lo = int(np.floor(position))
+        hi = min(lo + 1, num_resamples - 1)
+        return deltas[lo] + (position - lo) * (deltas[hi] - deltas[lo])
+
+    alpha = 1 - confidence
+    return percentile(alpha / 2), percentile(1 - alpha / 2)
+
+
+@pytest.mark.parametrize("seed, confidence", [(0, 0.95), (3, 0.9)])
+def test_bootstrap_matches_loop_reference(seed, confidence):
+    rng = np.random.default_rng(11)
+    control = (rng.integers(0, 11, size=9) * 10.0).tolist()
+    method = (rng.integers(0, 11, size=9) * 10.0).tolist()
+    result = paired_task_bootstrap(control, method, num_resamples=500, seed=seed, confidence=confidence)
+    low, high = _loop_reference(control, method, 500, seed, confidence)
+    assert result.low == pytest.approx(low, abs=1e-9)
+    assert result.high == pytest.approx(high, abs=1e-9)
+    assert result.delta == pytest.approx(np.mean(method) - np.mean(control), abs=1e-12)
+    assert result.num_tasks == 9 and result.num_resamples == 500 and result.seed == seed
+
+
+def test_bootstrap_is_independent_of_chunking():
+    d = np.random.default_rng(2).normal(size=37)
+    reference = bootstrap_mean_deltas(d, num_resamples=101, seed=5, chunk_rows=101)
+    for chunk_rows in (1, 7, 50, None):
+        np.testing.assert_array_equal(bootstrap_mean_deltas(d, num_resamples=101, seed=5, chunk_rows=chunk_rows),
+                                      reference)
+
+
+def test_bootstrap_spread_matches_closed_form():
+    # Under resampling with replacement the mean has variance (1/N) * (1/N) sum (d_i - d_bar)^2 exactly.
+    d = np.random.default_rng(4).normal(3.0, 10.0, size=80)
+    deltas = bootstrap_mean_deltas(d, num_resamples=20_000, seed=1)
+    expected_sd = np.sqrt(np.mean((d - d.mean()) ** 2) / d.size)
+    assert deltas.std() == pytest.approx(expected_sd, rel=0.03)
+    assert deltas.mean() == pytest.approx(d.mean(), abs=4 * expected_sd / np.sqrt(deltas.size))
+
+
+def test_bootstrap_is_paired():
+    # A constant per-task shift survives every paired resample unchanged, so the interval collapses onto it;
+    # an unpaired bootstrap would give an interval as wide as the task-difficulty spread.
+    control = np.random.default_rng(9).uniform(0, 100, size=50)
+    result = paired_task_bootstrap(control, control + 7.5, num_resamples=2_000)
+    assert result.delta == pytest.approx(7.5)
+    assert result.low == pytest.approx(7.5) and result.high == pytest.approx(7.5)
+    assert result.standard_error == pytest.approx(0.0, abs=1e-9)
+    assert result.excludes_zero
+
+
+def test_bootstrap_three_task_closed_form():
+    # d = (+50, +50, 0): the resampled mean is 0 with probability 1/27 > 2.5% and 50 with probability 8/27 > 2.5%.
+    result = paired_task_bootstrap([25.0, 50.0, 75.0], [75.0, 100.0, 75.0], num_resamples=10_000, seed=0)
+    assert result.delta == pytest.approx(100 / 3)
+    assert (result.low, result.high) == (pytest.approx(0.0), pytest.approx(50.0))
+    assert not result.excludes_zero
+
+
+def test_bootstrap_covers_the_true_difference_at_about_nominal_rate():
+    # Super-population of tasks: logit difficulty a ~ N(1.5, 1.5^2); control succeeds with sigmoid(a), the method
+    # with sigmoid(a + 0.4); 10 trials per task per arm. Estimand: E[sigmoid(a + 0.4) - sigmoid(a)] in points.
+    mu, sd, effect, num_tasks, num_trials = 1.5, 1.5, 0.4, 60, 10
+
+    def sigmoid(x):
+        return 0.5 * (1.0 + np.tanh(x / 2.0))
+
+    truth = 100 * integrate.quad(lambda a: (sigmoid(a + effect) - sigmoid(a)) * norm.pdf(a, mu, sd), -30, 30)[0]
+    rng = np.random.default_rng(123)
+    num_experiments, hits = 2_000, 0
+    for experiment in range(num_experiments):
+        a = rng.normal(mu, sd, size=num_tasks)
+        control = 100.0 * rng.binomial(num_trials, sigmoid(a)) / num_trials
+        method = 100.0 * rng.binomial(num_trials, sigmoid(a + effect)) / num_trials
+        result = paired_task_bootstrap(control, method, num_resamples=1_000, seed=experiment)
+        hits += result.low <= truth <= result.high
+    # Percentile intervals run slightly narrow at N = 60 (variance factor (N - 1) / N); SE of the rate ~0.005.
+    assert 0.925 <= hits / num_experiments <= 0.965
+
+
+def test_bootstrap_full_benchmark_size_is_memory_safe():
+    num_tasks = 1_599
+    rng = np.random.default_rng(0)
+    control = rng.integers(0, 11, size=num_tasks) * 10.0
+    method = np.clip(control + rng.integers(-1, 3, size=num_tasks) * 10.0, 0, 100)
+    tracemalloc.start()
+    try:
+        result = paired_task_bootstrap(control, method, num_resamples=10_000)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # Unchunked, the index array alone would be 10,000 x 1,599 x 8 B = 128 MB (and its gathered values as much).
+    assert peak < 64e6, f"peak {peak / 1e6:.0f} MB"
+    assert result.low <= result.delta <= result.high
+
+
+def test_bootstrap_is_deterministic_for_a_seed():
+    rng = np.random.default_rng(1)
+    control, method = rng.uniform(0, 100, 30), rng.uniform(0, 100, 30)
+    first = paired_task_bootstrap(control, method, num_resamples=300, seed=42)
+    assert paired_task_bootstrap(control, method, num_resamples=300, seed=42) == first
+    assert paired_task_bootstrap(control, method, num_resamples=300, seed=43) != first
+
+
+@pytest.mark.parametrize(
+    "control, method, kwargs, match",
+    [([1.0, 2.0], [1.0], {}, "same length"), ([], [], {}, "empty"), ([1.0, np.nan], [1.0, 2.0], {}, "non-finite"),
+     ([1.0], [2.0], {"num_resamples": 0}, "num_resamples"), ([1.0], [2.0], {"confidence": 95}, "confidence"),
+     ([[1.0]], [[2.0]], {}, "1-D")],
+)
+def test_bootstrap_rejects_bad_input(control, method, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        paired_task_bootstrap(control, method, **kwargs)
