@@ -50,7 +50,7 @@ model:
       frame_channels: 192
       frame_height: 8
       frame_width: 8
-      patch_size: 2
+      patch_size: 4
       dim: 128
       depth: 4
       num_heads: 4

@@ -38,3 +38,43 @@ def make_stats():
 
     return {k: {"min": [-3.0] * n, "max": [3.0] * n}
             for k, n in [(S.PROPRIO, 8), (S.PROPRIO_FUTURE, 8), (S.ACTIONS, 7), (S.VALUE, 1)]}
+
+
+def write_synthetic_shards(root, *, image_size: int = 16, num_train_shards: int = 2, per_shard: int = 8,
+                           num_heldout: int = 8, chunk: int = 16, seed: int = 0, rollout_every: int = 4):
+    """Small real shards (the package's encoder, writer and index) of random pairs; returns the directory."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from scvc_lightning.data.samples import encode_sample
+    from scvc_lightning.data.shards import update_index, write_shard_atomic
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+
+    def image():
+        return rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8)
+
+    def sample(i: int, split: str, kind: str):
+        meta = {"task": "Lift", "language": "lift the red cube", "episode": i // 4, "timestep": i % 4, "kind": kind,
+                "split": split, "camera_nominal": [0.0, 0.0, 100.0, 0.0, 0.0],
+                "camera_perturbed": [float(rng.integers(-60, 60)), 0.0, 100.0, 0.0, 0.0] if kind == "demo" else None}
+        views = {"perturbed_current": image(), "perturbed_future": image()} if kind == "demo" else {}
+        return encode_sample(f"{split}_e{i:05d}", nominal_current=image(), nominal_future=image(),
+                             proprio=rng.normal(size=8), proprio_future=rng.normal(size=8),
+                             actions=rng.normal(size=(chunk, 7)), value=float(rng.uniform(-1, 1)), meta=meta, **views)
+
+    index = 0
+    for s in range(num_train_shards):
+        samples = []
+        for _ in range(per_shard):
+            kind = "rollout" if rollout_every and index % rollout_every == rollout_every - 1 else "demo"
+            samples.append(sample(index, "train", kind))
+            index += 1
+        update_index(root, write_shard_atomic(root / f"train-{s:04d}.tar", samples, "train"))
+    if num_heldout:
+        samples = [sample(10_000 + j, "heldout", "demo") for j in range(num_heldout)]
+        update_index(root, write_shard_atomic(root / "heldout-0000.tar", samples, "heldout"))
+    return root

@@ -32,6 +32,25 @@ class NonFiniteError(FloatingPointError):
     """A NaN or inf in a batch or in the loss; the message names the step and the sample keys."""
 
 
+def _unsaved_arguments(**modules: nn.Module | None) -> list[str]:
+    """Constructor arguments to keep out of ``hparams``.
+
+    Under LightningCLI the hyperparameters are the parsed config (``class_path`` / ``init_args`` of the denoiser
+    and codec), which lets ``load_from_checkpoint`` rebuild any architecture from a ``weights_only`` checkpoint.
+    Built in Python, a denoiser or codec is a live module: it stays out (its weights are in the state dict), and
+    loading then needs it passed again (``load_for_inference(path, denoiser=...)``)."""
+    try:
+        from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
+
+        from_cli = _given_hyperparameters.get() is not None
+    except ImportError:  # a Lightning without the CLI hand-over: treat as built in Python
+        from_cli = False
+    unsaved = ["optimizer", "scheduler"]  # callables; the optimizer state is in the checkpoint anyway
+    if not from_cli:
+        unsaved += [name for name, value in modules.items() if isinstance(value, nn.Module)]
+    return unsaved
+
+
 def _default_optimizer(params):
     return torch.optim.AdamW(params, lr=3e-4, weight_decay=0.01)
 
@@ -72,7 +91,7 @@ class SCVCModule(L.LightningModule):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=["denoiser", "codec", "optimizer", "scheduler"])
+        self.save_hyperparameters(ignore=_unsaved_arguments(denoiser=denoiser, codec=codec))
         self.block_spec = BlockSpec.coerce(block_spec)
         self.denoiser = denoiser if denoiser is not None else ReferenceDenoiser(num_frames=self.block_spec.num_frames)
         self.codec = codec if codec is not None else SpaceToDepthCodec(8)
@@ -85,6 +104,7 @@ class SCVCModule(L.LightningModule):
         self.seed = seed
         self.normalizer: VectorNormalizer | None = None
         self.frame_shape: tuple[int, int, int] | None = None
+        self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
         self._warned_ramp = False
 
     # ---- setup and checkpoint state -----------------------------------------------------------------------------
@@ -103,6 +123,7 @@ class SCVCModule(L.LightningModule):
             "block_spec": self.block_spec.to_dict(),
             "normalization": None if self.normalizer is None else self.normalizer.to_dict(),
             "frame_shape": None if self.frame_shape is None else list(self.frame_shape),
+            "vector_shapes": None if self.vector_shapes is None else {k: list(v) for k, v in self.vector_shapes.items()},
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -116,6 +137,8 @@ class SCVCModule(L.LightningModule):
             self.set_normalization(state["normalization"])
         if state["frame_shape"] is not None:
             self.frame_shape = tuple(state["frame_shape"])
+        if state.get("vector_shapes"):
+            self.vector_shapes = {k: tuple(v) for k, v in state["vector_shapes"].items()}
 
     # ---- latent assembly ----------------------------------------------------------------------------------------
     def assembler(self, batch: Mapping[str, Any]) -> LatentAssembler:
@@ -124,6 +147,8 @@ class SCVCModule(L.LightningModule):
                 "SCVCModule has no normalisation statistics: train with PairDataModule (they come from the "
                 "training shards' index), load a checkpoint, or call set_normalization(stats)"
             )
+        if self.vector_shapes is None:
+            self.vector_shapes = {k: tuple(batch[k].shape[1:]) for k in schema.VECTOR_KEYS if k in batch}
         if self.frame_shape is None:
             h, w = batch[schema.IMAGE_CURRENT].shape[-2:]
             self.frame_shape = tuple(self.codec.latent_shape(int(h), int(w)))
@@ -211,7 +236,9 @@ class SCVCModule(L.LightningModule):
         return sigma.reshape(-1, *([1] * (like.dim() - 1)))
 
     def _total_steps(self) -> int | None:
-        total = self.trainer.estimated_stepping_batches if self._trainer is not None else None
+        if self._trainer is None or not self.trainer.training:
+            return None  # the ramp only matters while fitting; outside it lambda is the configured value
+        total = self.trainer.estimated_stepping_batches
         if total is None or not math.isfinite(total):
             if self.objective.ramp_fraction > 0 and self.objective.lambda_cv > 0 and not self._warned_ramp:
                 warnings.warn("the number of optimizer steps is unknown (set trainer.max_steps): lambda is not "

@@ -187,6 +187,19 @@ def _iter_shard(path: Path, entry: dict, policy: _FaultPolicy, wanted: set[str] 
             policy.fault(key, path, reason)
 
 
+def _nonfinite_samples(path: Path, key: str) -> list[str]:
+    """Keys of the samples of one shard whose vector ``key`` holds a NaN or inf (read only to explain a fault)."""
+    found = []
+    for raw in iter_raw_samples(path):
+        try:
+            sample = decode_sample(raw)
+        except SampleError:
+            continue
+        if not np.isfinite(np.asarray(sample[key], dtype=np.float64)).all():
+            found.append(sample["key"])
+    return found
+
+
 def _worker_slot() -> tuple[int, int]:
     info = get_worker_info()
     return (0, 1) if info is None else (info.id, info.num_workers)
@@ -245,6 +258,7 @@ class PairTrainStream(IterableDataset):
         self.shuffle_buffer, self.seed, self.resample = shuffle_buffer, seed, resample
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
         self.epoch = 0  # set by PairLoader before each epoch's workers start
+        self.skip_batches = 0  # batches of this epoch already delivered before a resume; set by PairLoader
 
     def __len__(self) -> int:
         return self.num_batches
@@ -292,15 +306,42 @@ class PairTrainStream(IterableDataset):
                 raise ShardError(f"no readable sample in {sorted(e['name'] for e in shards)} of {self.root} "
                                  f"after {num_pass} pass(es) (on_corrupt={self.on_corrupt!r}); {REGENERATE_HINT}")
 
+    def resume_plan(self, num_workers: int) -> tuple[list[int], int]:
+        """(batches each worker replays undelivered, rotation) to resume after ``skip_batches`` delivered batches.
+
+        The DataLoader hands out batches round-robin over the workers that still have batches left (a worker
+        whose quota is spent is passed over), so the first ``skip_batches`` batches came from the workers in that
+        order. A new DataLoader starts its round at worker 0 while the interrupted one would continue at worker
+        ``rotation``; so DataLoader worker ``w`` plays the stream of worker ``(w + rotation) % num_workers``.
+        """
+        quotas = [self.worker_plan(w, num_workers)[1] for w in range(num_workers)]
+        if not 0 <= self.skip_batches <= sum(quotas):
+            raise ValueError(f"skip_batches={self.skip_batches} is outside [0, {sum(quotas)}] batches per epoch")
+        skips = [0] * num_workers
+        remaining, worker = self.skip_batches, 0
+        while remaining:
+            if skips[worker] < quotas[worker]:
+                skips[worker] += 1
+                remaining -= 1
+            worker = (worker + 1) % num_workers
+        return skips, worker
+
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        worker, num_workers = _worker_slot()
+        slot, num_workers = _worker_slot()
+        skips, rotation = self.resume_plan(num_workers) if self.skip_batches else ([0] * num_workers, 0)
+        worker = (slot + rotation) % num_workers
         shards, num_batches = self.worker_plan(worker, num_workers)
-        if num_batches == 0:
+        num_skip = skips[worker]
+        if num_batches == num_skip:
             return
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, worker])
         policy = _FaultPolicy(self.on_corrupt)
         stream = self._samples(shards, rng, policy)
-        for _ in range(num_batches):
+        # Resuming mid-epoch: replay the consumed part of the seeded stream without collating it, so the shuffle
+        # buffer and the rng reach exactly the state they had (faults met there are still reported).
+        for _ in range(num_skip * self.batch_size):
+            next(stream)
+        for _ in range(num_batches - num_skip):
             samples = [next(stream) for _ in range(self.batch_size)]
             batch = collate_pairs(samples, self.include_wrist)
             batch[SKIPPED_BATCH_KEY] = policy.take()
@@ -360,11 +401,19 @@ class PairHeldoutStream(IterableDataset):
 
 
 class PairLoader(DataLoader):
-    """A DataLoader over a pair stream that sets the epoch before its workers start and collects skip records.
+    """A stateful DataLoader over a pair stream: sets the epoch before its workers start, collects skip records
+    and resumes a training epoch where a checkpoint left it.
 
     The batches arrive collated (``batch_size=None``). Skip records travel inside each batch from the worker
     process (fork or spawn alike) and are moved into ``skipped``; at the end of an epoch that dropped samples a
     :class:`SkippedSamplesWarning` lists every one of them.
+
+    Exact resume: Lightning stores ``state_dict()`` of a training loader that has one in the checkpoint
+    (``loops.fit_loop.state_dict.combined_loader``) and calls ``load_state_dict`` before the resumed run's first
+    ``iter``. The state is the epoch and the number of batches handed out in it; a stream is a function of
+    (seed, epoch, rank, worker), so the resumed epoch replays the consumed batches in its workers without
+    delivering them and continues with the next one. Lightning fetches exactly one batch per training step when
+    the loader has a length (no prefetch), so the count is the number of batches the training loop consumed.
     """
 
     def __init__(self, dataset: PairTrainStream | PairHeldoutStream, *, skipped: list[SkippedSample],
@@ -373,11 +422,65 @@ class PairLoader(DataLoader):
         self.skipped = skipped
         self.epoch_fn = epoch_fn
         self._num_iters = 0
+        self._num_delivered = 0  # batches handed out in the epoch of dataset.epoch
+        self._resume_state: dict[str, int] | None = None
+        self._own_epoch: int | None = None  # after a resume: the epoch the next iteration streams
+
+    def _layout(self) -> dict[str, int]:
+        """What decides the order of batches within an epoch; a resume must see the same values."""
+        ds = self.dataset
+        return {"num_workers": self.num_workers, "rank": ds.rank, "world_size": ds.world_size,
+                "batch_size": ds.batch_size, "num_batches": ds.num_batches, "seed": ds.seed}
+
+    def state_dict(self) -> dict[str, int]:
+        """``{"epoch", "num_batches_delivered", **layout}``, plain ints (loads with ``weights_only=True``)."""
+        if not isinstance(self.dataset, PairTrainStream):
+            return {}
+        return {"epoch": int(self.dataset.epoch), "num_batches_delivered": self._num_delivered, **self._layout()}
+
+    def load_state_dict(self, state_dict: dict[str, int]) -> None:
+        """Resume the stored epoch after its delivered batches at the next ``iter`` (only if that epoch is the
+        one being started; a checkpoint from the end of an epoch starts the next epoch from its first batch)."""
+        if not state_dict:
+            return
+        if not isinstance(self.dataset, PairTrainStream):
+            raise TypeError("only a training loader (PairTrainStream) resumes mid-epoch")
+        layout = self._layout()
+        changed = {k: (state_dict.get(k), v) for k, v in layout.items() if state_dict.get(k) != v}
+        if changed:
+            details = ", ".join(f"{k}: checkpoint {old!r}, now {new!r}" for k, (old, new) in changed.items())
+            raise ValueError(f"cannot resume the training stream mid-epoch: {details}. The batch order of an epoch "
+                             "depends on these, so resume with the checkpoint's data settings (num_workers, "
+                             "batch_size, seed, samples_per_epoch, devices), or from an end-of-epoch checkpoint")
+        self._resume_state = {"epoch": int(state_dict["epoch"]),
+                              "num_batches_delivered": int(state_dict["num_batches_delivered"])}
+
+    def _next_epoch(self) -> tuple[int, int]:
+        """(epoch to stream, batches of it already delivered) for the iteration that starts now."""
+        outer = self.epoch_fn() if self.epoch_fn is not None else self._num_iters
+        if self._resume_state is not None:
+            epoch, delivered = self._resume_state["epoch"], self._resume_state["num_batches_delivered"]
+            self._resume_state = None
+            if outer > epoch:  # the trainer has already moved past the stored epoch: start the next one
+                epoch, delivered = epoch + 1, 0
+            # From here on the loader counts epochs itself. Lightning 2.6 resuming from a checkpoint taken on the
+            # last batch of an epoch (every_n_train_steps dividing the epoch) first replays that finished epoch
+            # empty and then reports current_epoch one too high; the data must continue with the next epoch.
+            self._own_epoch = epoch + 1
+            return epoch, delivered
+        if self._own_epoch is not None:
+            self._own_epoch += 1
+            return self._own_epoch - 1, 0
+        return outer, 0
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         # Workers are not persistent, so each epoch's workers receive the dataset with this epoch in it.
-        self.dataset.epoch = self.epoch_fn() if self.epoch_fn is not None else self._num_iters
+        epoch, skip = self._next_epoch()
         self._num_iters += 1
+        self.dataset.epoch = epoch
+        if isinstance(self.dataset, PairTrainStream):
+            self.dataset.skip_batches = skip
+        self._num_delivered = skip
         return self._collect(super().__iter__())
 
     def _collect(self, batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
@@ -390,6 +493,7 @@ class PairLoader(DataLoader):
                     known.add(record)
                     self.skipped.append(record)
                     this_epoch.append(record)
+            self._num_delivered += 1
             yield batch
         if this_epoch:
             lines = "\n  ".join(f"key={r.key} shard={r.shard} reason={r.reason}" for r in this_epoch)
@@ -472,8 +576,19 @@ class PairDataModule(L.LightningDataModule):
         return self._index
 
     def normalization_stats(self) -> dict[str, dict[str, np.ndarray]]:
-        """min / max / mean / std per vector key over the training shards only (from the index)."""
-        return merge_stats(self.index.entries(schema.SPLIT_TRAIN))
+        """min / max / mean / std per vector key over the training shards only (from the index).
+
+        A NaN or inf in any training sample makes its shard's running sums non-finite; that is refused here,
+        naming the shard, the key and the samples, because it would otherwise turn every batch's loss NaN."""
+        entries = self.index.entries(schema.SPLIT_TRAIN)
+        bad = [(e, key) for e in entries for key, s in e["stats"].items()
+               if not all(np.isfinite(np.asarray(s[f], dtype=np.float64)).all() for f in ("min", "max", "sum"))]
+        if bad:
+            lines = [f"shard {self.index.path(e)}: {key!r} in samples {_nonfinite_samples(self.index.path(e), key)}"
+                     for e, key in bad]
+            raise ShardError("NaN/inf in training data (normalisation statistics would be non-finite):\n  "
+                             + "\n  ".join(lines) + f"\nFix: {REGENERATE_HINT}, or remove the shard from the index")
+        return merge_stats(entries)
 
     def _rank_and_world(self) -> tuple[int, int]:
         trainer = self.trainer

@@ -111,7 +111,8 @@ class ReferenceDenoiser(nn.Module):
     """EDM-preconditioned :class:`FrameTransformer`; a :class:`Denoiser` that trains on 2 CPU cores.
 
     Defaults match the shipped shards: 64 x 64 images through the space-to-depth codec (factor 8) give
-    192 x 8 x 8 frames; 7 frames (the scene-only layout); 2 x 2 patches give 16 tokens per frame.
+    192 x 8 x 8 frames; 7 frames (the scene-only layout); 4 x 4 patches give 4 tokens per frame, which keeps a
+    training step well under a second on 2 CPU cores.
     """
 
     def __init__(
@@ -120,7 +121,7 @@ class ReferenceDenoiser(nn.Module):
         frame_channels: int = 192,
         frame_height: int = 8,
         frame_width: int = 8,
-        patch_size: int = 2,
+        patch_size: int = 4,
         dim: int = 128,
         depth: int = 4,
         num_heads: int = 4,

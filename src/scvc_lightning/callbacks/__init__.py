@@ -1,0 +1,21 @@
+"""Lightning callbacks: the held-out covariant guard and the bucketed closed-loop evaluation.
+
+``BucketedEval`` loads the simulator lazily, so importing this package does not import robosuite.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "CovariantGuard": "scvc_lightning.callbacks.covariant_guard",
+    "BucketedEval": "scvc_lightning.callbacks.bucketed_eval",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'scvc_lightning.callbacks' has no attribute {name!r}")

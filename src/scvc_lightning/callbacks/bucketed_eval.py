@@ -1,0 +1,163 @@
+"""BucketedEval: closed-loop success per camera bucket every N training steps (paper Sec. V-C, during ``fit``).
+
+A small version of ``scvc eval`` inside training: the same cells (official LIBERO-Plus tuples per bucket plus the
+nominal camera), the same paired seeds (:func:`~scvc_lightning.evaluation.rollout.episode_seed`) and the same
+episode contract (:func:`~scvc_lightning.evaluation.rollout.run_episode`), so its numbers match a later
+``scvc eval`` of the same weights with the same settings. Under DDP rank r runs cells ``r::world_size`` and the
+results are gathered with ``torch.distributed.all_gather_object``, so every rank logs the same values:
+``eval/<bucket>/success`` per bucket and ``eval/success`` over every episode.
+
+Weights: ``"ema"`` evaluates the running average of Lightning's ``EMAWeightAveraging`` (or any
+``WeightAveraging``) callback when the run has one, i.e. the weights the checkpoint's ``state_dict`` will hold;
+without one, and with ``"current"``, the module's live weights.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Sequence
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback, WeightAveraging
+from typing_extensions import override
+
+from scvc_lightning.evaluation.policy import SCVCPolicy
+from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, bucket_cameras, env_for, plan_cells,
+                                               run_episode)
+from scvc_lightning.sim.pairs import CHUNK
+
+
+def rank_cells(cells: Sequence[EvalCell], rank: int, world_size: int) -> list[EvalCell]:
+    """The cells rank ``rank`` of ``world_size`` runs: every ``world_size``-th, from its rank."""
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise ValueError(f"rank must be in [0, world_size), got rank={rank}, world_size={world_size}")
+    return list(cells[rank::world_size])
+
+
+def bucket_success(results: Sequence[tuple[str, bool]]) -> dict[str, float]:
+    """Success rate per bucket and over everything (``""``) from (bucket, success) pairs."""
+    if not results:
+        raise ValueError("no evaluation results to summarise")
+    rates: dict[str, float] = {}
+    for bucket in sorted({b for b, _ in results}):
+        mine = [ok for b, ok in results if b == bucket]
+        rates[bucket] = sum(mine) / len(mine)
+    rates[""] = sum(ok for _, ok in results) / len(results)
+    return rates
+
+
+class BucketedEval(Callback):
+    """Run a bucketed closed-loop evaluation every ``every_n_steps`` optimizer steps and log its success rates.
+
+    Args:
+        every_n_steps: evaluate when ``trainer.global_step`` is a positive multiple of this.
+        tasks: robosuite tasks (``scvc_lightning.sim.env.TASKS``).
+        buckets: ``nominal`` and/or carve-spec bucket names.
+        official_tasks: LIBERO-Plus ``task_classification.json``; required for every bucket but ``nominal``.
+        carve: carve spec YAML; None = the packaged default.
+        tuples_per_bucket: official camera tuples per bucket, spread over its range (None = all).
+        trials: episodes per (task, camera) cell. Default 2 keeps an in-training check to seconds per cell;
+            the paper's comparisons use 10 (``scvc eval``).
+        max_steps: step limit per task (one int for every task, or a mapping).
+        num_execute_steps: open-loop actions per chunk (None = the whole chunk).
+        num_sample_steps: sampler steps per chunk (None = the module's).
+        chunk_size: K of the action chunk.
+        seed: base seed of the initial states (``scvc eval``'s ``seed``).
+        weights: ``"ema"`` or ``"current"`` (module docstring).
+    """
+
+    def __init__(
+        self,
+        every_n_steps: int = 1000,
+        tasks: list[str] | None = None,
+        buckets: list[str] | None = None,
+        official_tasks: str | None = None,
+        carve: str | None = None,
+        tuples_per_bucket: int | None = 1,
+        trials: int = 2,
+        max_steps: int | dict[str, int] = 150,
+        num_execute_steps: int | None = None,
+        num_sample_steps: int | None = None,
+        chunk_size: int = CHUNK,
+        seed: int = 0,
+        weights: Literal["ema", "current"] = "ema",
+    ) -> None:
+        super().__init__()
+        if every_n_steps < 1:
+            raise ValueError(f"BucketedEval: every_n_steps must be >= 1, got {every_n_steps}")
+        if weights not in ("ema", "current"):
+            raise ValueError(f"BucketedEval: weights must be 'ema' or 'current', got {weights!r}")
+        self.every_n_steps = every_n_steps
+        self.tasks = list(tasks) if tasks is not None else ["Lift"]
+        self.buckets = list(buckets) if buckets is not None else [NOMINAL_BUCKET]
+        limits = max_steps if isinstance(max_steps, dict) else {t: int(max_steps) for t in self.tasks}
+        missing = [t for t in self.tasks if t not in limits]
+        if missing or any(v < 1 for v in limits.values()):
+            raise ValueError(f"BucketedEval: max_steps needs a positive limit for every task; got {max_steps!r} for "
+                             f"tasks {self.tasks}")
+        self.max_steps = dict(limits)
+        self.num_execute_steps, self.num_sample_steps = num_execute_steps, num_sample_steps
+        self.chunk_size, self.weights = chunk_size, weights
+        # planned now, so that a bad bucket or a missing task file fails at construction, not hours into fit
+        cameras = bucket_cameras(self.buckets, tuples_per_bucket, official_tasks, carve)
+        self.cells = plan_cells(self.tasks, cameras, trials, seed)
+        self.last_eval_step = -1
+        self.last_results: dict[str, float] = {}
+
+    # ---- which weights -------------------------------------------------------------------------------------------
+    def evaluation_module(self, trainer: L.Trainer, pl_module: L.LightningModule) -> Any:
+        """The module whose weights are evaluated (override to evaluate something else)."""
+        if self.weights == "current":
+            return pl_module
+        for callback in trainer.callbacks:
+            average = getattr(callback, "_average_model", None) if isinstance(callback, WeightAveraging) else None
+            if average is not None:
+                module = average.module
+                # the average is a deep copy made before the module set up its statistics and frame shape
+                module.normalizer, module.frame_shape = pl_module.normalizer, pl_module.frame_shape
+                return module
+        return pl_module
+
+    # ---- hooks ---------------------------------------------------------------------------------------------------
+    @override
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        step = int(trainer.global_step)
+        if step == 0 or step % self.every_n_steps or step == self.last_eval_step:
+            return
+        rates = self.evaluate(trainer, pl_module)
+        for bucket, rate in rates.items():
+            key = "eval/success" if bucket == "" else f"eval/{bucket}/success"
+            pl_module.log(key, rate, on_step=True, on_epoch=False, batch_size=1)
+        self.last_eval_step = step
+        self.last_results = rates
+
+    def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, float]:
+        """Run this rank's cells, gather every rank's results, return the success rates (every rank the same)."""
+        module = self.evaluation_module(trainer, pl_module)
+        policy = SCVCPolicy(module, num_execute_steps=self.num_execute_steps,
+                            num_sample_steps=self.num_sample_steps, chunk_size=self.chunk_size, weights=self.weights)
+        env_size = policy.image_size[0]
+        mine: list[tuple[str, bool]] = []
+        for cell in rank_cells(self.cells, trainer.global_rank, trainer.world_size):
+            env = env_for(cell.env_task, env_size)
+            result = run_episode(env, policy, camera=cell.camera, seed=cell.seed,
+                                 max_steps=self.max_steps[cell.env_task])
+            mine.append((cell.bucket, result.success))
+        if trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+            gathered: list[list[tuple[str, bool]] | None] = [None] * trainer.world_size
+            torch.distributed.all_gather_object(gathered, mine)
+            results = [r for part in gathered for r in (part or [])]
+        else:
+            results = mine
+        return bucket_success(results)
+
+    # ---- checkpoint state ----------------------------------------------------------------------------------------
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {"last_eval_step": self.last_eval_step, "last_results": dict(self.last_results)}
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.last_eval_step = int(state_dict["last_eval_step"])
+        self.last_results = dict(state_dict["last_results"])

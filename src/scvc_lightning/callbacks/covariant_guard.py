@@ -1,0 +1,150 @@
+"""CovariantGuard: the held-out shrinkage guard of the covariant future-scene frame, logged during ``fit``.
+
+On the held-out pairs (split by episode), at every sigma of a fixed grid and with one fixed, seeded noise draw per
+pair shared by both views and by every checkpoint, it measures
+
+    guard/covariant_ratio              sqrt(sum ||Pi_C(D0 - Dp)||^2 / sum ||Pi_C(x0 - xp)||^2), pooled over the grid
+    guard/covariant_ratio/sigma_<s>    the same ratio at one sigma
+    guard/invariant_disagreement/<f>   RMS cross-view disagreement of each invariant frame
+    guard/reference                    1 / (1 + 4 lambda), the level wrong-coordinate consistency drives it toward
+
+Pairs whose true view difference is below a floor are excluded; the floor is frozen at the ``floor_quantile`` of
+the first evaluation and stored in the callback state, so every later evaluation (and a resumed run) uses the
+same pairs. Near 1 the future scene stays view-specific; the selective method and the control should stay there,
+the wrong-coordinate ablation should fall (method-notes, "The covariant guard").
+
+It runs at the end of a validation loop, where Lightning has swapped the EMA weights in when
+``EMAWeightAveraging`` is active, so it measures the weights that are validated and checkpointed.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback
+from typing_extensions import override
+
+from scvc_lightning.metrics import DEFAULT_SIGMAS, CovariantGuardRatio, InvariantDisagreement
+
+
+class CovariantGuard(Callback):
+    """Held-out covariant guard (module docstring).
+
+    Args:
+        sigmas: the fixed sigma grid (method-notes: 0.02 ... 5).
+        every_n_validations: evaluate at every n-th validation loop end (1: each time ``val_check_interval`` fires).
+        max_batches: cap on held-out batches per evaluation (None: all held-out pairs).
+        floor_quantile: the floor on per-pair true view difference, as a quantile of the first evaluation.
+        seed: seeds the guard's noise; the same seed gives the same noise for the same held-out pair order.
+        run_on_sanity_check: also evaluate during Lightning's sanity check (the untrained model; freezes the floor).
+    """
+
+    def __init__(self, sigmas: Sequence[float] = DEFAULT_SIGMAS, every_n_validations: int = 1,
+                 max_batches: int | None = None, floor_quantile: float = 0.05, seed: int = 1234,
+                 run_on_sanity_check: bool = False) -> None:
+        super().__init__()
+        if every_n_validations < 1:
+            raise ValueError(f"every_n_validations must be >= 1, got {every_n_validations}")
+        if max_batches is not None and max_batches < 1:
+            raise ValueError(f"max_batches must be >= 1 or None, got {max_batches}")
+        self.sigmas = tuple(float(s) for s in sigmas)
+        self.every_n_validations = every_n_validations
+        self.max_batches = max_batches
+        self.floor_quantile = floor_quantile
+        self.seed = seed
+        self.run_on_sanity_check = run_on_sanity_check
+        self.floor: float | None = None
+        self.num_validations = 0
+        self.last: dict[str, float] = {}
+
+    # ---- checkpoint state ---------------------------------------------------------------------------------------
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {"floor": self.floor, "num_validations": self.num_validations}
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.floor = state_dict.get("floor")
+        self.num_validations = int(state_dict.get("num_validations", 0))
+
+    # ---- hooks ----------------------------------------------------------------------------------------------------
+    @override
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        for logger in trainer.loggers:
+            if type(logger).__name__ == "WandbLogger" and trainer.is_global_zero:
+                run = logger.experiment
+                run.define_metric("trainer/global_step")
+                run.define_metric("guard/*", step_metric="trainer/global_step", summary="last")
+                run.config.update({"guard_reference": self.reference_level(pl_module)}, allow_val_change=True)
+
+    @override
+    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking and not self.run_on_sanity_check:
+            return
+        if not trainer.sanity_checking:
+            self.num_validations += 1
+            if (self.num_validations - 1) % self.every_n_validations:
+                return
+        datamodule = trainer.datamodule
+        if datamodule is None or not hasattr(datamodule, "val_dataloader"):
+            raise RuntimeError("CovariantGuard needs a datamodule with held-out pairs (PairDataModule)")
+        loader = datamodule.val_dataloader()
+        if isinstance(loader, list) and not loader:
+            raise RuntimeError("CovariantGuard: the data has no held-out shards; render held-out episodes "
+                               "(configs/render.yaml, episodes.num_heldout) or remove the callback")
+        values = self.evaluate(pl_module, loader)
+        values["guard/reference"] = self.reference_level(pl_module)
+        self.last = {k: float(v) for k, v in values.items()}
+        pl_module.log_dict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in values.items()},
+                           on_step=False, on_epoch=True, sync_dist=False)
+
+    # ---- the measurement --------------------------------------------------------------------------------------
+    @staticmethod
+    def reference_level(pl_module: L.LightningModule) -> float:
+        lam = float(getattr(getattr(pl_module, "objective", None), "lambda_cv", 0.0))
+        return 1.0 / (1.0 + 4.0 * lam)
+
+    @torch.no_grad()
+    def evaluate(self, pl_module: L.LightningModule, loader) -> dict[str, float]:
+        """One pass over the held-out pairs at every grid sigma; returns the logged values.
+
+        The first call also freezes the floor, then measures again with it, so that the first value already
+        uses the same pair set as every later one."""
+        was_training = pl_module.training
+        pl_module.eval()
+        try:
+            guard, disagreement = self._measure(pl_module, loader)
+            if self.floor is None:
+                self.floor = guard.freeze_floor(self.floor_quantile)
+                guard, disagreement = self._measure(pl_module, loader)
+        finally:
+            pl_module.train(was_training)
+        ratios = guard.compute()
+        values = {"guard/covariant_ratio": float(ratios["pooled"])}
+        values.update({f"guard/covariant_ratio/{k}": float(v) for k, v in ratios.items() if k != "pooled"})
+        values.update({f"guard/invariant_disagreement/{k}": float(v) for k, v in disagreement.compute().items()})
+        return values
+
+    def _measure(self, pl_module: L.LightningModule, loader) -> tuple[CovariantGuardRatio, InvariantDisagreement]:
+        spec = pl_module.block_spec
+        guard = CovariantGuardRatio(self.sigmas, spec, floor=self.floor).to(pl_module.device)
+        disagreement = InvariantDisagreement(spec).to(pl_module.device)
+        gen = torch.Generator(device=pl_module.device)
+        for batch_idx, batch in enumerate(loader):
+            if self.max_batches is not None and batch_idx >= self.max_batches:
+                break
+            batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
+            num_rows = batch["is_pair"].shape[0]
+            shape = (num_rows, spec.num_frames, *pl_module.assembler(batch).frame_shape)
+            for sigma_idx, sigma in enumerate(self.sigmas):
+                # the same noise for the same held-out pair, sigma and seed: shared by both views, every checkpoint
+                gen.manual_seed(hash((self.seed, batch_idx, sigma_idx)) % (2**63))
+                noise = torch.randn(shape, generator=gen, device=pl_module.device)
+                sig = torch.full((num_rows,), sigma, device=pl_module.device)
+                out = pl_module.denoise_pairs(batch, sig, noise)
+                guard.update(out["denoised_0"], out["denoised_p"], out["target_0"], out["target_p"], sig,
+                             is_pair=out["is_pair"])
+                disagreement.update(out["denoised_0"], out["denoised_p"], out["is_pair"])
+        return guard, disagreement

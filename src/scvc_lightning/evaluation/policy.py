@@ -1,0 +1,242 @@
+"""A trained :class:`~scvc_lightning.module.SCVCModule` as a closed-loop policy (paper Sec. III, Sec. VI-A).
+
+From one observation the policy builds the clean conditioning frames of the Cosmos Policy layout (blank, current
+proprio, current scene image; plus the wrist image for the 9-frame layout), samples the latent sequence with the
+few-step deterministic sampler from a seeded generator, and reads the action chunk (K, A) back in raw units.
+It then executes the first ``num_execute_steps`` actions of the chunk open loop (default: all K = 16) before it
+asks for the next observation. The decoded predicted future scene and value come back with every chunk.
+
+Policy contract (what :func:`~scvc_lightning.evaluation.rollout.run_episode` relies on):
+
+1. ``reset(seed)`` once per episode: clears the action queue and reseeds the sampler's noise generator, so the
+   same episode seed gives the same chunks.
+2. While ``needs_observation`` is True, call ``plan(obs)`` with the current :class:`Observation`; then call
+   ``next_action()`` once per environment step. ``act(obs)`` does both.
+3. The observation is what the policy is allowed to see: the third-person scene image (upright uint8 (H, W, 3) at
+   the checkpoint's image size, rendered after ``sim.forward()`` as the training frames were), the proprio vector
+   in raw units (P,), the instruction, and the wrist image for wrist-enabled layouts. Camera parameters never
+   reach the model.
+
+Sampling fills the batch format of :mod:`scvc_lightning.data.schema`: the observed image goes to view slot 0 (and
+is copied to slot 1, which sampling ignores); the targets (actions, future proprio, value, future images) are
+zeros of the right shapes, since sampling replaces every non-conditioning frame with noise.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from scvc_lightning.data import schema
+from scvc_lightning.sim.pairs import CHUNK
+
+Weights = Literal["ema", "current"]
+WEIGHT_CHOICES: tuple[str, ...] = ("ema", "current")
+CURRENT_STATE_KEY = "current_model_state"  # where Lightning's EMAWeightAveraging keeps the raw weights
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded as a policy; the message names the file and the likely cause."""
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the policy sees at one control step (shapes for one env, no batch dim)."""
+
+    scene: np.ndarray  # uint8 (H, W, 3), upright: the third-person camera, possibly perturbed or masked
+    proprio: np.ndarray  # float32 (P,), raw units (sim.env.proprio)
+    language: str  # the task instruction
+    wrist: np.ndarray | None = None  # uint8 (H, W, 3), eye-in-hand; required by the wrist-enabled layout
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One sampled chunk: the actions to execute and what the model predicts will follow."""
+
+    actions: np.ndarray  # float32 (K, A), raw units
+    future_scene: np.ndarray | None  # uint8 (H, W, 3): the decoded predicted scene image at t + K
+    value: float | None  # the predicted value in [-1, 1]
+
+
+class SCVCPolicy:
+    """Wraps an :class:`SCVCModule` (already loaded, normalisation statistics and frame shape set).
+
+    Args:
+        module: the trained module; its current weights are used as they are.
+        num_execute_steps: actions of each chunk executed open loop before replanning; None = the whole chunk.
+            Default K = 16, the chunk Cosmos Policy executes.
+        num_sample_steps: sampler steps per chunk; None = the module's ``num_sample_steps``.
+        chunk_size: K, the action-chunk length; None reads it from the checkpoint (``vector_shapes``), falling
+            back to the data pipeline's default :data:`scvc_lightning.sim.pairs.CHUNK` = 16.
+        weights: a label for reports: which weights the module holds ("ema", "current" or "single").
+    """
+
+    def __init__(self, module: Any, *, num_execute_steps: int | None = None, num_sample_steps: int | None = None,
+                 chunk_size: int | None = None, weights: str = "current") -> None:
+        if module.normalizer is None:
+            raise ValueError("the module has no normalisation statistics: load it from a checkpoint written by "
+                             "`scvc fit` (SCVCModule.load_for_inference) or call module.set_normalization(stats)")
+        if module.frame_shape is None:
+            raise ValueError("the module does not know its latent frame shape (it has never seen an image): load it "
+                             "from a checkpoint written after training, or set module.frame_shape")
+        if chunk_size is None:
+            shapes = getattr(module, "vector_shapes", None) or {}
+            chunk_size = int(shapes[schema.ACTIONS][0]) if schema.ACTIONS in shapes else CHUNK
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        num_execute_steps = chunk_size if num_execute_steps is None else int(num_execute_steps)
+        if not 1 <= num_execute_steps <= chunk_size:
+            raise ValueError(f"num_execute_steps must be in [1, chunk_size={chunk_size}], got {num_execute_steps}")
+        if num_sample_steps is not None and num_sample_steps < 1:
+            raise ValueError(f"num_sample_steps must be >= 1 or None, got {num_sample_steps}")
+        self.module = module
+        self.chunk_size = int(chunk_size)
+        self.num_execute_steps = num_execute_steps
+        self.num_sample_steps = num_sample_steps
+        self.weights = weights
+        sources = module.block_spec.sources()
+        self.needs_wrist = "wrist" in sources
+        self.has_future_wrist = "future_wrist" in sources
+        self.proprio_dim = int(module.normalizer.low[schema.PROPRIO].shape[0])
+        self.proprio_future_dim = int(module.normalizer.low[schema.PROPRIO_FUTURE].shape[0])
+        self.action_dim = int(module.normalizer.low[schema.ACTIONS].shape[0])
+        with torch.no_grad():
+            probe = module.codec.decode(torch.zeros(1, *module.frame_shape, device=module.device))
+        self.image_size: tuple[int, int] = (int(probe.shape[-2]), int(probe.shape[-1]))
+        self._queue: deque[np.ndarray] = deque()
+        self._generator = torch.Generator(device=module.device)
+        self.last_plan: Plan | None = None
+        self.num_plans = 0
+
+    # ---- construction ---------------------------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, weights: Weights = "ema", map_location: str | torch.device = "cpu",
+                        **kwargs: Any) -> "SCVCPolicy":
+        """Load a ``scvc fit`` checkpoint (``weights_only=True``) as a policy.
+
+        ``weights="ema"`` (default) takes the checkpoint's ``state_dict``, which holds the EMA average when the run
+        used ``EMAWeightAveraging``; ``weights="current"`` takes the raw weights that callback keeps in
+        ``current_model_state``. A run without weight averaging has one set of weights, used either way (labelled
+        "single", with a warning when EMA was asked for). ``kwargs`` go to :class:`SCVCPolicy`.
+        """
+        from scvc_lightning.module import SCVCModule
+
+        if weights not in WEIGHT_CHOICES:
+            raise ValueError(f"weights must be one of {WEIGHT_CHOICES}, got {weights!r}")
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist; pass --ckpt the .ckpt file written by "
+                                    "`scvc fit` (e.g. runs/.../checkpoints/last.ckpt)")
+        try:
+            module = SCVCModule.load_for_inference(str(path), map_location=map_location)
+        except RuntimeError as exc:  # torch's load_state_dict mismatch report
+            first = str(exc).strip().splitlines()[0]
+            raise CheckpointError(
+                f"{path}: its weights do not fit the module rebuilt from its stored hyper-parameters ({first} ...); "
+                "SCVCModule's stored hyper-parameters leave out the denoiser and codec, so loading rebuilds their "
+                "defaults; a checkpoint of another architecture cannot be evaluated until they are stored") from None
+        raw = torch.load(path, map_location=map_location, weights_only=True, mmap=True)
+        label: str = weights
+        if CURRENT_STATE_KEY not in raw:
+            if weights == "ema":
+                warnings.warn(f"{path} has no {CURRENT_STATE_KEY!r}: the run did not use EMAWeightAveraging, so its "
+                              "single set of weights is evaluated", stacklevel=2)
+            label = "single"
+        elif weights == "current":
+            module.load_state_dict(raw[CURRENT_STATE_KEY])
+        del raw
+        return cls(module.eval(), weights=label, **kwargs)
+
+    # ---- the control loop -------------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> None:
+        """Start an episode: empty the action queue and reseed the sampler noise."""
+        self._queue.clear()
+        self._generator.manual_seed(int(seed))
+        self.last_plan = None
+
+    @property
+    def needs_observation(self) -> bool:
+        """True when the open-loop queue is empty and :meth:`plan` must be called before :meth:`next_action`."""
+        return not self._queue
+
+    def next_action(self) -> np.ndarray:
+        """The next queued action, float64 (A,)."""
+        if not self._queue:
+            raise RuntimeError("the action queue is empty: call plan(obs) (or act(obs)) first")
+        return self._queue.popleft()
+
+    def act(self, obs: Observation) -> np.ndarray:
+        """Plan if the queue is empty, then return the next action (A,)."""
+        if self.needs_observation:
+            self.plan(obs)
+        return self.next_action()
+
+    def plan(self, obs: Observation) -> Plan:
+        """Sample one chunk from ``obs`` and queue its first ``num_execute_steps`` actions."""
+        batch = self.build_batch(obs)
+        was_training = self.module.training
+        self.module.eval()
+        try:
+            latents = self.module.predict_latents(batch, view=0, generator=self._generator,
+                                                  num_steps=self.num_sample_steps)  # (1, T, C, h, w)
+            out = self.module.decode_outputs(batch, latents)
+        finally:
+            self.module.train(was_training)
+        actions = out[schema.ACTIONS][0].detach().cpu().numpy().astype(np.float32)  # (K, A)
+        future = out.get("future_scene")
+        value = out.get(schema.VALUE)
+        plan = Plan(actions=actions,
+                    future_scene=None if future is None else future[0].permute(1, 2, 0).cpu().numpy(),
+                    value=None if value is None else float(value[0, 0]))
+        self._queue.clear()
+        self._queue.extend(np.asarray(a, dtype=np.float64) for a in actions[: self.num_execute_steps])
+        self.last_plan = plan
+        self.num_plans += 1
+        return plan
+
+    # ---- batch building ---------------------------------------------------------------------------------------------
+    def _image(self, image: np.ndarray, name: str) -> torch.Tensor:
+        image = np.asarray(image)
+        h, w = self.image_size
+        if image.dtype != np.uint8 or image.shape != (h, w, 3):
+            raise ValueError(f"observation {name} image must be uint8 ({h}, {w}, 3), the checkpoint's image size, "
+                             f"got {image.dtype} {image.shape}; render the env at image_size={h}")
+        chw = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))  # (3, H, W)
+        return chw.unsqueeze(0).unsqueeze(0).expand(1, 2, 3, h, w).contiguous().to(self.module.device)
+
+    def build_batch(self, obs: Observation) -> dict[str, Any]:
+        """The one-row batch (:mod:`~scvc_lightning.data.schema`) whose conditioning frames come from ``obs``."""
+        device = self.module.device
+        proprio = np.asarray(obs.proprio, dtype=np.float32)
+        if proprio.shape != (self.proprio_dim,):
+            raise ValueError(f"observation proprio must have shape ({self.proprio_dim},) like the training data, "
+                             f"got {proprio.shape}")
+        if not isinstance(obs.language, str) or not obs.language:
+            raise ValueError(f"observation language must be a non-empty instruction, got {obs.language!r}")
+        h, w = self.image_size
+        scene = self._image(obs.scene, "scene")  # (1, V, 3, H, W), the observed view in slot 0
+        zeros_image = torch.zeros_like(scene)
+        batch: dict[str, Any] = {
+            schema.IMAGE_CURRENT: scene,
+            schema.IMAGE_FUTURE: zeros_image,
+            schema.PROPRIO: torch.from_numpy(proprio).unsqueeze(0).to(device),  # (1, P)
+            schema.PROPRIO_FUTURE: torch.zeros(1, self.proprio_future_dim, device=device),
+            schema.ACTIONS: torch.zeros(1, self.chunk_size, self.action_dim, device=device),  # (1, K, A)
+            schema.VALUE: torch.zeros(1, 1, device=device),
+            schema.IS_PAIR: torch.zeros(1, dtype=torch.bool, device=device),
+            schema.LANGUAGE: [obs.language],
+        }
+        if self.needs_wrist:
+            if obs.wrist is None:
+                raise ValueError("this checkpoint's layout conditions on the wrist camera, but the observation has no "
+                                 "wrist image; render robot0_eye_in_hand too")
+            batch[schema.WRIST_CURRENT] = self._image(obs.wrist, "wrist")
+        if self.has_future_wrist:
+            batch[schema.WRIST_FUTURE] = torch.zeros(1, 2, 3, h, w, dtype=torch.uint8, device=device)
+        return batch

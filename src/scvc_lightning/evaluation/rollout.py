@@ -1,0 +1,309 @@
+"""Closed-loop rollouts under official camera conditions: the cells of an evaluation, one episode, one worker.
+
+An evaluation *cell* is (simulator task, camera, trial); paper Sec. V-C. The cameras come from the official
+LIBERO-Plus parameter tuples of each requested bucket (``protocol.buckets.official_camera_tuples``), plus the
+nominal camera as bucket ``"nominal"`` (in-distribution competence). Trial ``k`` of task ``t`` starts from the
+seeded initial state ``episode_seed(base_seed, t, k)``: the seed does not depend on the camera or on the
+checkpoint, so every camera and both arms of a comparison see the same initial states (paired, and the pairing
+is checked by ``scvc compare``).
+
+Episode contract (:func:`run_episode`): reset the env with the seed, place ``agentview`` at the cell's camera,
+reset the policy and the mask with the seed; then per control step: when the policy's queue is empty, run
+``sim.forward()``, render the scene (and the wrist when the layout uses it), mask one stream if asked and plan a
+chunk; step the env with the next queued action. The episode ends at the first step after which the task's
+success predicate holds (success) or after ``max_steps`` steps (failure); ``steps`` counts env steps taken.
+Everything random is seeded from the episode seed, so an episode is a function of (checkpoint, cell).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from scvc_lightning.cameras import NOMINAL, CameraParams
+from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
+from scvc_lightning.evaluation.policy import Observation, SCVCPolicy
+from scvc_lightning.evaluation.records import EpisodeRecord, make_task_id
+
+NOMINAL_BUCKET = "nominal"
+_EVAL_STREAM = zlib.crc32(b"scvc-eval-initial-state")  # keeps evaluation seeds apart from training-episode seeds
+VIDEO_SCALE = 4  # nearest-neighbour upscaling of the small renders in videos
+
+
+class EvalPlanError(ValueError):
+    """An evaluation that cannot be planned as asked; the message names the setting and the fix."""
+
+
+def episode_seed(base_seed: int, env_task: str, trial: int) -> int:
+    """The env reset seed of trial ``trial`` of ``env_task``: the same for every camera and every checkpoint."""
+    if trial < 0:
+        raise ValueError(f"trial must be >= 0, got {trial}")
+    entropy = [int(base_seed), zlib.crc32(env_task.encode()), int(trial), _EVAL_STREAM]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+
+@dataclass(frozen=True)
+class EvalCell:
+    """One episode to run: a (task, camera) cell and a trial."""
+
+    env_task: str
+    camera: CameraParams
+    bucket: str
+    trial: int
+    seed: int
+
+    @property
+    def task_id(self) -> str:
+        return make_task_id(self.env_task, self.camera)
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return (self.task_id, self.trial)
+
+
+def select_tuples(cameras: Sequence[CameraParams], num: int | None) -> list[CameraParams]:
+    """``num`` cameras spread evenly over the sorted list: the midpoint of each of ``num`` equal strata
+    (index ``floor((i + 1/2) n / num)``), so a small subset still spans the bucket's range. None or
+    ``num >= n``: all of them."""
+    cameras = sorted(cameras, key=CameraParams.as_list)
+    n = len(cameras)
+    if num is None or num >= n:
+        return cameras
+    if num < 1:
+        raise EvalPlanError(f"tuples_per_bucket must be >= 1 or null (all), got {num}")
+    return [cameras[int((i + 0.5) * n / num)] for i in range(num)]
+
+
+def bucket_cameras(buckets: Sequence[str], tuples_per_bucket: int | None, official_tasks: str | Path | None,
+                   carve: str | Path | None = None) -> dict[str, list[CameraParams]]:
+    """The cameras of every requested bucket: official tuples (selected) or the nominal camera."""
+    if not buckets:
+        raise EvalPlanError("buckets is empty; list at least one, e.g. [nominal, c2_azimuth/extrap]")
+    if len(set(buckets)) != len(buckets):
+        raise EvalPlanError(f"buckets lists a bucket twice: {list(buckets)}")
+    out: dict[str, list[CameraParams]] = {}
+    official = [b for b in buckets if b != NOMINAL_BUCKET]
+    if official:
+        from scvc_lightning.protocol import CarveSpec, load_official_tasks, official_camera_tuples
+
+        if official_tasks is None:
+            raise EvalPlanError(
+                f"buckets {official} need the official LIBERO-Plus camera tasks: set official_tasks in the config "
+                "(or pass --official-tasks) to LIBERO-Plus's libero/libero/benchmark/task_classification.json")
+        path = Path(official_tasks)
+        if not path.is_file():
+            raise EvalPlanError(f"official_tasks {str(path)!r} does not exist; point it at LIBERO-Plus's "
+                                "libero/libero/benchmark/task_classification.json (or a text file of task names)")
+        spec = CarveSpec.from_yaml(carve) if carve is not None else CarveSpec.default()
+        parsed = load_official_tasks(path)
+        if parsed.unparsed:
+            names = ", ".join(u.name for u in parsed.unparsed[:5])
+            raise EvalPlanError(f"{path}: {len(parsed.unparsed)} camera task name(s) do not parse (e.g. {names}); "
+                                "fix the file or remove those entries")
+        tuples = official_camera_tuples(parsed.tasks, spec, allow_unknown=True)
+        unknown = [b for b in official if b not in tuples]
+        if unknown:
+            raise EvalPlanError(f"unknown bucket(s) {unknown}; the carve spec defines {sorted(tuples)} "
+                                f"(plus {NOMINAL_BUCKET!r})")
+        for b in official:
+            if not tuples[b]:
+                raise EvalPlanError(f"bucket {b!r} has no official tasks in {path}; drop it from buckets")
+    for b in buckets:
+        out[b] = [NOMINAL] if b == NOMINAL_BUCKET else select_tuples(tuples[b], tuples_per_bucket)
+    return out
+
+
+def plan_cells(tasks: Sequence[str], cameras: dict[str, list[CameraParams]], num_trials: int,
+               base_seed: int) -> list[EvalCell]:
+    """Every cell, in a fixed order: task, then bucket (as listed), camera (sorted), trial."""
+    from scvc_lightning.sim.env import TASKS
+
+    if num_trials < 1:
+        raise EvalPlanError(f"trials must be >= 1, got {num_trials}")
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown or not tasks:
+        raise EvalPlanError(f"tasks must be a non-empty list of {sorted(TASKS)}, got {list(tasks)}")
+    cells = [EvalCell(task, camera, bucket, trial, episode_seed(base_seed, task, trial))
+             for task in tasks for bucket, cams in cameras.items() for camera in cams
+             for trial in range(num_trials)]
+    seen: dict[tuple[str, int], str] = {}
+    for cell in cells:  # one camera in two requested buckets would run, and be recorded, twice
+        if cell.key in seen and seen[cell.key] != cell.bucket:
+            raise EvalPlanError(f"camera {cell.task_id} falls in buckets {seen[cell.key]!r} and {cell.bucket!r}")
+        seen[cell.key] = cell.bucket
+    return cells
+
+
+def video_cells(cells: Sequence[EvalCell], num_videos: int) -> set[tuple[str, int]]:
+    """The cells that get a video: the first ``num_videos`` taken trial-major (trial 0 of every camera first)."""
+    order = sorted(range(len(cells)), key=lambda i: (cells[i].trial, i))
+    return {cells[i].key for i in order[: max(0, num_videos)]}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# One episode
+
+
+def observe(env: Any, with_wrist: bool) -> Observation:
+    """The policy's view of the env now: forward first, so the render shows the current state exactly."""
+    from scvc_lightning.sim.env import AGENTVIEW, WRIST, proprio, render
+
+    env.sim.forward()
+    return Observation(scene=render(env, AGENTVIEW), proprio=proprio(env), language=env.language,
+                       wrist=render(env, WRIST) if with_wrist else None)
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    steps: int
+    num_plans: int
+    frames: list[np.ndarray] = field(default_factory=list)  # uint8 (H, 2W, 3) video frames, when recorded
+
+
+def _video_frame(seen: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
+    """The view the policy saw beside the future scene it predicted at its last plan (black before any)."""
+    right = np.zeros_like(seen) if predicted is None else predicted
+    frame = np.concatenate([seen, right], axis=1)  # (H, 2W, 3)
+    return frame.repeat(VIDEO_SCALE, axis=0).repeat(VIDEO_SCALE, axis=1)
+
+
+def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int, max_steps: int,
+                mask: ObservationMask | None = None, record_video: bool = False) -> EpisodeResult:
+    """One closed-loop episode under ``camera`` (contract in the module docstring)."""
+    from scvc_lightning.sim.env import set_agentview
+
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    env.reset(seed)
+    set_agentview(env, camera)
+    policy.reset(seed)
+    mask = mask or ObservationMask(MaskSpec())
+    mask.reset(seed)
+    frames: list[np.ndarray] = []
+    plans_before = policy.num_plans
+    success, steps = False, 0
+    while steps < max_steps:
+        if policy.needs_observation or record_video:
+            seen = mask(observe(env, policy.needs_wrist))
+            if policy.needs_observation:
+                policy.plan(seen)
+            if record_video:
+                frames.append(_video_frame(seen.scene, policy.last_plan.future_scene))
+        _, success = env.step(policy.next_action())
+        steps += 1
+        if success:
+            break
+    if record_video:
+        frames.append(_video_frame(mask(observe(env, policy.needs_wrist)).scene, policy.last_plan.future_scene))
+    return EpisodeResult(success=success, steps=steps, num_plans=policy.num_plans - plans_before, frames=frames)
+
+
+def write_video(stem: Path, frames: Sequence[np.ndarray], fps: int = 20) -> list[Path]:
+    """``stem.gif`` (every step, animated) and ``stem.png`` (a strip of at most 16 evenly spaced frames)."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError("no frames to write")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(f) for f in frames]
+    gif = stem.with_suffix(".gif")
+    images[0].save(gif, save_all=True, append_images=images[1:], duration=max(1, 1000 // fps), loop=0)
+    picks = sorted({int(i) for i in np.linspace(0, len(frames) - 1, min(16, len(frames)))})
+    strip = np.concatenate([frames[i] for i in picks], axis=1)
+    png = stem.with_suffix(".png")
+    Image.fromarray(strip).save(png)
+    return [gif, png]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# A worker: one policy, one env per task
+
+
+@dataclass(frozen=True)
+class WorkerSettings:
+    """Everything a (spawned) worker needs to rebuild its policy and envs; plain data, picklable."""
+
+    ckpt: str
+    weights: str = "ema"
+    max_steps: dict[str, int] = field(default_factory=dict)
+    num_execute_steps: int | None = None
+    num_sample_steps: int | None = None
+    chunk_size: int = 16
+    mask: MaskSpec = MaskSpec()
+    msaa: bool = False
+    reflections: bool = False
+    video_dir: str | None = None
+    num_threads: int = 1
+
+
+_ENVS: dict[tuple, Any] = {}  # one env per (task, render settings) and process: construction costs seconds
+
+
+def env_for(task: str, image_size: int, msaa: bool = False, reflections: bool = False) -> Any:
+    """A cached rendering env of ``task`` in this process."""
+    from scvc_lightning.sim.env import make_env
+
+    key = (task, image_size, msaa, reflections)
+    if key not in _ENVS:
+        _ENVS[key] = make_env(task, image_size=image_size, render=True, msaa=msaa, reflections=reflections)
+    return _ENVS[key]
+
+
+class Evaluator:
+    """Runs cells with one policy; builds (and caches) one env per task at the policy's image size."""
+
+    def __init__(self, settings: WorkerSettings, policy: SCVCPolicy | None = None) -> None:
+        self.settings = settings
+        self.policy = policy if policy is not None else SCVCPolicy.from_checkpoint(
+            settings.ckpt, weights=settings.weights, num_execute_steps=settings.num_execute_steps,
+            num_sample_steps=settings.num_sample_steps, chunk_size=settings.chunk_size)
+        if settings.mask.target == "wrist" and not self.policy.needs_wrist:
+            raise EvalPlanError("mask='wrist' but this checkpoint's layout never sees the wrist camera "
+                                f"(block spec frames: {[f.name for f in self.policy.module.block_spec.frames]}); "
+                                "the wrist audit needs a wrist-enabled (cosmos_wrist) checkpoint")
+        height, width = self.policy.image_size
+        if height != width:
+            raise EvalPlanError(f"the checkpoint's images are {height}x{width}; the simulator renders square images")
+        self.mask = ObservationMask(settings.mask)
+
+    def run(self, cell: EvalCell, record_video: bool = False) -> tuple[EpisodeRecord, list[str]]:
+        """Run one cell; returns its record and the paths of any video written."""
+        if cell.env_task not in self.settings.max_steps:
+            raise EvalPlanError(f"no step limit for task {cell.env_task!r}: add it to max_steps")
+        env = env_for(cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
+        result = run_episode(env, self.policy, camera=cell.camera, seed=cell.seed,
+                             max_steps=self.settings.max_steps[cell.env_task], mask=self.mask,
+                             record_video=record_video)
+        videos: list[str] = []
+        if record_video and self.settings.video_dir is not None:
+            stem = Path(self.settings.video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
+            videos = [str(p) for p in write_video(stem, result.frames)]
+        extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "num_plans": result.num_plans}
+        record = EpisodeRecord(task_id=cell.task_id, env_task=cell.env_task, camera=cell.camera.as_list(),
+                               bucket=cell.bucket, trial=cell.trial, seed=cell.seed, success=result.success,
+                               steps=result.steps, extras=extras)
+        return record, videos
+
+
+_WORKER: Evaluator | None = None
+
+
+def init_worker(settings: WorkerSettings) -> None:
+    """Pool initializer: one policy per worker process, torch limited to ``num_threads`` threads."""
+    global _WORKER
+    torch.set_num_threads(settings.num_threads)
+    _WORKER = Evaluator(settings)
+
+
+def run_in_worker(task: tuple[EvalCell, bool]) -> tuple[dict, list[str]]:
+    cell, record_video = task
+    if _WORKER is None:
+        raise RuntimeError("run_in_worker called in a process without init_worker")
+    record, videos = _WORKER.run(cell, record_video)
+    return record.to_dict(), videos

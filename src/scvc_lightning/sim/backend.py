@@ -1,0 +1,62 @@
+"""The offscreen OpenGL backend MuJoCo renders with, behind one check that fails with one clear error.
+
+robosuite reads ``MUJOCO_GL`` once, when :mod:`robosuite.utils.binding_utils` is first imported, and falls back to
+GLFW (which needs a display) when it is unset. Headless machines need ``egl`` (GPU or Mesa llvmpipe on CPU) or
+``osmesa``; on Linux we therefore default an unset ``MUJOCO_GL`` to ``egl`` before robosuite is imported. A broken
+backend otherwise surfaces as a deep PyOpenGL/EGL traceback (e.g. ``'NoneType' object has no attribute
+'glGetError'``); :func:`import_robosuite` turns every such failure into a :class:`RenderBackendError`.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from types import ModuleType
+
+_DEFAULT_LINUX_GL = "egl"
+_PROBED = False
+
+
+class RenderBackendError(RuntimeError):
+    """MuJoCo offscreen rendering is unavailable; the message names ``MUJOCO_GL`` and the packages that fix it."""
+
+
+def _backend_message(cause: BaseException) -> str:
+    backend = os.environ.get("MUJOCO_GL", "<unset>")
+    return (
+        f"MuJoCo offscreen rendering failed with MUJOCO_GL={backend!r}: {type(cause).__name__}: {cause}\n"
+        "Fix: set MUJOCO_GL=egl (GPU, or Mesa llvmpipe on CPU; needs the Debian package libegl1, plus "
+        "libgl1-mesa-dri for llvmpipe) or MUJOCO_GL=osmesa (software; needs libosmesa6), e.g.\n"
+        "    sudo apt-get install libegl1 libgl1-mesa-dri   # then: export MUJOCO_GL=egl\n"
+        "    sudo apt-get install libosmesa6                # then: export MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa"
+    )
+
+
+def ensure_gl_default() -> None:
+    """Default ``MUJOCO_GL`` to ``egl`` on Linux when unset (must run before robosuite is imported)."""
+    if platform.system() == "Linux" and not os.environ.get("MUJOCO_GL"):
+        os.environ["MUJOCO_GL"] = _DEFAULT_LINUX_GL
+
+
+def import_robosuite(probe: bool = True) -> ModuleType:
+    """Import robosuite with a working GL backend, or raise :class:`RenderBackendError`.
+
+    ``probe`` also creates and frees one tiny offscreen GL context (once per process), so a backend that imports
+    but cannot create a context fails here rather than deep inside env construction.
+    """
+    global _PROBED
+    ensure_gl_default()
+    try:
+        import robosuite
+        from robosuite.utils.binding_utils import GLContext
+    except Exception as exc:  # PyOpenGL / EGL / OSMesa failures surface as assorted exception types
+        raise RenderBackendError(_backend_message(exc)) from None
+    if probe and not _PROBED:
+        try:
+            context = GLContext(max_width=8, max_height=8)
+            context.make_current()
+            context.free()
+        except Exception as exc:
+            raise RenderBackendError(_backend_message(exc)) from None
+        _PROBED = True
+    return robosuite

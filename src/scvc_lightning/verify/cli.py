@@ -1,0 +1,187 @@
+"""``scvc verify shrinkage|noise-pairing|action-frame``: runnable checks of the paper's claims.
+
+Exit status: 0 when every check passes, 1 when one misses its tolerance, 2 for bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+FRAME_CHOICES = ("invariant", "covariant", "all")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="scvc verify", description=__doc__)
+    sub = p.add_subparsers(dest="check", required=True)
+
+    s = sub.add_parser("shrinkage", help="Proposition 2: R(lambda)/R(0) against the shrinkage laws")
+    s.add_argument("--tier", type=int, choices=(1, 2), required=True,
+                   help="1: exact pointwise minimisers (1e-9); 2: a trained own-view MLP (5 %%)")
+    s.add_argument("--quick", action="store_true",
+                   help="tier 2 only: a few seconds of training per cell; checks direction and order of magnitude "
+                        "(tolerance QUICK_TOLERANCE in verify/tier2.py)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", action="store_true", help='print {"cells": [...]} instead of a table')
+
+    n = sub.add_parser("noise-pairing", help="Proposition 3: the independent-noise excess vs 2 tr Cov")
+    src = n.add_mutually_exclusive_group(required=True)
+    src.add_argument("--synthetic", action="store_true", help="a small random denoiser on random two-view targets")
+    src.add_argument("--ckpt", help="an SCVCModule checkpoint written by `scvc fit` (needs --shards)")
+    n.add_argument("--shards", help="shard directory (index.json) whose held-out pairs are used with --ckpt")
+    n.add_argument("--split", default="heldout", choices=("heldout", "train"))
+    n.add_argument("--sigmas", type=float, nargs="+", default=[0.05, 0.5, 2.0])
+    n.add_argument("--num-draws", type=int, default=128)
+    n.add_argument("--num-pairs", type=int, default=8)
+    n.add_argument("--frames", choices=FRAME_CHOICES, default="invariant",
+                   help="frames the norms run over (default: the invariant block, where the consistency term acts)")
+    n.add_argument("--num-se", type=float, default=4.0, help="agreement tolerance in standard errors")
+    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--json", action="store_true")
+
+    a = sub.add_parser("action-frame", help="Assumption 1: stored actions vs base-frame end-effector displacements")
+    a.add_argument("paths", nargs="+", help="episode .npz files, an episodes directory, or a shard directory")
+    a.add_argument("--split", choices=("train", "heldout"), default=None, help="shard split (default: all)")
+    a.add_argument("--max-rotation-deg", type=float, default=None)
+    a.add_argument("--max-off-diagonal", type=float, default=None)
+    a.add_argument("--min-correlation", type=float, default=None,
+                   help="per-axis correlation below which a weakly-excited-axis warning is printed (not a failure)")
+    a.add_argument("--max-anisotropy", type=float, default=None)
+    a.add_argument("--json", action="store_true")
+    return p
+
+
+def _shrinkage(args: argparse.Namespace) -> int:
+    from scvc_lightning.verify.laws import format_table
+
+    if args.tier == 1:
+        if args.quick:
+            print("scvc verify shrinkage: --quick applies to --tier 2 only (tier 1 is exact and fast)",
+                  file=sys.stderr)
+            return 2
+        from scvc_lightning.verify.shrinkage import run_tier1
+
+        cells = run_tier1(seed=args.seed)
+    else:
+        import dataclasses
+
+        from scvc_lightning.verify.tier2 import QUICK_TOLERANCE, Tier2Config, run_tier2
+
+        config = Tier2Config.quick() if args.quick else Tier2Config()
+        config = dataclasses.replace(config, seed=args.seed)
+        cells, _ = run_tier2(config=config, tolerance=QUICK_TOLERANCE if args.quick else None)
+        if args.quick:
+            cells = [dataclasses.replace(c, setting=c.setting + "_quick") for c in cells]
+    passed = all(c.passed for c in cells)
+    if args.json:
+        print(json.dumps({"cells": [c.to_json() for c in cells], "passed": passed}, indent=2))
+    else:
+        print(format_table(cells))
+        print("PASS" if passed else "FAIL: a cell misses its tolerance")
+    return 0 if passed else 1
+
+
+def _noise_pairing(args: argparse.Namespace) -> int:
+    import torch
+
+    from scvc_lightning.verify.noise_pairing import (NoisePairingResult, RandomDenoiser, noise_pairing_check,
+                                                     noise_pairing_for_module, role_mask)
+
+    if args.num_draws < 3 or args.num_pairs < 1 or any(s <= 0 for s in args.sigmas):
+        print("scvc verify noise-pairing: --num-draws must be >= 3, --num-pairs >= 1 and every sigma > 0",
+              file=sys.stderr)
+        return 2
+    results: list[NoisePairingResult] = []
+    if args.synthetic:
+        from scvc_lightning.blocks import BlockSpec, FrameRole
+
+        spec = BlockSpec.cosmos_scene_only()
+        g = torch.Generator().manual_seed(args.seed)
+        shape = (args.num_pairs, spec.num_frames, 4, 2, 2)
+        target_0 = 0.5 * torch.randn(shape, generator=g, dtype=torch.float64)
+        target_p = target_0.clone()
+        cov = spec.mask((FrameRole.COVARIANT,))
+        target_p[:, cov] = 0.5 * torch.randn(target_p[:, cov].shape, generator=g, dtype=torch.float64)
+        net = RandomDenoiser(spec.num_frames * 16, seed=args.seed + 1).double()
+        mask = role_mask(args.frames, spec)
+        for sigma in args.sigmas:
+            results.append(noise_pairing_check(net, net, target_0, target_p, sigma, num_draws=args.num_draws,
+                                               seed=args.seed, frame_mask=mask))
+        source = "synthetic random denoiser"
+    else:
+        if not args.shards:
+            print("scvc verify noise-pairing: --ckpt needs --shards DIR (the pairs to evaluate on)", file=sys.stderr)
+            return 2
+        from scvc_lightning.data import schema
+        from scvc_lightning.data.datamodule import PairDataModule
+        from scvc_lightning.module import SCVCModule
+
+        module = SCVCModule.load_for_inference(args.ckpt)
+        dm = PairDataModule(shards=args.shards, batch_size=args.num_pairs, heldout_batch_size=args.num_pairs,
+                            num_workers=0, seed=args.seed)
+        if args.split == "heldout":
+            dm.setup("validate")
+            loader = dm.val_dataloader()
+        else:
+            dm.setup("fit")
+            loader = dm.train_dataloader()
+        if not loader:
+            print(f"scvc verify noise-pairing: {args.shards} has no {args.split} shards", file=sys.stderr)
+            return 1
+        batch = next(iter(loader))
+        try:
+            results = noise_pairing_for_module(module, batch, args.sigmas, num_draws=args.num_draws, seed=args.seed,
+                                               frames=args.frames)
+        except ValueError as exc:
+            print(f"scvc verify noise-pairing: {exc}", file=sys.stderr)
+            return 1
+        num_pairs = int(batch[schema.IS_PAIR].bool().sum())
+        source = f"checkpoint {args.ckpt}, {num_pairs} {args.split} pairs"
+    passed = all(r.agrees(args.num_se) for r in results)
+    if args.json:
+        print(json.dumps({"source": source, "frames": args.frames, "results": [r.to_json() for r in results],
+                          "passed": passed}, indent=2))
+    else:
+        print(f"Proposition 3 on {source}, norms over {args.frames} frames, {args.num_draws} draws per sigma")
+        print(f"{'sigma':>7} {'E|D0(n)-Dp(n)|^2':>17} {'E|D0(n)-Dp(n`)|^2':>18} {'excess':>12} {'+-se':>9} "
+              f"{'2 tr Cov':>12} {'+-se':>9} {'z':>7}")
+        for r in results:
+            print(f"{r.sigma:>7.3g} {r.shared:>17.6g} {r.independent:>18.6g} {r.gap:>12.6g} {r.gap_se:>9.3g} "
+                  f"{r.two_trace_cov:>12.6g} {r.two_trace_cov_se:>9.3g} {r.z:>7.2f}")
+        print("PASS: the two sides agree within Monte Carlo error" if passed
+              else f"FAIL: a sigma differs by more than {args.num_se} standard errors")
+    return 0 if passed else 1
+
+
+def _action_frame(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from scvc_lightning.verify.action_frame import ActionFrameThresholds, fit_action_frame, format_fit, load_rows
+
+    overrides = {"max_rotation_deg": args.max_rotation_deg, "max_off_diagonal_fraction": args.max_off_diagonal,
+                 "min_axis_correlation": args.min_correlation, "max_anisotropy": args.max_anisotropy}
+    thresholds = dataclasses.replace(ActionFrameThresholds(), **{k: v for k, v in overrides.items() if v is not None})
+    try:
+        actions, displacements, kind = load_rows(args.paths, args.split)
+        fit = fit_action_frame(actions, displacements)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"scvc verify action-frame: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"source": kind, **fit.to_json(thresholds)}, indent=2))
+    else:
+        print(f"source: {kind} ({', '.join(args.paths)})")
+        print(format_fit(fit, thresholds))
+    return 0 if fit.passed(thresholds) else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    handlers = {"shrinkage": _shrinkage, "noise-pairing": _noise_pairing, "action-frame": _action_frame}
+    return handlers[args.check](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

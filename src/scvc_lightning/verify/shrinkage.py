@@ -1,0 +1,155 @@
+"""Tier 1 of the shrinkage verification: exact pointwise minimisers of the package objective (Proposition 2).
+
+The objective is :func:`scvc_lightning.consistency.selective_consistency_loss` itself, with the consistency term
+covering the covariant block (the wrong-coordinate ablation), so the check exercises the package's normalisation:
+if the consistency sum were divided by a different element count than the supervised sum, the measured ratio
+would follow 1 / (1 + 4 c lambda) for some c != 1 and miss the law by far more than the 1e-9 tolerance.
+
+The objective is quadratic in the free predictions (the supervised frames of D0 and Dp; conditioning frames are
+frame-replaced by their targets), so one Newton step with the exact Hessian (autograd, float64) lands on the
+minimiser; a second step confirms it. Tier 2 (a trained own-view network) lives in
+:mod:`scvc_lightning.verify.tier2`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from scvc_lightning.blocks import BlockSpec, FrameRole
+from scvc_lightning.consistency import SelectiveConsistency, selective_consistency_loss
+from scvc_lightning.guard import guard_sums, pooled_ratio
+from scvc_lightning.verify.laws import ShrinkageCell, pointwise_shrinkage
+from scvc_lightning.verify.threads import single_thread
+
+TIER1_LAMBDAS = (0.0, 0.1, 0.5, 2.0)
+TIER1_RHOS = (0.0, -1.0)
+TIER1_TOLERANCE = 1e-9
+# "invariant_and_covariant": SelectiveConsistency(frames=...) as a user configures the ablation.
+# "covariant": the consistency term on the covariant frame alone, where it covers 1 of 4 supervised frames, so a
+# normalisation by the consistency element count would show up as an effective 4x lambda.
+CONSISTENCY_SETTINGS = ("invariant_and_covariant", "covariant")
+
+
+@dataclass(frozen=True)
+class Minimiser:
+    """Exact minimiser of the objective over the supervised frames, (B, T, C, H, W) each."""
+
+    denoised_0: torch.Tensor
+    denoised_p: torch.Tensor
+    grad_norm: float  # max |gradient| at the returned point: ~1e-15 for an exact minimiser
+
+
+def consistency_mask_for(setting: str, block_spec: BlockSpec) -> torch.Tensor:
+    """The (T,) consistency mask of a tier-1 setting (see :data:`CONSISTENCY_SETTINGS`)."""
+    if setting == "invariant_and_covariant":
+        return SelectiveConsistency(block_spec, frames="invariant_and_covariant").consistency_mask
+    if setting == "covariant":
+        return block_spec.mask((FrameRole.COVARIANT,))
+    raise ValueError(f"setting must be one of {CONSISTENCY_SETTINGS}, got {setting!r}")
+
+
+def two_view_targets(
+    num_pairs: int, rho: float, block_spec: BlockSpec, frame_shape: Sequence[int] = (2, 2, 2), seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Float64 targets (B, T, C, H, W) for the two views and per-pair sigma (B,).
+
+    Invariant frames carry the same target in both views, covariant frames differ: independent draws for
+    ``rho == 0``, ``up = -u0`` for ``rho == -1`` (the pointwise law does not depend on rho; both are built to
+    show it). Conditioning frames differ across views, as the current scene image does.
+    """
+    if rho not in (0.0, -1.0):
+        raise ValueError(f"tier 1 builds rho = 0 or rho = -1 covariant content, got rho={rho!r}")
+    g = torch.Generator().manual_seed(seed)
+    shape = (num_pairs, block_spec.num_frames, *frame_shape)
+    target_0 = torch.randn(shape, generator=g, dtype=torch.float64)
+    target_p = torch.randn(shape, generator=g, dtype=torch.float64)
+    inv = block_spec.mask((FrameRole.INVARIANT,))
+    cov = block_spec.mask((FrameRole.COVARIANT,))
+    target_p[:, inv] = target_0[:, inv]
+    if rho == -1.0:
+        target_p[:, cov] = -target_0[:, cov]
+    sigma = (0.5 * torch.randn(num_pairs, generator=g, dtype=torch.float64)).exp()
+    return target_0, target_p, sigma
+
+
+def exact_minimiser(
+    target_0: torch.Tensor,
+    target_p: torch.Tensor,
+    sigma: torch.Tensor,
+    *,
+    supervised_mask: torch.Tensor,
+    consistency_mask: torch.Tensor,
+    lambda_cv: float,
+    sigma_data: float = 0.5,
+    num_newton_steps: int = 2,
+) -> Minimiser:
+    """Minimise ``selective_consistency_loss(...).loss.sum()`` over the supervised frames of D0 and Dp exactly.
+
+    Newton's method with the exact Hessian: the objective is quadratic, so the first step is exact up to
+    rounding and later steps only polish it. Use float64 inputs; sizes up to a few thousand free values.
+    """
+    if target_0.dtype != torch.float64:
+        raise ValueError(f"exact minimisation needs float64 targets, got {target_0.dtype}")
+    sup = supervised_mask
+    free_shape = (2, target_0.shape[0], int(sup.sum()), *target_0.shape[2:])
+
+    def objective(x_flat: torch.Tensor) -> torch.Tensor:
+        x = x_flat.reshape(free_shape)
+        d0, dp = target_0.clone(), target_p.clone()  # conditioning frames: frame-replaced by their targets
+        d0[:, sup] = x[0]
+        dp[:, sup] = x[1]
+        terms = selective_consistency_loss(
+            d0, target_0, dp, target_p, sigma, supervised_mask=sup, consistency_mask=consistency_mask,
+            lambda_cv=lambda_cv, sigma_data=sigma_data,
+        )
+        return terms.loss.sum()
+
+    def gradient(x_flat: torch.Tensor) -> torch.Tensor:
+        x_flat = x_flat.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(objective(x_flat), x_flat)
+        return grad
+
+    x = torch.zeros(torch.Size(free_shape).numel(), dtype=torch.float64)
+    hessian = torch.autograd.functional.hessian(objective, x, vectorize=True)
+    for _ in range(num_newton_steps):
+        x = x - torch.linalg.solve(hessian, gradient(x))
+    grad_norm = float(gradient(x).abs().max())
+    x = x.reshape(free_shape)
+    d0, dp = target_0.clone(), target_p.clone()
+    d0[:, sup] = x[0]
+    dp[:, sup] = x[1]
+    return Minimiser(d0, dp, grad_norm)
+
+
+def run_tier1(
+    lambdas: Sequence[float] = TIER1_LAMBDAS,
+    rhos: Sequence[float] = TIER1_RHOS,
+    settings: Sequence[str] = CONSISTENCY_SETTINGS,
+    num_pairs: int = 8,
+    seed: int = 0,
+    block_spec: BlockSpec | str = "cosmos_scene_only",
+) -> list[ShrinkageCell]:
+    """R(lambda)/R(0) of the exact minimisers on the covariant block against 1 / (1 + 4 lambda)."""
+    spec = BlockSpec.coerce(block_spec)
+    lambdas = tuple(lambdas) if 0.0 in lambdas else (0.0, *lambdas)
+    with single_thread():
+        return [cell for setting in settings for rho in rhos
+                for cell in _tier1_cells(spec, setting, rho, lambdas, num_pairs, seed)]
+
+
+def _tier1_cells(spec: BlockSpec, setting: str, rho: float, lambdas: Sequence[float], num_pairs: int,
+                 seed: int) -> list[ShrinkageCell]:
+    supervised = spec.mask((FrameRole.INVARIANT, FrameRole.COVARIANT))
+    covariant = spec.mask((FrameRole.COVARIANT,))
+    consistency = consistency_mask_for(setting, spec)
+    target_0, target_p, sigma = two_view_targets(num_pairs, rho, spec, seed=seed)
+    ratios = {}
+    for lam in lambdas:
+        m = exact_minimiser(target_0, target_p, sigma, supervised_mask=supervised, consistency_mask=consistency,
+                            lambda_cv=lam)
+        ratios[lam] = float(pooled_ratio(*guard_sums(m.denoised_0, m.denoised_p, target_0, target_p, covariant)))
+    return [ShrinkageCell(1, rho, lam, ratios[lam] / ratios[0.0], pointwise_shrinkage(lam), TIER1_TOLERANCE, setting)
+            for lam in lambdas if lam != 0.0]

@@ -1,0 +1,97 @@
+"""CovariantGuard on real held-out shards with denoisers whose guard ratio is known in closed form."""
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from scvc_testing import write_synthetic_shards
+from scvc_lightning.callbacks import CovariantGuard
+from scvc_lightning.data.datamodule import PairDataModule
+from scvc_lightning.latents import SpaceToDepthCodec
+from scvc_lightning.module import SCVCModule
+
+
+class Scaled(nn.Module):
+    """D(x_sigma) = a * x_sigma: with shared noise, D0 - Dp = a (x0 - xp) on every generated frame."""
+
+    def __init__(self, a: float):
+        super().__init__()
+        self.a = a
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def forward(self, x_sigma, sigma, cond):
+        return self.a * x_sigma + 0 * self.dummy
+
+
+@pytest.fixture(scope="module")
+def heldout(tmp_path_factory):
+    root = write_synthetic_shards(tmp_path_factory.mktemp("shards"), num_heldout=10)
+    dm = PairDataModule(shards=str(root), batch_size=4, num_workers=0)
+    dm.setup("validate")
+    return dm
+
+
+def module_for(dm, denoiser, **kwargs):
+    module = SCVCModule(denoiser=denoiser, codec=SpaceToDepthCodec(2), **kwargs)
+    module.set_normalization(dm.normalization_stats())
+    return module
+
+
+@pytest.mark.parametrize("a", [1.0, 0.5, 0.2])
+def test_guard_ratio_equals_the_known_shrinkage(heldout, a):
+    guard = CovariantGuard(sigmas=[0.1, 1.0, 5.0])
+    values = guard.evaluate(module_for(heldout, Scaled(a)), heldout.val_dataloader())
+    assert values["guard/covariant_ratio"] == pytest.approx(a, rel=1e-6)
+    for s in ("0.1", "1", "5"):
+        assert values[f"guard/covariant_ratio/sigma_{s}"] == pytest.approx(a, rel=1e-6)
+    # invariant frames carry identical inputs under shared noise, so the views agree exactly there
+    for frame in ("action", "future_proprio", "value"):
+        assert values[f"guard/invariant_disagreement/{frame}"] == 0.0
+
+
+def test_floor_is_frozen_once_and_evaluation_is_deterministic(heldout):
+    guard = CovariantGuard(sigmas=[0.5, 2.0], floor_quantile=0.3)
+    module = module_for(heldout, Scaled(0.7), lambda_cv=2.0)
+    first = guard.evaluate(module, heldout.val_dataloader())
+    floor = guard.floor
+    assert floor is not None and floor > 0
+    second = guard.evaluate(module, heldout.val_dataloader())
+    assert guard.floor == floor and first == second
+    restored = CovariantGuard(sigmas=[0.5, 2.0])
+    restored.load_state_dict(guard.state_dict())
+    assert restored.floor == floor
+    assert CovariantGuard.reference_level(module) == pytest.approx(1 / 9)
+
+
+def test_guard_is_logged_during_fit(heldout, tmp_path):
+    import csv
+
+    import lightning as L
+    from lightning.pytorch.loggers import CSVLogger
+
+    from scvc_lightning.denoisers import ReferenceDenoiser
+
+    denoiser = ReferenceDenoiser(frame_channels=12, frame_height=8, frame_width=8, patch_size=4, dim=16, depth=1,
+                                 num_heads=2)
+    module = SCVCModule(denoiser=denoiser, codec=SpaceToDepthCodec(2))
+    dm = PairDataModule(shards=heldout.shards, batch_size=4, num_workers=0)
+    trainer = L.Trainer(max_steps=2, val_check_interval=1, limit_val_batches=1, logger=CSVLogger(tmp_path, "run"),
+                        callbacks=[CovariantGuard(sigmas=[0.5, 2.0])], enable_checkpointing=False,
+                        enable_progress_bar=False, num_sanity_val_steps=0)
+    trainer.fit(module, dm)
+    with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    ratios = [float(r["guard/covariant_ratio"]) for r in rows if r.get("guard/covariant_ratio")]
+    assert len(ratios) == 2 and all(0 < r < 10 for r in ratios)
+    refs = [float(r["guard/reference"]) for r in rows if r.get("guard/reference")]
+    assert refs and all(ref == pytest.approx(1 / 9) for ref in refs)
+    assert any(r.get("guard/covariant_ratio/sigma_0.5") for r in rows)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="every_n_validations"):
+        CovariantGuard(every_n_validations=0)
+    with pytest.raises(ValueError, match="max_batches"):
+        CovariantGuard(max_batches=0)

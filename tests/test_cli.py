@@ -1,0 +1,121 @@
+"""`scvc fit|validate|test|predict` through LightningCLI on the shipped shards, from every shipped config."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from scvc_lightning.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+ARM_CONFIGS = ["method", "control", "wrong_coordinate", "independent_noise", "derangement"]
+ARM_KEYS = {"lambda_cv", "ramp_fraction", "frames", "noise", "pairing"}
+
+
+def overrides(tmp_path: Path, max_steps: int = 2, every: int = 1) -> list[str]:
+    """Point logs and checkpoints into tmp_path and keep the run to a few steps."""
+    cfg = {"trainer": {
+        "default_root_dir": str(tmp_path),
+        "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+                    "init_args": {"save_dir": str(tmp_path), "name": "run", "version": 0}}],
+        "callbacks": [
+            {"class_path": "lightning.pytorch.callbacks.EMAWeightAveraging", "init_args": {"decay": 0.9}},
+            {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+             "init_args": {"dirpath": str(tmp_path / "ckpt"), "every_n_train_steps": every, "save_top_k": -1,
+                           "save_last": True}},
+        ],
+        "enable_progress_bar": False,
+    }}
+    path = tmp_path / "override.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return ["--config", str(path), "--trainer.max_steps", str(max_steps), "--trainer.limit_val_batches", "1",
+            "--trainer.val_check_interval", str(max_steps), "--trainer.log_every_n_steps", "1",
+            "--data.num_workers", "0", "--data.batch_size", "4", "--data.shards", str(REPO / "shards")]
+
+
+def read_metrics(tmp_path: Path) -> list[dict]:
+    with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(flatten(v, key + ".") if isinstance(v, dict) else {key: v})
+    return out
+
+
+@pytest.mark.parametrize("name", ARM_CONFIGS[1:])
+def test_arm_configs_differ_from_method_only_in_arm_lines(name):
+    method = flatten(yaml.safe_load((REPO / "configs" / "method.yaml").read_text()))
+    other = flatten(yaml.safe_load((REPO / "configs" / f"{name}.yaml").read_text()))
+    assert method.keys() == other.keys()
+    differing = {k for k in method if method[k] != other[k]}
+    assert differing and {k.split(".")[-1] for k in differing} <= ARM_KEYS
+    assert all(k.startswith("model.") for k in differing)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ARM_CONFIGS)
+def test_fit_a_few_steps_from_every_shipped_config(name, tmp_path):
+    main(["fit", "--config", str(REPO / "configs" / f"{name}.yaml"), *overrides(tmp_path)])
+    rows = read_metrics(tmp_path)
+    logged = {k for row in rows for k, v in row.items() if v != ""}
+    for key in ("train/loss", "train/loss_supervised", "train/loss_consistency", "train/lambda_cv",
+                "train/pair_fraction", "val/loss"):
+        assert key in logged, f"{name}: {key} not logged ({sorted(logged)})"
+    losses = [float(r["train/loss"]) for r in rows if r.get("train/loss")]
+    assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
+    lam = [float(r["train/lambda_cv"]) for r in rows if r.get("train/lambda_cv")]
+    expected = yaml.safe_load((REPO / "configs" / f"{name}.yaml").read_text())["model"]["lambda_cv"]
+    # ramp over 2% of 2 steps is shorter than one step: step 0 has lambda 0, step 1 the full value
+    assert lam == [0.0, expected]
+    assert (tmp_path / "ckpt" / "last.ckpt").exists()
+
+
+@pytest.mark.slow
+def test_checkpoint_holds_blockspec_and_statistics_and_resumes(tmp_path):
+    main(["fit", "--config", str(REPO / "configs" / "method.yaml"), *overrides(tmp_path, max_steps=2)])
+    ckpt_path = tmp_path / "ckpt" / "last.ckpt"
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    assert ckpt["scvc"]["block_spec"]["frames"][5]["role"] == "covariant"
+    assert set(ckpt["scvc"]["normalization"]) == {"proprio", "proprio_future", "actions", "value"}
+    assert ckpt["global_step"] == 2
+    # resume to step 4 from the step-2 checkpoint
+    resumed = tmp_path / "resumed"
+    resumed.mkdir()
+    main(["fit", "--config", str(REPO / "configs" / "method.yaml"), *overrides(resumed, max_steps=4),
+          "--ckpt_path", str(ckpt_path)])
+    again = torch.load(resumed / "ckpt" / "last.ckpt", weights_only=True)
+    assert again["global_step"] == 4
+    assert "current_model_state" in again  # EMA: state_dict is the average, the raw weights are kept beside it
+    from scvc_lightning.module import SCVCModule
+
+    module = SCVCModule.load_for_inference(str(resumed / "ckpt" / "last.ckpt"))
+    assert module.normalizer is not None and module.frame_shape == (192, 8, 8)
+    ema = again["state_dict"]
+    name = next(k for k in ema if k.endswith("patch_in.weight"))
+    assert torch.equal(module.state_dict()[name], ema[name])
+
+
+@pytest.mark.slow
+def test_validate_test_and_predict_subcommands(tmp_path):
+    main(["fit", "--config", str(REPO / "configs" / "method.yaml"), *overrides(tmp_path, max_steps=1)])
+    ckpt = str(tmp_path / "ckpt" / "last.ckpt")
+    for sub in ("validate", "test", "predict"):
+        out = tmp_path / sub
+        out.mkdir()
+        overrides(out)  # writes out/override.yaml (loggers into tmp)
+        main([sub, "--config", str(REPO / "configs" / "method.yaml"), "--config", str(out / "override.yaml"),
+              "--data.shards", str(REPO / "shards"), "--data.num_workers", "0", "--data.batch_size", "4",
+              "--trainer.limit_val_batches", "1", "--trainer.limit_test_batches", "1",
+              "--trainer.limit_predict_batches", "1", "--ckpt_path", ckpt])
+        if sub != "predict":
+            rows = read_metrics(out)
+            key = "val/loss" if sub == "validate" else "test/loss"
+            assert any(r.get(key) for r in rows), f"{sub} logged no {key}"
