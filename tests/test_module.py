@@ -134,3 +134,33 @@ def test_predict_reads_actions_back_in_raw_units_and_is_deterministic():
     assert a[S.ACTIONS].shape == (6, 16, 7)
     assert torch.equal(a[S.ACTIONS], b[S.ACTIONS])
     assert a["future_scene"].dtype == torch.uint8 and a["future_scene"].shape == (6, 3, 16, 16)
+
+
+def test_single_view_trains_every_row_once_without_consistency():
+    module = make_module(single_view=True, lambda_cv=2.0, ramp_fraction=0.0)
+    out = module.pair_forward(make_batch(num_rollout=0), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out["terms"].consistency, torch.zeros(6))
+    assert out["pair_rows"].numel() == 0
+
+
+def test_init_weights_copies_weights_and_statistics(tmp_path):
+    import lightning as L
+
+    source = make_module()
+    source.pair_forward(make_batch())  # learns the frame and vector shapes
+    with torch.no_grad():
+        for p in source.parameters():
+            p.add_(torch.randn_like(p))
+    trainer = L.Trainer(logger=False, enable_checkpointing=False)
+    trainer.strategy.connect(source)
+    path = tmp_path / "base.ckpt"
+    trainer.save_checkpoint(path)
+    from scvc_lightning.latents import SpaceToDepthCodec
+
+    target = SCVCModule(denoiser=small_denoiser(), codec=SpaceToDepthCodec(2), init_weights=str(path))
+    for (name, a), (_, b) in zip(source.state_dict().items(), target.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert target.normalizer.to_dict() == source.normalizer.to_dict()
+    assert target.frame_shape == source.frame_shape and target.vector_shapes == source.vector_shapes
+    with pytest.raises(FileNotFoundError, match="init_weights: no checkpoint"):
+        SCVCModule(denoiser=small_denoiser(), init_weights=str(tmp_path / "missing.ckpt"))

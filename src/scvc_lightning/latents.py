@@ -147,6 +147,8 @@ class LatentAssembler:
         device = first.device
         rows = torch.arange(first.shape[0], device=device) if rows is None else rows
         view = view.to(device)
+        if rows.numel() == 0:  # e.g. the perturbed branch of a batch without pairs
+            return torch.zeros(0, self.block_spec.num_frames, *self.frame_shape, device=device)
         frames = []
         for f in self.block_spec.frames:
             kind, key = SOURCES[f.source]
@@ -171,7 +173,7 @@ class LatentAssembler:
             else:
                 vec = x[rows]  # shared by both views: a same-state pair has one action chunk, proprio and value
                 normed = self.normalizer.normalize(key, vec.float())
-                frames.append(inject(normed.reshape(rows.shape[0], -1), self.frame_shape))
+                frames.append(inject(normed.flatten(1) if normed.dim() > 1 else normed[:, None], self.frame_shape))
         return torch.stack(frames, dim=1)
 
     def read_vector(self, latents: torch.Tensor, source: str, shape: tuple[int, ...]) -> torch.Tensor:

@@ -69,6 +69,11 @@ class SCVCModule(L.LightningModule):
         check_invariant_targets: assert bitwise-identical invariant targets across a pair's branches every step.
         num_sample_steps: steps of the deterministic sampler used by ``predict``.
         seed: seeds the per-step noise generator (with the global step), so a resumed run draws the same noise.
+        single_view: train on the nominal view alone (every row single-view, no consistency term): the
+            reference policy that the control and the method start from (paper Sec. V-C).
+        init_weights: a checkpoint (``scvc fit`` output) whose weights (its ``state_dict``: the EMA average when
+            the run used EMA) and normalisation statistics initialise this module, as the paper's arms start from one
+            base checkpoint. Ignored when resuming with ``--ckpt_path``, which restores everything.
     """
 
     def __init__(
@@ -89,6 +94,8 @@ class SCVCModule(L.LightningModule):
         check_invariant_targets: bool = True,
         num_sample_steps: int = 8,
         seed: int = 0,
+        single_view: bool = False,
+        init_weights: str | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=_unsaved_arguments(denoiser=denoiser, codec=codec))
@@ -106,6 +113,22 @@ class SCVCModule(L.LightningModule):
         self.frame_shape: tuple[int, int, int] | None = None
         self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
         self._warned_ramp = False
+        self.single_view = single_view
+        if init_weights is not None:
+            self.load_initial_weights(init_weights)
+
+    def load_initial_weights(self, path: str) -> None:
+        """Copy weights, normalisation and shapes from a checkpoint of the same architecture (``weights_only``)."""
+        import os
+
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"init_weights: no checkpoint at {path!r}")
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        missing, unexpected = self.load_state_dict(checkpoint["state_dict"], strict=False)
+        if missing or unexpected:
+            raise ValueError(f"init_weights {path}: the checkpoint does not match this architecture "
+                             f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+        self.on_load_checkpoint(checkpoint)
 
     # ---- setup and checkpoint state -----------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -198,6 +221,8 @@ class SCVCModule(L.LightningModule):
         self._check_finite(batch)
         asm = self.assembler(batch)
         is_pair = batch[schema.IS_PAIR].to(self.device).bool()
+        if self.single_view:
+            is_pair = torch.zeros_like(is_pair)
         batch_size = is_pair.shape[0]
         perm = self.objective.pair_permutation(is_pair, generator=perm_generator)
         pair_rows = is_pair.nonzero().flatten()
@@ -351,5 +376,6 @@ class SCVCModule(L.LightningModule):
         With ``EMAWeightAveraging`` in the run, the checkpoint's ``state_dict`` holds the EMA weights, so these are
         what you get. The denoiser and codec are rebuilt from the config LightningCLI stored in the checkpoint;
         ``overrides`` replace constructor arguments."""
+        overrides.setdefault("init_weights", None)  # the checkpoint already holds the trained weights
         module = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, **overrides)
         return module.eval()
