@@ -376,7 +376,8 @@ class VerifyReport:
                              f"Fix: {REGENERATE_HINT}, or train with on_corrupt='skip' to drop the bad samples")
 
 
-def _sha256_file(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -415,7 +416,7 @@ def verify_shards(shard_dir: Path, split: str | None = None, level: VerifyLevel 
         if level == "counts":
             report.num_samples += entry["num_samples"]
             continue
-        if _sha256_file(path) != entry["sha256"]:
+        if sha256_file(path) != entry["sha256"]:
             report.problems.append(f"shard {path}: sha256 differs from the index (corrupted bytes)")
         keys_read = []
         try:

@@ -23,7 +23,6 @@ import argparse
 import contextlib
 import dataclasses
 import fcntl
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -35,6 +34,7 @@ from typing import Any, Iterator
 
 import yaml
 
+from scvc_lightning.data.shards import sha256_file
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
 from scvc_lightning.evaluation.policy import CheckpointError
@@ -151,21 +151,13 @@ class EvalConfig:
         return MaskSpec(self.mask, self.fill)
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def fingerprint(config: EvalConfig, ckpt: Path) -> dict[str, Any]:
     """What decides the results of a run directory: the config's result keys, the checkpoint and task-file hashes."""
     settings = {k: v for k, v in config.to_dict().items() if k not in EvalConfig.NON_RESULT_KEYS}
     for key in ("official_tasks", "carve"):
         if settings[key] is not None and Path(settings[key]).is_file():
-            settings[key] = {"path": str(settings[key]), "sha256": _sha256(Path(settings[key]))}
-    return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": _sha256(ckpt)}}
+            settings[key] = {"path": str(settings[key]), "sha256": sha256_file(Path(settings[key]))}
+    return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": sha256_file(ckpt)}}
 
 
 def _check_fingerprint(out: Path, current: dict[str, Any]) -> None:

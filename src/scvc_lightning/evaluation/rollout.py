@@ -17,7 +17,6 @@ Everything random is seeded from the episode seed, so an episode is a function o
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -25,13 +24,14 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import NOMINAL, CameraParams
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.policy import Observation, SCVCPolicy
 from scvc_lightning.evaluation.records import EpisodeRecord, make_task_id
 
 NOMINAL_BUCKET = "nominal"
-_EVAL_STREAM = zlib.crc32(b"scvc-eval-initial-state")  # keeps evaluation seeds apart from training-episode seeds
+_EVAL_STREAM = "scvc-eval-initial-state"  # keeps evaluation seeds apart from training-episode seeds
 VIDEO_SCALE = 4  # nearest-neighbour upscaling of the small renders in videos
 
 
@@ -43,8 +43,7 @@ def episode_seed(base_seed: int, env_task: str, trial: int) -> int:
     """The env reset seed of trial ``trial`` of ``env_task``: the same for every camera and every checkpoint."""
     if trial < 0:
         raise ValueError(f"trial must be >= 0, got {trial}")
-    entropy = [int(base_seed), zlib.crc32(env_task.encode()), int(trial), _EVAL_STREAM]
-    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+    return derive_seed(base_seed, env_task, trial, _EVAL_STREAM)
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,6 @@ import os
 import sys
 import time
 import uuid
-import zlib
 from collections import Counter
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -40,6 +39,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.data import schema
 from scvc_lightning.sim.backend import RenderBackendError
@@ -315,8 +315,7 @@ def plan_cameras(config: RenderConfig, rows: list[dict[str, Any]],
 
 
 def derived_seed(seed: int, task: str, kind: str, index: int, purpose: str) -> int:
-    entropy = [int(seed), zlib.crc32(task.encode()), zlib.crc32(kind.encode()), int(index), zlib.crc32(purpose.encode())]
-    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+    return derive_seed(seed, task, kind, index, purpose)
 
 
 @dataclass(frozen=True)
