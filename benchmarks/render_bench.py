@@ -80,7 +80,7 @@ def measure(num_processes: int, image_size: int, num_frames: int, num_pairs: int
              for _ in range(num_processes)]
     for p in procs:
         p.start()
-    spans = [results.get() for _ in procs]
+    spans = [results.get(timeout=600) for _ in procs]  # a worker that died must not hang the benchmark
     for p in procs:
         p.join()
 

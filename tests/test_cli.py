@@ -119,3 +119,14 @@ def test_validate_test_and_predict_subcommands(tmp_path):
             rows = read_metrics(out)
             key = "val/loss" if sub == "validate" else "test/loss"
             assert any(r.get(key) for r in rows), f"{sub} logged no {key}"
+
+
+@pytest.mark.slow
+def test_fit_without_an_optimizer_entry_uses_the_default_adamw(tmp_path):
+    config = yaml.safe_load((REPO / "configs" / "method.yaml").read_text())
+    del config["model"]["optimizer"]
+    path = tmp_path / "no_optimizer.yaml"
+    path.write_text(yaml.safe_dump(config))
+    main(["fit", "--config", str(path), *overrides(tmp_path, max_steps=1)])
+    rows = read_metrics(tmp_path)
+    assert any(r.get("train/loss") for r in rows)

@@ -65,10 +65,13 @@ class SCVCModule(L.LightningModule):
         lambda_cv, ramp_fraction, frames, noise, pairing: the objective (see :class:`SelectiveConsistency`);
             ``lambda_cv: 0.0`` is the camera-augmented control.
         sigma_data, p_mean, p_std: EDM constants.
-        optimizer, scheduler: LightningCLI callables (``class_path`` / ``init_args``).
+        optimizer, scheduler: LightningCLI callables (``class_path`` / ``init_args``); no optimizer gives AdamW
+            (lr 3e-4, weight decay 0.01).
         check_invariant_targets: assert bitwise-identical invariant targets across a pair's branches every step.
         num_sample_steps: steps of the deterministic sampler used by ``predict``.
-        seed: seeds the per-step noise generator (with the global step), so a resumed run draws the same noise.
+        noise_seed: seeds the per-step noise generator (with the global step and rank), so a resumed run draws
+            the same noise. (Named apart from the data module's ``seed``: LightningCLI merges both into one
+            hyperparameter namespace.)
         single_view: train on the nominal view alone (every row single-view, no consistency term): the
             reference policy that the control and the method start from (paper Sec. V-C).
         init_weights: a checkpoint (``scvc fit`` output) whose weights (its ``state_dict``: the EMA average when
@@ -89,11 +92,11 @@ class SCVCModule(L.LightningModule):
         sigma_data: float = 0.5,
         p_mean: float = -1.2,
         p_std: float = 1.2,
-        optimizer: OptimizerCallable = _default_optimizer,
+        optimizer: OptimizerCallable | None = None,
         scheduler: LRSchedulerCallable | None = None,
         check_invariant_targets: bool = True,
         num_sample_steps: int = 8,
-        seed: int = 0,
+        noise_seed: int = 0,
         single_view: bool = False,
         init_weights: str | None = None,
     ) -> None:
@@ -108,7 +111,7 @@ class SCVCModule(L.LightningModule):
         self.scheduler_factory = scheduler
         self.check_targets = check_invariant_targets
         self.num_sample_steps = num_sample_steps
-        self.seed = seed
+        self.noise_seed = noise_seed
         self.normalizer: VectorNormalizer | None = None
         self.frame_shape: tuple[int, int, int] | None = None
         self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
@@ -201,7 +204,7 @@ class SCVCModule(L.LightningModule):
     def _generators(self, stream: int, index: int) -> tuple[torch.Generator, torch.Generator]:
         """Noise and permutation generators seeded by (seed, stream, index, rank): a resumed run redraws the same."""
         rank = self.global_rank if self._trainer is not None else 0
-        seed = hash((self.seed, stream, int(index), rank)) % (2**63)
+        seed = hash((self.noise_seed, stream, int(index), rank)) % (2**63)
         return torch.Generator(device=self.device).manual_seed(seed), torch.Generator().manual_seed(seed)
 
     def _check_finite(self, batch: Mapping[str, Any]) -> None:
@@ -362,7 +365,8 @@ class SCVCModule(L.LightningModule):
 
     # ---- optimisation -----------------------------------------------------------------------------------------------
     def configure_optimizers(self):
-        optimizer = self.optimizer_factory(self.parameters())
+        factory = self.optimizer_factory if self.optimizer_factory is not None else _default_optimizer
+        optimizer = factory(self.parameters())
         if self.scheduler_factory is None:
             return optimizer
         scheduler = self.scheduler_factory(optimizer)

@@ -22,6 +22,11 @@ compared with the index (a corrupted header in mid-shard ends the tar silently) 
 its checksum in :func:`~scvc_lightning.data.samples.decode_sample` (which also refuses members that would need
 unpickling). Decoding happens only there, on raw bytes; webdataset contributes tar reading and the shuffle buffer.
 
+Exact resume: :class:`PairLoader` is stateful (``state_dict`` / ``load_state_dict``: the epoch and the
+batches delivered in it), which Lightning stores in the checkpoint and restores before the resumed run's first
+``iter``; the resumed epoch replays the consumed part of every worker's seeded stream without delivering it, so
+the batches after the checkpoint are the uninterrupted run's (docs/scaling.md, "Exact resume").
+
 Held-out batches: the held-out samples (index order) are padded cyclically to a multiple of ``world_size``, as
 ``DistributedSampler`` does, and dealt round-robin, so every rank gets ``ceil(N / world_size)`` samples (with
 one rank there is no padding) and every sample exactly once per validation pass, unshuffled.
@@ -445,21 +450,26 @@ class PairLoader(DataLoader):
             return
         if not isinstance(self.dataset, PairTrainStream):
             raise TypeError("only a training loader (PairTrainStream) resumes mid-epoch")
+        delivered = int(state_dict["num_batches_delivered"])
+        complete = delivered >= int(state_dict["num_batches"])
         layout = self._layout()
         changed = {k: (state_dict.get(k), v) for k, v in layout.items() if state_dict.get(k) != v}
-        if changed:
+        if changed and 0 < delivered and not complete:
             details = ", ".join(f"{k}: checkpoint {old!r}, now {new!r}" for k, (old, new) in changed.items())
             raise ValueError(f"cannot resume the training stream mid-epoch: {details}. The batch order of an epoch "
                              "depends on these, so resume with the checkpoint's data settings (num_workers, "
                              "batch_size, seed, samples_per_epoch, devices), or from an end-of-epoch checkpoint")
-        self._resume_state = {"epoch": int(state_dict["epoch"]),
-                              "num_batches_delivered": int(state_dict["num_batches_delivered"])}
+        # A finished epoch stays finished under any layout: the resumed run continues with the next epoch.
+        self._resume_state = {"epoch": int(state_dict["epoch"]), "num_batches_delivered": delivered,
+                              "complete": int(complete)}
 
     def _next_epoch(self) -> tuple[int, int]:
         """(epoch to stream, batches of it already delivered) for the iteration that starts now."""
         outer = self.epoch_fn() if self.epoch_fn is not None else self._num_iters
         if self._resume_state is not None:
             epoch, delivered = self._resume_state["epoch"], self._resume_state["num_batches_delivered"]
+            if self._resume_state["complete"]:
+                delivered = len(self.dataset)
             self._resume_state = None
             if outer > epoch:  # the trainer has already moved past the stored epoch: start the next one
                 epoch, delivered = epoch + 1, 0

@@ -1,0 +1,78 @@
+"""The benchmark's measuring parts: ABBA interleaving, paired ratios, the CPU peak-memory reading, the fairness of
+the batched-vs-sequential comparison, and the table/command surface (the full run is `scvc bench`)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from scvc_lightning import bench
+
+
+def test_interleaving_alternates_order_and_counts_rounds() -> None:
+    calls: list[str] = []
+    fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    times = bench.interleaved_times(fns, num_rounds=4, num_warmup=1, device=torch.device("cpu"))
+    assert calls == ["a", "b"] + ["a", "b", "b", "a", "b", "a", "a", "b"]  # warm-up, then AB BA BA AB
+    assert [len(t) for t in times.values()] == [4, 4] and all(x >= 0 for t in times.values() for x in t)
+
+
+def test_paired_ratio_is_the_median_of_round_ratios() -> None:
+    # drift doubles both arms from round to round, the ratio within a round stays 1.5; one disturbed round
+    # (ratio 15) does not move the median of three.
+    assert bench.paired_ratio([3.0, 6.0, 120.0], [2.0, 4.0, 8.0]) == pytest.approx(1.5)
+
+
+def test_profiled_peak_sees_a_known_allocation() -> None:
+    num_bytes = 64 * 2 ** 20
+
+    def run() -> None:
+        x = torch.empty(num_bytes, dtype=torch.uint8)
+        x.fill_(1)
+        del x
+        y = torch.empty(num_bytes // 4, dtype=torch.uint8)  # smaller, after the free: the peak stays at 64 MiB
+        y.fill_(1)
+
+    peak = bench.profiled_peak(run)
+    assert num_bytes <= peak < num_bytes + 2 ** 20
+
+
+def test_batched_and_sequential_branch_passes_compute_the_same_gradients() -> None:
+    """The timed comparison is fair only if both variants do the same work: equal gradients (float tolerance)."""
+    inputs = bench._branch_inputs(torch.device("cpu"), batch_size=2)
+    module = inputs[0]
+    grads = []
+    for batched in (True, False):
+        bench.make_branch_pass(*inputs, batched=batched)()
+        grads.append({n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 10
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_train_step_is_seeded_like_the_module() -> None:
+    """Two fresh modules with the same lambda give the same loss sequence (seeded noise per step index)."""
+    batch = bench.synthetic_batch(batch_size=2)
+    losses = [[bench.make_train_step(*bench.build_module(2.0, torch.device("cpu")), batch)() for _ in range(1)]
+              for _ in range(2)]
+    assert losses[0] == losses[1]
+
+
+def test_table_rows_and_bad_skip(capsys) -> None:
+    rows = bench.bench_bootstrap(repeats=1) + [bench.not_measured("render", "no OpenGL")]
+    text = bench.markdown(rows, {"cpu": "2 cores"}, "scvc bench --quick", "Note: shared.")
+    assert "| paired task bootstrap, 10,000 resamples x 1,599 tasks | " in text
+    assert "| render | not measured: no OpenGL |" in text and "- cpu: 2 cores" in text and "Note: shared." in text
+    with pytest.raises(SystemExit):
+        bench.main(["--skip", "gpu"])
+    assert "--skip ['gpu']: choose from data, render, eval" in capsys.readouterr().err
+
+
+def test_three_arms_take_every_position_equally_often() -> None:
+    calls: list[str] = []
+    fns = {k: (lambda k=k: calls.append(k)) for k in "abc"}
+    bench.interleaved_times(fns, num_rounds=6, num_warmup=0, device=torch.device("cpu"))
+    rounds = ["".join(calls[i:i + 3]) for i in range(0, 18, 3)]
+    assert rounds == ["abc", "bca", "cab", "cba", "acb", "bac"]
+    for position in range(3):
+        assert sorted(r[position] for r in rounds) == ["a", "a", "b", "b", "c", "c"]
