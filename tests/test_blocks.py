@@ -1,5 +1,4 @@
 import pytest
-import torch
 
 from scvc_lightning.blocks import BlockSpec, Frame, FrameRole
 

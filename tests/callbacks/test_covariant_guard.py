@@ -1,6 +1,5 @@
 """CovariantGuard on real held-out shards with denoisers whose guard ratio is known in closed form."""
 
-import math
 
 import pytest
 import torch

@@ -1,6 +1,7 @@
 """``scvc verify shrinkage|noise-pairing|action-frame``: runnable checks of the paper's claims.
 
-Exit status: 0 when every check passes, 1 when one misses its tolerance, 2 for bad arguments.
+Exit status: 0 when every check passes, 1 when one misses its tolerance, 2 for bad arguments, 3 when
+``action-frame`` finds recorded data too poorly excited to decide (INCONCLUSIVE; the frame itself verified).
 """
 
 from __future__ import annotations
@@ -41,8 +42,21 @@ def _parser() -> argparse.ArgumentParser:
     n.add_argument("--seed", type=int, default=0)
     n.add_argument("--json", action="store_true")
 
-    a = sub.add_parser("action-frame", help="Assumption 1: stored actions vs base-frame end-effector displacements")
-    a.add_argument("paths", nargs="+", help="episode .npz files, an episodes directory, or a shard directory")
+    a = sub.add_parser("action-frame", help="Assumption 1: stored actions vs base-frame end-effector displacements",
+                       description="Fit stored actions (episode files or shards) or a random-action probe of the real "
+                                   "controller (--probe TASK) against end-effector displacements. Exit 0 PASS, "
+                                   "1 FAIL, 2 bad arguments, 3 INCONCLUSIVE (data too poorly excited to decide).")
+    a.add_argument("paths", nargs="*", help="episode .npz files, an episodes directory, or a shard directory")
+    a.add_argument("--probe", metavar="TASK", default=None,
+                   help="instead of recorded data: drive robosuite TASK (e.g. Lift) with random base-frame commands")
+    a.add_argument("--episodes", type=int, default=3, help="probe episodes")
+    a.add_argument("--steps", type=int, default=60, help="probe steps per episode")
+    a.add_argument("--seed", type=int, default=0, help="probe seed (reset seeds and commands)")
+    a.add_argument("--base-yaw", type=float, nargs="+", default=[0.0], metavar="DEG",
+                   help="probe: rotate the robot base about world z by each of these angles (default 0)")
+    a.add_argument("--amplitude", type=float, default=0.5, help="probe: commands uniform in [-A, A] per axis")
+    a.add_argument("--lag", type=int, default=0,
+                   help="episode files: pair action t with the displacement over steps t+lag .. t+lag+1")
     a.add_argument("--split", choices=("train", "heldout"), default=None, help="shard split (default: all)")
     a.add_argument("--max-rotation-deg", type=float, default=None)
     a.add_argument("--max-off-diagonal", type=float, default=None)
@@ -158,23 +172,48 @@ def _noise_pairing(args: argparse.Namespace) -> int:
 def _action_frame(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from scvc_lightning.verify.action_frame import ActionFrameThresholds, fit_action_frame, format_fit, load_rows
+    from scvc_lightning.verify.action_frame import (EXIT_CODES, ActionFrameThresholds, assess, format_assessment,
+                                                    format_probe, load_rows, run_probe)
 
     overrides = {"max_rotation_deg": args.max_rotation_deg, "max_off_diagonal_fraction": args.max_off_diagonal,
                  "min_axis_correlation": args.min_correlation, "max_anisotropy": args.max_anisotropy}
     thresholds = dataclasses.replace(ActionFrameThresholds(), **{k: v for k, v in overrides.items() if v is not None})
+    if bool(args.paths) == bool(args.probe):
+        print("scvc verify action-frame: give recorded data (PATHS) or --probe TASK, not both and not neither",
+              file=sys.stderr)
+        return 2
+    if args.probe:
+        try:
+            results = run_probe(args.probe, num_episodes=args.episodes, num_steps=args.steps, seed=args.seed,
+                                base_yaws_deg=args.base_yaw, amplitude=args.amplitude)
+        except ValueError as exc:
+            print(f"scvc verify action-frame: {exc}", file=sys.stderr)
+            return 2
+        passed = all(r.base_fit.passed(thresholds) for r in results)
+        if args.json:
+            print(json.dumps({"source": f"probe {args.probe}", "passed": passed, "probes": [
+                {"base_yaw_deg": r.base_yaw_deg, "frames": r.frames(thresholds), "base": r.base_fit.to_json(thresholds),
+                 "world": r.world_fit.to_json(thresholds)} for r in results]}, indent=2))
+        else:
+            print("\n\n".join(format_probe(r, thresholds) for r in results))
+            print("PASS: base-frame scaled identity at every base yaw" if passed
+                  else "FAIL: the commands are not a base-frame scaled identity at some base yaw")
+        return 0 if passed else 1
+    notes: list[str] = []
     try:
-        actions, displacements, kind = load_rows(args.paths, args.split)
-        fit = fit_action_frame(actions, displacements)
+        actions, displacements, kind = load_rows(args.paths, args.split, lag=args.lag, notes=notes)
+        result = assess(actions, displacements, thresholds)
     except (ValueError, FileNotFoundError) as exc:
         print(f"scvc verify action-frame: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({"source": kind, **fit.to_json(thresholds)}, indent=2))
+        print(json.dumps({"source": kind, "notes": notes, "lag": args.lag, **result.to_json(thresholds)}, indent=2))
     else:
-        print(f"source: {kind} ({', '.join(args.paths)})")
-        print(format_fit(fit, thresholds))
-    return 0 if fit.passed(thresholds) else 1
+        print(f"source: {kind} ({', '.join(args.paths)})" + (f", lag {args.lag}" if args.lag else ""))
+        for note in notes:
+            print(f"note: {note}")
+        print(format_assessment(result, thresholds))
+    return EXIT_CODES[result.verdict]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
