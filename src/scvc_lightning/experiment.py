@@ -1,0 +1,677 @@
+"""``scvc experiment run``: the held-out viewpoint experiment end to end (paper Sec. V-C, Sec. VI-D, Table II).
+
+    scvc experiment run configs/experiment/heldout.yaml --out DIR [--official-tasks PATH]
+
+One command wires the existing tools, one stage each, in this order:
+
+==============  ===========================================================================================
+``render``      ``scvc render``: scripted episodes -> carved pair manifest (leak-guarded) -> shards; held-out
+                pairs come from held-out episodes (``DIR/render/shards``).
+``reference``   ``scvc fit`` with ``model.single_view: true``: the nominal-view REFERENCE policy.
+``control``     ``scvc fit`` of ``lambda_cv = 0`` from the reference's weights on the identical manifest.
+``method``      ``scvc fit`` of ``lambda_cv = 2`` from the same weights: seed, data, budget and noise schedule
+                as the control; the two arm configs are checked to differ in ``model.lambda_cv`` only.
+``eval_control``  ``scvc eval`` of the control's final checkpoint on ``nominal`` + every carve bucket.
+``eval_method``   the same for the method, with the identical cells and seeds (paired).
+``compare``     ``scvc compare``: the paired task bootstrap per bucket (table, forest plot).
+``guard``       ``scvc report guard``: the covariant-guard dashboard of both arms' training runs.
+``report``      ``DIR/report.md``: settings, command, git commit, wall time per stage, the table, figures.
+==============  ===========================================================================================
+
+Every stage lives in ``DIR/<stage>/``. It writes ``settings.json`` (its resolved settings, including the hashes of
+the upstream outputs it reads) when it starts and ``done.json`` (the same settings, wall time, outputs) when it
+ends. A stage with ``done.json`` and unchanged settings is SKIPPED; changed settings are an error naming the stage
+and the fix (never a silent rerun). A stage cut off before ``done.json`` resumes: render and eval resume
+themselves, fit resumes from its ``last.ckpt``.
+
+Paths inside an experiment YAML are relative to that YAML's directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import yaml
+
+STAGES = ("render", "reference", "control", "method", "eval_control", "eval_method", "compare", "guard", "report")
+ARMS = ("control", "method")
+SETTINGS_FILENAME = "settings.json"
+DONE_FILENAME = "done.json"
+REPORT_FILENAME = "report.md"
+GUARD_PNG = "guard.png"
+NOMINAL_BUCKET = "nominal"
+GUARD_RATIO = "guard/covariant_ratio"  # logged by scvc_lightning.callbacks.CovariantGuard
+INVARIANT_PREFIX = "guard/invariant_disagreement/"
+
+
+class ExperimentError(ValueError):
+    """An experiment config or run directory that cannot be used; the message names the problem and the fix."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Config
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A resolved experiment YAML (``configs/experiment/heldout.yaml`` documents every key).
+
+    render: ``base`` render YAML, ``settings`` deep-merged into it, ``workers``.
+    train: the three fit configs (``reference``, ``control``, ``method``), ``reference_steps`` and ``arm_steps``
+        (the arms share one budget), ``batch_size``, ``val_every`` (validation + guard interval in steps),
+        ``checkpoint_every`` (must divide both step counts, so the final step is checkpointed),
+        ``limit_val_batches``, ``ema_decay``, ``num_workers`` (DataLoader workers).
+    eval: ``base`` eval YAML and ``settings`` overriding its keys; ``buckets: all`` means ``nominal`` plus every
+        bucket of the render's carve spec.
+    compare: ``resamples``, ``seed`` of the paired task bootstrap.
+    """
+
+    path: Path
+    seed: int
+    official_tasks: Path | None
+    render: dict[str, Any]
+    train: dict[str, Any]
+    eval: dict[str, Any]
+    compare: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"config": str(self.path), "seed": self.seed,
+                "official_tasks": None if self.official_tasks is None else str(self.official_tasks),
+                "render": self.render, "train": self.train, "eval": self.eval, "compare": self.compare}
+
+
+_TOP_KEYS = {"seed", "official_tasks", "render", "train", "eval", "compare"}
+_TRAIN_DEFAULTS: dict[str, Any] = {"batch_size": 16, "limit_val_batches": None, "ema_decay": 0.995,
+                                   "num_workers": 0, "guard_max_batches": None}
+_TRAIN_REQUIRED = ("reference", "control", "method", "reference_steps", "arm_steps", "val_every", "checkpoint_every")
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``override`` merged in: mappings recursively, everything else replaced."""
+    out = copy.deepcopy(dict(base))
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _resolve(root: Path, value: str | None) -> str | None:
+    if value is None:
+        return None
+    path = Path(value)
+    return str(path if path.is_absolute() else (root / path).resolve())
+
+
+def _need_file(where: str, value: str | None) -> str:
+    if value is None or not Path(value).is_file():
+        raise ExperimentError(f"{where}: no file at {value!r}; paths in an experiment YAML are relative to the YAML")
+    return value
+
+
+def _need_int(where: str, value: Any, minimum: int = 1) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ExperimentError(f"{where} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        name = f"{prefix}{key}"
+        out.update(_flatten(value, name + ".") if isinstance(value, Mapping) else {name: value})
+    return out
+
+
+def _check_arms_differ_in_lambda_only(control: str, method: str) -> None:
+    """Paper Sec. V-C: the arms share data, initialisation, budget and noise schedule; only lambda_CV differs."""
+    c = _flatten(yaml.safe_load(Path(control).read_text()) or {})
+    m = _flatten(yaml.safe_load(Path(method).read_text()) or {})
+    differing = sorted(k for k in set(c) | set(m) if c.get(k) != m.get(k))
+    if differing != ["model.lambda_cv"]:
+        raise ExperimentError(f"train.control ({control}) and train.method ({method}) must differ in model.lambda_cv "
+                              f"only, but differ in {differing}; use configs/control.yaml and configs/method.yaml")
+    if float(c["model.lambda_cv"]) != 0.0 or float(m["model.lambda_cv"]) <= 0.0:
+        raise ExperimentError(f"train.control needs model.lambda_cv 0 and train.method a positive one, got "
+                              f"{c['model.lambda_cv']} and {m['model.lambda_cv']}")
+
+
+def load_experiment(path: str | Path, official_tasks: str | None = None) -> ExperimentConfig:
+    """Parse and validate an experiment YAML; ``official_tasks`` (a command-line path) overrides the YAML's."""
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise ExperimentError(f"experiment config {str(path)!r} does not exist; the shipped ones are "
+                              "configs/experiment/heldout.yaml and configs/experiment/heldout_smoke.yaml")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, Mapping):
+        raise ExperimentError(f"{path}: an experiment config is a YAML mapping, got {type(data).__name__}")
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise ExperimentError(f"{path}: unknown key(s) {unknown}; the keys are {sorted(_TOP_KEYS)}")
+    for section in ("render", "train", "eval"):
+        if not isinstance(data.get(section), Mapping):
+            raise ExperimentError(f"{path}: section {section!r} is missing or not a mapping")
+    root = path.parent
+    seed = _need_int("seed", data.get("seed", 0), 0)
+
+    render = dict(data["render"])
+    unknown = sorted(set(render) - {"base", "settings", "workers"})
+    if unknown:
+        raise ExperimentError(f"render: unknown key(s) {unknown}; use base, settings, workers")
+    render["base"] = _need_file("render.base", _resolve(root, render.get("base")))
+    render["settings"] = dict(render.get("settings") or {})
+    render["workers"] = _need_int("render.workers", render.get("workers", 1))
+    cameras = dict(render["settings"].get("cameras") or {})
+    if cameras.get("carve") not in (None, "default"):
+        cameras["carve"] = _need_file("render.settings.cameras.carve", _resolve(root, cameras["carve"]))
+        render["settings"]["cameras"] = cameras
+
+    train = {**_TRAIN_DEFAULTS, **dict(data["train"])}
+    unknown = sorted(set(train) - set(_TRAIN_DEFAULTS) - set(_TRAIN_REQUIRED))
+    if unknown:
+        raise ExperimentError(f"train: unknown key(s) {unknown}; known keys are "
+                              f"{sorted(set(_TRAIN_DEFAULTS) | set(_TRAIN_REQUIRED))}")
+    missing = [k for k in _TRAIN_REQUIRED if k not in train]
+    if missing:
+        raise ExperimentError(f"train: missing key(s) {missing}")
+    for name in ("reference", "control", "method"):
+        train[name] = _need_file(f"train.{name}", _resolve(root, train[name]))
+    for name in ("reference_steps", "arm_steps", "val_every", "checkpoint_every", "batch_size"):
+        _need_int(f"train.{name}", train[name])
+    _need_int("train.num_workers", train["num_workers"], 0)
+    for name in ("reference_steps", "arm_steps"):
+        if train[name] % train["checkpoint_every"]:
+            raise ExperimentError(f"train.checkpoint_every={train['checkpoint_every']} must divide train.{name}="
+                                  f"{train[name]}, so that the final step is the checkpoint that gets evaluated")
+    _check_arms_differ_in_lambda_only(train["control"], train["method"])
+
+    evaluation = dict(data["eval"])
+    unknown = sorted(set(evaluation) - {"base", "settings"})
+    if unknown:
+        raise ExperimentError(f"eval: unknown key(s) {unknown}; use base and settings")
+    evaluation["base"] = _need_file("eval.base", _resolve(root, evaluation.get("base")))
+    evaluation["settings"] = dict(evaluation.get("settings") or {})
+    for key in ("tasks", "official_tasks", "carve"):
+        if key in evaluation["settings"]:
+            raise ExperimentError(f"eval.settings.{key}: set by the experiment (the render's tasks and carve, the "
+                                  "top-level official_tasks); remove it")
+
+    compare = {"resamples": 10_000, "seed": 0, **dict(data.get("compare") or {})}
+    unknown = sorted(set(compare) - {"resamples", "seed"})
+    if unknown:
+        raise ExperimentError(f"compare: unknown key(s) {unknown}; use resamples and seed")
+    _need_int("compare.resamples", compare["resamples"])
+    _need_int("compare.seed", compare["seed"], 0)
+
+    tasks_path = official_tasks if official_tasks is not None else _resolve(root, data.get("official_tasks"))
+    if tasks_path is not None:
+        tasks_path = Path(tasks_path).resolve()
+        if not tasks_path.is_file():
+            raise ExperimentError(f"official_tasks {str(tasks_path)!r} does not exist; pass --official-tasks with "
+                                  "LIBERO-Plus's libero/libero/benchmark/task_classification.json")
+    return ExperimentConfig(path, seed, tasks_path, render, train, evaluation, compare)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage bookkeeping
+
+
+def sha256_file(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def _canonical(data: Any) -> Any:
+    return json.loads(json.dumps(data, sort_keys=True))
+
+
+def _first_difference(stored: Any, current: Any, where: str = "") -> str:
+    if isinstance(stored, dict) and isinstance(current, dict):
+        for key in sorted(set(stored) | set(current)):
+            if stored.get(key) != current.get(key):
+                return _first_difference(stored.get(key), current.get(key), f"{where}.{key}" if where else key)
+    return f"{where or '<all>'}: {stored!r} -> {current!r}"
+
+
+def check_stage(out: Path, stage: str, settings: Mapping[str, Any]) -> bool:
+    """True when ``stage`` is finished with these settings (skip it); raises when it ran with other settings."""
+    settings = _canonical(settings)
+    for name in (DONE_FILENAME, SETTINGS_FILENAME):
+        path = out / stage / name
+        if path.is_file():
+            stored = json.loads(path.read_text())["settings"]
+            if stored != settings:
+                later = STAGES[STAGES.index(stage) + 1:]
+                raise ExperimentError(
+                    f"stage {stage!r} in {out} {'finished' if name == DONE_FILENAME else 'started'} with other "
+                    f"settings ({_first_difference(stored, settings)}). Restore the old setting, use another --out, "
+                    f"or delete {out / stage}" + (f" and the stages after it ({', '.join(later)})" if later else "")
+                    + " to rerun")
+            if name == DONE_FILENAME:
+                return True
+    return False
+
+
+def run_stage(out: Path, stage: str, settings: Mapping[str, Any], body: Callable[[Path], dict[str, Any]],
+              timings: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Run (or skip) one stage with a banner and its timing; returns its ``done.json`` contents."""
+    stage_dir = out / stage
+    number = STAGES.index(stage) + 1
+    if check_stage(out, stage, settings):
+        done = json.loads((stage_dir / DONE_FILENAME).read_text())
+        print(f"==> [{number}/{len(STAGES)}] {stage}: done ({done['seconds']:.1f} s earlier), skipped", flush=True)
+        timings[stage] = {"seconds": done["seconds"], "skipped": True, "git_commit": done.get("git_commit")}
+        return done
+    print(f"==> [{number}/{len(STAGES)}] {stage}: running", flush=True)
+    _write_json_atomic(stage_dir / SETTINGS_FILENAME, {"stage": stage, "settings": _canonical(settings)})
+    start = time.perf_counter()
+    outputs = body(stage_dir)
+    seconds = time.perf_counter() - start
+    done = {"stage": stage, "settings": _canonical(settings), "seconds": round(seconds, 2),
+            "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "git_commit": git_commit(Path(__file__).parent), "outputs": outputs}
+    _write_json_atomic(stage_dir / DONE_FILENAME, done)
+    print(f"==> [{number}/{len(STAGES)}] {stage}: finished in {seconds:.1f} s", flush=True)
+    timings[stage] = {"seconds": done["seconds"], "skipped": False, "git_commit": done["git_commit"]}
+    return done
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stages
+
+
+def render_settings(config: ExperimentConfig) -> dict[str, Any]:
+    base = yaml.safe_load(Path(config.render["base"]).read_text()) or {}
+    merged = deep_merge(base, config.render["settings"])
+    merged["seed"] = config.seed
+    merged.pop("output_dir", None)
+    merged.pop("work_dir", None)
+    return {"render": merged, "workers": config.render["workers"]}
+
+
+def _render(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.sim.render import load_config, render_dataset
+
+        data = {**settings["render"], "output_dir": str(stage_dir / "shards"), "work_dir": str(stage_dir / "work")}
+        config_path = stage_dir / "render.yaml"
+        config_path.write_text(yaml.safe_dump(data, sort_keys=False))
+        summary = render_dataset(load_config(config_path), workers=settings["workers"])
+        if "manifest" not in summary:
+            raise ExperimentError(f"render: not every planned shard was written under {stage_dir / 'shards'}; "
+                                  "rerun the same command to finish it")
+        return {"shards": str(stage_dir / "shards"), "summary": summary,
+                "index_sha256": sha256_file(stage_dir / "shards" / "index.json")}
+
+    return body
+
+
+def fit_settings(config: ExperimentConfig, stage: str, shards: str, index_sha: str,
+                 init: tuple[str, str] | None) -> dict[str, Any]:
+    t = config.train
+    steps = t["reference_steps"] if stage == "reference" else t["arm_steps"]
+    return {"config": t[stage], "config_sha256": sha256_file(t[stage]), "single_view": stage == "reference",
+            "max_steps": steps, "seed": config.seed, "batch_size": t["batch_size"], "val_every": t["val_every"],
+            "checkpoint_every": t["checkpoint_every"], "limit_val_batches": t["limit_val_batches"],
+            "ema_decay": t["ema_decay"], "num_workers": t["num_workers"],
+            "guard_max_batches": t["guard_max_batches"], "shards": shards, "index_sha256": index_sha,
+            "init_weights": None if init is None else {"path": init[0], "sha256": init[1]}}
+
+
+def _guard_sigmas(fit_config: str) -> list[float]:
+    """The guard's sigma grid as the shipped fit config states it (so the dashboard matches plain ``scvc fit``)."""
+    data = yaml.safe_load(Path(fit_config).read_text()) or {}
+    for callback in (data.get("trainer") or {}).get("callbacks") or []:
+        if str(callback.get("class_path", "")).endswith("CovariantGuard"):
+            return list((callback.get("init_args") or {}).get("sigmas", []))
+    return []
+
+
+def _fit(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        import torch
+
+        from scvc_lightning.cli import main as scvc_main
+
+        ckpt_dir = stage_dir / "checkpoints"
+        guard_args: dict[str, Any] = {"max_batches": settings["guard_max_batches"]}
+        sigmas = _guard_sigmas(settings["config"])
+        if sigmas:
+            guard_args["sigmas"] = sigmas
+        override = {"trainer": {
+            "default_root_dir": str(stage_dir),
+            "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+                        "init_args": {"save_dir": str(stage_dir), "name": "logs", "version": 0}}],
+            "callbacks": [
+                {"class_path": "lightning.pytorch.callbacks.EMAWeightAveraging",
+                 "init_args": {"decay": settings["ema_decay"]}},
+                {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                 "init_args": {"dirpath": str(ckpt_dir), "every_n_train_steps": settings["checkpoint_every"],
+                               "save_top_k": -1, "save_last": True}},
+                {"class_path": "lightning.pytorch.callbacks.LearningRateMonitor",
+                 "init_args": {"logging_interval": "step"}},
+                {"class_path": "scvc_lightning.callbacks.CovariantGuard", "init_args": guard_args},
+            ],
+            "max_steps": settings["max_steps"],
+            "val_check_interval": settings["val_every"],
+            "check_val_every_n_epoch": None,
+            "limit_val_batches": settings["limit_val_batches"],
+        },
+            "seed_everything": settings["seed"],
+            "model": {"single_view": settings["single_view"], "noise_seed": settings["seed"],
+                      "init_weights": None if settings["init_weights"] is None else settings["init_weights"]["path"]},
+            "data": {"shards": settings["shards"], "batch_size": settings["batch_size"],
+                     "num_workers": settings["num_workers"], "seed": settings["seed"]},
+        }
+        if override["trainer"]["limit_val_batches"] is None:
+            del override["trainer"]["limit_val_batches"]
+        override_path = stage_dir / "fit_override.yaml"
+        override_path.write_text(yaml.safe_dump(override, sort_keys=False))
+        args = ["fit", "--config", settings["config"], "--config", str(override_path)]
+        last = ckpt_dir / "last.ckpt"
+        if last.is_file():  # cut off mid-fit: resume from the last checkpoint instead of starting over
+            print(f"    resuming {stage_dir.name} from {last}", flush=True)
+            args += ["--ckpt_path", str(last)]
+        scvc_main(args)
+        if not last.is_file():
+            raise ExperimentError(f"{stage_dir.name}: the fit wrote no {last}")
+        step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+        if step != settings["max_steps"]:
+            raise ExperimentError(f"{stage_dir.name}: {last} is at step {step}, not max_steps={settings['max_steps']}")
+        return {"ckpt": str(last), "ckpt_sha256": sha256_file(last),
+                "metrics": str(stage_dir / "logs" / "version_0" / "metrics.csv")}
+
+    return body
+
+
+def eval_buckets(config: ExperimentConfig, requested: Any) -> list[str]:
+    """``all`` -> ``nominal`` + every bucket of the render's carve spec, in the spec's order."""
+    if requested != "all":
+        if not isinstance(requested, list) or not requested:
+            raise ExperimentError(f"eval.settings.buckets must be 'all' or a list of buckets, got {requested!r}")
+        return list(requested)
+    from scvc_lightning.protocol import CarveSpec
+
+    carve = render_settings(config)["render"].get("cameras", {}).get("carve")
+    spec = CarveSpec.default() if carve in (None, "default") else CarveSpec.from_yaml(carve)
+    return [NOMINAL_BUCKET, *spec.bucket_names]
+
+
+def eval_settings(config: ExperimentConfig, ckpt: str, ckpt_sha: str) -> dict[str, Any]:
+    from scvc_lightning.evaluation.cli import EvalConfig
+
+    render = render_settings(config)["render"]
+    carve = render.get("cameras", {}).get("carve")
+    data = EvalConfig.from_yaml(config.eval["base"]).to_dict()
+    data.update(config.eval["settings"])
+    data["buckets"] = eval_buckets(config, data["buckets"])
+    data["tasks"] = list(render["tasks"])
+    data["official_tasks"] = None if config.official_tasks is None else str(config.official_tasks)
+    data["carve"] = None if carve in (None, "default") else carve
+    official = [b for b in data["buckets"] if b != NOMINAL_BUCKET]
+    if official and config.official_tasks is None:
+        raise ExperimentError(f"eval buckets {official[:3]}... need the official LIBERO-Plus task list: pass "
+                              "--official-tasks PATH/task_classification.json or set official_tasks in the YAML")
+    EvalConfig.from_dict(data, "eval.settings")  # validate now, before hours of training
+    sha = None if config.official_tasks is None else sha256_file(config.official_tasks)
+    return {"eval": data, "official_tasks_sha256": sha, "ckpt": ckpt, "ckpt_sha256": ckpt_sha}
+
+
+def _eval(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.evaluation.cli import EvalConfig, evaluate
+
+        summary = evaluate(EvalConfig.from_dict(dict(settings["eval"]), "eval.settings"), settings["ckpt"],
+                           stage_dir / "run")
+        return {"run": str(stage_dir / "run"), "num_episodes": summary["num_episodes"],
+                "episodes_sha256": sha256_file(stage_dir / "run" / "episodes.jsonl"),
+                "buckets": {name: {k: b[k] for k in ("successes", "trials", "rate")}
+                            for name, b in summary["buckets"].items()}}
+
+    return body
+
+
+def _compare(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.evaluation import compare
+
+        rc = compare.main([settings["control"], settings["method"], "--out", str(stage_dir),
+                           "--resamples", str(settings["resamples"]), "--seed", str(settings["seed"])])
+        if rc != 0:
+            raise ExperimentError(f"compare: `scvc compare` exited with {rc} (its message is above)")
+        return {name: str(stage_dir / name) for name in
+                (compare.TABLE_MD, compare.TABLE_CSV, compare.FOREST_PNG, compare.COMPARISON_JSON)}
+
+    return body
+
+
+def final_invariant_disagreement(metrics_csv: str | Path) -> dict[str, float]:
+    """The last logged ``guard/invariant_disagreement/<frame>`` values: what the consistency term should shrink."""
+    import csv
+
+    last: dict[str, float] = {}
+    with open(metrics_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            for key, value in row.items():
+                if key.startswith(INVARIANT_PREFIX) and value not in (None, ""):
+                    last[key] = float(value)
+    return last
+
+
+def _guard(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.report.guard import plot_guard, read_guard_run
+
+        runs = []
+        for arm in ARMS:
+            log_dir = Path(settings[arm]["metrics"]).parent
+            run = read_guard_run(log_dir, label=arm)
+            if run is None:
+                raise ExperimentError(f"guard: {log_dir} has no {GUARD_RATIO} values; the {arm} run logged no "
+                                      "guard evaluation (train.val_every must fit into the step budget)")
+            runs.append(run)
+        path = plot_guard(runs, stage_dir / GUARD_PNG, per_sigma=True,
+                          title="Held-out covariant guard: control vs method")
+        return {"figure": str(path), "final": {
+            run.label: {"step": int(run.steps[-1]), "covariant_ratio": float(run.values[-1]),
+                        "reference": run.reference, **final_invariant_disagreement(settings[run.label]["metrics"])}
+            for run in runs}}
+
+    return body
+
+
+def git_commit(where: Path) -> str:
+    """``git rev-parse HEAD`` of the checkout holding ``where`` (+ ``-dirty`` with uncommitted or untracked files)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=where,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def machine_facts() -> dict[str, Any]:
+    import torch
+
+    return {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
+            "cpu_count": os.cpu_count(), "cuda": torch.cuda.is_available()}
+
+
+def report_markdown(config: ExperimentConfig, out: Path, command: str, dones: Mapping[str, Mapping[str, Any]],
+                    timings: Mapping[str, Mapping[str, Any]], commit: str, machine: Mapping[str, Any]) -> str:
+    ev = dones["eval_control"]["settings"]["eval"]
+    t = config.train
+    render = render_settings(config)["render"]
+    summary = dones["render"]["outputs"]["summary"]
+    table = Path(dones["compare"]["outputs"]["table.md"]).read_text().strip()
+    total = sum(v["seconds"] for v in timings.values())
+    rel = lambda p: os.path.relpath(p, out)  # noqa: E731  (links relative to report.md)
+    lines = [
+        "# Held-out viewpoint experiment (Table II analogue)", "",
+        f"- command: `{command}`",
+        f"- config: `{config.path}`",
+        f"- git commit (when this report was written): `{commit}`",
+        f"- machine: {machine['platform']}, {machine['cpu_count']} CPU cores, CUDA {machine['cuda']}, "
+        f"Python {machine['python']}, torch {machine['torch']}",
+        f"- written: {datetime.now(timezone.utc).isoformat(timespec='seconds')}", "",
+        "## Settings", "",
+        f"- tasks: {', '.join(render['tasks'])}; seed {config.seed}",
+        f"- render: {render['episodes']['num_train']} training + {render['episodes']['num_heldout']} held-out demo "
+        f"episodes and {render['episodes']['num_rollout']} rollouts per task, {render['pairs']['per_episode']} pairs "
+        f"per demo episode, {render['render']['image_size']} px; carve `{render['cameras']['carve']}` "
+        f"(leak guard passed); {summary.get('num_pairs', 0)} rows rendered this run, kinds {summary.get('kinds')}",
+        f"- reference: `{t['reference']}` with model.single_view true, {t['reference_steps']} steps",
+        f"- arms: control `{t['control']}` (lambda 0) and method `{t['method']}`, {t['arm_steps']} steps each "
+        f"from the reference's final (EMA) weights, batch {t['batch_size']}, identical manifest, seed and noise "
+        "schedule",
+        f"- eval: {len(ev['buckets'])} buckets ({', '.join(ev['buckets'])}), {ev['tuples_per_bucket']} official "
+        f"tuple(s) per bucket, {ev['trials']} trial(s) per (task, camera) cell, base seed {ev['seed']} for both "
+        f"arms, step limits {ev['max_steps']}, weights {ev['weights']}",
+        f"- compare: paired task bootstrap, {config.compare['resamples']} resamples, seed {config.compare['seed']}",
+        "",
+        "## Wall time per stage", "", "| stage | seconds | this call | git commit when it ran |",
+        "|---|---:|---|---|",
+    ]
+    for stage in STAGES[:-1]:
+        lines.append(f"| {stage} | {timings[stage]['seconds']:.1f} | "
+                     f"{'skipped (done earlier)' if timings[stage]['skipped'] else 'ran'} | "
+                     f"`{timings[stage].get('git_commit') or 'not recorded'}` |")
+    lines += [f"| total (without report) | {total:.1f} | | |", "",
+              "## Held-out viewpoint buckets", "",
+              "Success in % (mean over (task, camera) cells of the cell success rate); Delta = method - control "
+              "in points with the 95% paired task-bootstrap interval. The nominal row is in-distribution "
+              "preservation; in-dist buckets are a distribution-matched ceiling, not an OOD claim.", "",
+              table, "",
+              "## Figures and files", "",
+              f"- forest plot: [{rel(dones['compare']['outputs']['forest.png'])}]"
+              f"({rel(dones['compare']['outputs']['forest.png'])})",
+              f"- guard dashboard: [{rel(dones['guard']['outputs']['figure'])}]"
+              f"({rel(dones['guard']['outputs']['figure'])})",
+              ]
+    for arm in ARMS:
+        run = Path(dones[f"eval_{arm}"]["outputs"]["run"])
+        lines.append(f"- {arm}: per-bucket Wilson summary [{rel(run / 'summary.md')}]({rel(run / 'summary.md')}), "
+                     f"episodes [{rel(run / 'episodes.jsonl')}]({rel(run / 'episodes.jsonl')}), "
+                     f"checkpoint `{rel(dones[arm]['outputs']['ckpt'])}`")
+    final = dones["guard"]["outputs"]["final"]
+    frames = sorted({k for arm in ARMS for k in final[arm] if k.startswith(INVARIANT_PREFIX)})
+    lines += ["", "## Guard at the final validation (held-out pairs)", "",
+              "Covariant ratio near 1: the future scene stays view-specific; 1/(1+4 lambda) is where wrong-coordinate "
+              "consistency would drive it. Invariant disagreement: RMS cross-view difference of each invariant "
+              "frame's prediction, which the consistency term shrinks.", "",
+              "| arm | step | covariant ratio | 1/(1+4 lambda) | "
+              + " | ".join(f"invariant disagreement: {k[len(INVARIANT_PREFIX):]}" for k in frames) + " |",
+              "|---|---:|---:|---:|" + "---:|" * len(frames)]
+    for arm in ARMS:
+        f = final[arm]
+        reference = "n/a" if f["reference"] is None else f"{f['reference']:.3f}"
+        lines.append(f"| {arm} | {f['step']} | {f['covariant_ratio']:.4f} | {reference} | "
+                     + " | ".join(f"{f[k]:.4g}" if k in f else "n/a" for k in frames) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_experiment(config: ExperimentConfig, out: str | Path, command: str | None = None) -> Path:
+    """Run (or resume) every stage into ``out``; returns the path of ``report.md``."""
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    command = command or f"scvc experiment run {config.path} --out {out}"
+    start = time.perf_counter()
+    timings: dict[str, dict[str, Any]] = {}
+    dones: dict[str, dict[str, Any]] = {}
+
+    settings = render_settings(config)
+    dones["render"] = run_stage(out, "render", settings, _render(settings), timings)
+    shards, index_sha = dones["render"]["outputs"]["shards"], dones["render"]["outputs"]["index_sha256"]
+    # validate the evaluation settings before any training (a bad bucket should not cost the training time)
+    eval_settings(config, "<not trained yet>", "")
+
+    settings = fit_settings(config, "reference", shards, index_sha, None)
+    dones["reference"] = run_stage(out, "reference", settings, _fit(settings), timings)
+    init = (dones["reference"]["outputs"]["ckpt"], dones["reference"]["outputs"]["ckpt_sha256"])
+    for arm in ARMS:
+        settings = fit_settings(config, arm, shards, index_sha, init)
+        dones[arm] = run_stage(out, arm, settings, _fit(settings), timings)
+    for arm in ARMS:
+        settings = eval_settings(config, dones[arm]["outputs"]["ckpt"], dones[arm]["outputs"]["ckpt_sha256"])
+        dones[f"eval_{arm}"] = run_stage(out, f"eval_{arm}", settings, _eval(settings), timings)
+
+    settings = {**config.compare, **{arm: dones[f"eval_{arm}"]["outputs"]["run"] for arm in ARMS},
+                **{f"{arm}_episodes_sha256": dones[f"eval_{arm}"]["outputs"]["episodes_sha256"] for arm in ARMS}}
+    dones["compare"] = run_stage(out, "compare", settings, _compare(settings), timings)
+    settings = {arm: {"metrics": dones[arm]["outputs"]["metrics"],
+                      "metrics_sha256": sha256_file(dones[arm]["outputs"]["metrics"])} for arm in ARMS}
+    dones["guard"] = run_stage(out, "guard", settings, _guard(settings), timings)
+
+    settings = {"experiment": config.to_dict(), "inputs": {s: dones[s]["settings"] for s in STAGES[:-1]}}
+
+    def write_report(stage_dir: Path) -> dict[str, Any]:
+        text = report_markdown(config, out, command, dones, timings, git_commit(Path(__file__).parent),
+                               machine_facts())
+        path = out / REPORT_FILENAME
+        path.write_text(text)
+        (stage_dir / "experiment.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+        return {"report": str(path)}
+
+    run_stage(out, "report", settings, write_report, timings)
+    print(f"==> experiment: {out / REPORT_FILENAME} ({time.perf_counter() - start:.1f} s this call)", flush=True)
+    return out / REPORT_FILENAME
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="scvc experiment", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="render, train reference + both arms, evaluate, compare, report")
+    run.add_argument("config", help="experiment YAML, e.g. configs/experiment/heldout.yaml")
+    run.add_argument("--out", required=True, help="experiment directory (one folder per stage + report.md)")
+    run.add_argument("--official-tasks", default=None,
+                     help="LIBERO-Plus task_classification.json (overrides the YAML's official_tasks)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    from scvc_lightning.evaluation.cli import EvalConfigError
+    from scvc_lightning.sim.render import RenderConfigError
+
+    try:
+        config = load_experiment(args.config, args.official_tasks)
+        run_experiment(config, args.out, command="scvc experiment " + shlex.join(argv))
+    except (ExperimentError, EvalConfigError, RenderConfigError) as exc:
+        print(f"scvc experiment: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""`scvc experiment run`: config validation, stage skipping and refusal, and the smoke experiment end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from scvc_lightning import experiment
+from scvc_lightning.experiment import (STAGES, ExperimentError, check_stage, deep_merge, load_experiment,
+                                       run_stage)
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "configs" / "experiment" / "heldout_smoke.yaml"
+FULL = REPO / "configs" / "experiment" / "heldout.yaml"
+OFFICIAL_TASKS = REPO / ".." / "shared" / "data" / "liberoplus" / "task_classification.json"
+NUM_BUCKETS = 13  # nominal + the 12 buckets of the packaged carve spec
+
+
+def _variant(tmp_path: Path, edit: dict, name: str = "variant.yaml") -> Path:
+    """A copy of the smoke config with ``edit`` deep-merged in; relative paths rewritten to stay valid."""
+    data = yaml.safe_load(SMOKE.read_text())
+    root = SMOKE.parent
+
+    def absolute(value: str) -> str:
+        return str((root / value).resolve())
+
+    data["render"]["base"] = absolute(data["render"]["base"])
+    data["render"]["settings"]["cameras"]["carve"] = absolute(data["render"]["settings"]["cameras"]["carve"])
+    data["eval"]["base"] = absolute(data["eval"]["base"])
+    for key in ("reference", "control", "method"):
+        data["train"][key] = absolute(data["train"][key])
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(deep_merge(data, edit)))
+    return path
+
+
+@pytest.mark.parametrize("path", [SMOKE, FULL])
+def test_shipped_configs_load_and_plan_every_bucket(path):
+    config = load_experiment(path, str(OFFICIAL_TASKS))
+    settings = experiment.eval_settings(config, "x.ckpt", "0")
+    buckets = settings["eval"]["buckets"]
+    assert len(buckets) == NUM_BUCKETS and buckets[0] == "nominal" and "c2_azimuth/extrap" in buckets
+    assert settings["eval"]["tasks"] == config.render["settings"]["tasks"]
+    # the evaluation buckets come from the same carve file the render trains from
+    assert settings["eval"]["carve"] == config.render["settings"]["cameras"]["carve"]
+    assert config.train["reference_steps"] % config.train["checkpoint_every"] == 0
+
+
+def test_deep_merge_replaces_leaves_and_keeps_siblings():
+    base = {"a": {"b": 1, "c": [1, 2]}, "d": 3}
+    assert deep_merge(base, {"a": {"c": [9]}, "e": 4}) == {"a": {"b": 1, "c": [9]}, "d": 3, "e": 4}
+    assert base == {"a": {"b": 1, "c": [1, 2]}, "d": 3}
+
+
+@pytest.mark.parametrize("edit, message", [
+    ({"train": {"checkpoint_every": 3}}, "must divide train.reference_steps"),
+    ({"train": {"batch_size": 0}}, "train.batch_size must be an integer >= 1"),
+    ({"train": {"epochs": 3}}, "unknown key(s) ['epochs']"),
+    ({"eval": {"settings": {"tasks": ["Stack"]}}}, "eval.settings.tasks"),
+    ({"render": {"base": "/nonexistent/render.yaml"}}, "render.base: no file"),
+    ({"surprise": 1}, "unknown key(s) ['surprise']"),
+])
+def test_bad_configs_are_refused_with_the_key(tmp_path, edit, message):
+    with pytest.raises(ExperimentError, match=None) as info:
+        load_experiment(_variant(tmp_path, edit), str(OFFICIAL_TASKS))
+    assert message in str(info.value)
+
+
+def test_arms_that_differ_beyond_lambda_are_refused(tmp_path):
+    wrong = REPO / "configs" / "wrong_coordinate.yaml"
+    with pytest.raises(ExperimentError, match="differ in model.lambda_cv only"):
+        load_experiment(_variant(tmp_path, {"train": {"method": str(wrong)}}), str(OFFICIAL_TASKS))
+
+
+def test_official_buckets_without_the_task_list_are_refused_before_training(tmp_path):
+    config = load_experiment(_variant(tmp_path, {}), None)
+    with pytest.raises(ExperimentError, match="--official-tasks"):
+        experiment.eval_settings(config, "x.ckpt", "0")
+    with pytest.raises(ExperimentError, match="does not exist"):
+        load_experiment(_variant(tmp_path, {}), str(tmp_path / "missing.json"))
+
+
+def test_a_stage_runs_once_then_skips_and_refuses_changed_settings(tmp_path):
+    calls = []
+
+    def body(stage_dir: Path) -> dict:
+        calls.append(stage_dir)
+        return {"value": 1}
+
+    timings: dict = {}
+    first = run_stage(tmp_path, "compare", {"seed": 0}, body, timings)
+    assert calls == [tmp_path / "compare"] and first["outputs"] == {"value": 1} and not timings["compare"]["skipped"]
+    again = run_stage(tmp_path, "compare", {"seed": 0}, body, timings)
+    assert len(calls) == 1 and again == first and timings["compare"]["skipped"]
+    with pytest.raises(ExperimentError, match=r"stage 'compare'.*seed: 0 -> 1.*guard, report"):
+        run_stage(tmp_path, "compare", {"seed": 1}, body, timings)
+    assert len(calls) == 1
+
+
+def test_a_started_stage_with_other_settings_is_refused(tmp_path):
+    (tmp_path / "render").mkdir()
+    (tmp_path / "render" / "settings.json").write_text(json.dumps({"stage": "render", "settings": {"n": 1}}))
+    assert check_stage(tmp_path, "render", {"n": 1}) is False  # started, same settings: resume
+    with pytest.raises(ExperimentError, match="stage 'render' .* started with other settings"):
+        check_stage(tmp_path, "render", {"n": 2})
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_smoke_experiment_writes_a_complete_report_and_a_rerun_skips_every_stage(tmp_path, capsys):
+    out = tmp_path / "exp"
+    argv = ["run", str(SMOKE), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]
+    assert experiment.main(argv) == 0
+    first = capsys.readouterr().out
+    for stage in STAGES:
+        done = json.loads((out / stage / "done.json").read_text())
+        assert done["stage"] == stage and done["seconds"] >= 0
+        assert f"] {stage}: finished in" in first
+
+    config = yaml.safe_load(SMOKE.read_text())
+    # the reference and both arms end at their step budget; the arms start from the reference's weights
+    for stage, steps in (("reference", config["train"]["reference_steps"]), ("control", config["train"]["arm_steps"]),
+                         ("method", config["train"]["arm_steps"])):
+        ckpt = torch.load(out / stage / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+        assert ckpt["global_step"] == steps
+        assert ckpt["hyper_parameters"]["single_view"] is (stage == "reference")
+    control_hp = torch.load(out / "control" / "checkpoints" / "last.ckpt", weights_only=False)["hyper_parameters"]
+    method_hp = torch.load(out / "method" / "checkpoints" / "last.ckpt", weights_only=False)["hyper_parameters"]
+    assert control_hp["lambda_cv"] == 0.0 and method_hp["lambda_cv"] == 2.0
+    assert control_hp["init_weights"] == method_hp["init_weights"] == str(out / "reference" / "checkpoints" /
+                                                                          "last.ckpt")
+
+    # both arms evaluated on identical cells with identical seeds (paired)
+    cells = {}
+    for arm in ("control", "method"):
+        lines = (out / f"eval_{arm}" / "run" / "episodes.jsonl").read_text().splitlines()
+        records = [json.loads(line) for line in lines]
+        cells[arm] = sorted((r["task_id"], r["trial"], r["seed"], r["bucket"]) for r in records)
+        assert len({r["bucket"] for r in records}) == NUM_BUCKETS
+    assert cells["control"] == cells["method"]
+
+    comparison = json.loads((out / "compare" / "comparison.json").read_text())
+    assert len(comparison["rows"]) == NUM_BUCKETS
+    for name in ("table.md", "table.csv", "forest.png", "comparison.json"):
+        assert (out / "compare" / name).stat().st_size > 0
+    assert (out / "guard" / "guard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    report = (out / "report.md").read_text()
+    for needle in ("git commit (when this report was written):", "## Wall time per stage", "| reference |",
+                   "in-distribution preservation", "C2 azimuth", "compare/forest.png", "guard/guard.png",
+                   "scvc experiment run", "## Guard at the final validation", "invariant disagreement: action"):
+        assert needle in report, needle
+    for link in ("compare/forest.png", "guard/guard.png", "eval_control/run/summary.md"):
+        assert (out / link).is_file()
+
+    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    assert experiment.main(argv) == 0
+    second = capsys.readouterr().out
+    for stage in STAGES:
+        assert f"] {stage}: done (" in second and f"] {stage}: running" not in second
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == mtimes
+
+    # a changed setting of a finished stage is refused, naming the stage
+    changed = _variant(tmp_path, {"eval": {"settings": {"trials": 2}}})
+    assert experiment.main(["run", str(changed), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]) == 2
+    assert "stage 'eval_control'" in capsys.readouterr().err
