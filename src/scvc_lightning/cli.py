@@ -19,7 +19,7 @@ TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "protocol": ("scvc_lightning.protocol.cli", "carve spec, official buckets, leak guard"),
     "eval": ("scvc_lightning.evaluation.cli", "closed-loop bucketed evaluation of a checkpoint"),
     "compare": ("scvc_lightning.evaluation.compare", "paired task bootstrap of two evaluation runs"),
-    "report": ("scvc_lightning.report.cli", "guard dashboard and ghosting figure"),
+    "report": ("scvc_lightning.report.cli", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
     "verify": ("scvc_lightning.verify.cli", "runnable checks of the paper's claims"),
     "bench": ("scvc_lightning.bench", "performance benchmarks"),
     "experiment": ("scvc_lightning.experiment", "the held-out viewpoint experiment end to end"),
