@@ -1,32 +1,102 @@
+"""EDM preconditioning, schedules and sigma layout, checked against identities and values worked out by hand."""
+
 import math
 
+import pytest
 import torch
 
 from scvc_lightning import edm
 
-
-def test_preconditioning_matches_karras_table_1():
-    sd = 0.5
-    for s in (0.01, 0.3, 1.0, 7.0, 80.0):
-        sigma = torch.tensor([s], dtype=torch.float64)
-        assert math.isclose(edm.c_skip(sigma, sd).item(), sd**2 / (s**2 + sd**2), rel_tol=1e-12)
-        assert math.isclose(edm.c_out(sigma, sd).item(), s * sd / math.sqrt(s**2 + sd**2), rel_tol=1e-12)
-        assert math.isclose(edm.c_in(sigma, sd).item(), 1 / math.sqrt(s**2 + sd**2), rel_tol=1e-12)
-        assert math.isclose(edm.c_noise(sigma).item(), math.log(s) / 4, rel_tol=1e-12)
-        assert math.isclose(edm.loss_weight(sigma, sd).item(), (s**2 + sd**2) / (s * sd) ** 2, rel_tol=1e-12)
+SD = 0.5
 
 
-def test_weighted_error_of_preconditioned_output_is_unit_scale():
-    # lambda(sigma) c_out(sigma)^2 = 1: the EDM weight makes the raw network's effective target unit-weighted.
-    sigma = torch.logspace(-2, 2, 9, dtype=torch.float64)
-    assert torch.allclose(edm.loss_weight(sigma, 0.5) * edm.c_out(sigma, 0.5) ** 2, torch.ones_like(sigma))
+def test_preconditioning_identities_hold_at_every_sigma():
+    sigma = torch.logspace(-3, 3, 25, dtype=torch.float64)
+    c_skip, c_out, c_in = edm.c_skip(sigma, SD), edm.c_out(sigma, SD), edm.c_in(sigma, SD)
+    # D = c_skip x + c_out F is unbiased for unit-variance F: c_skip + c_out^2 / sd^2 = 1 (Karras et al. App. B.6)
+    torch.testing.assert_close(c_skip + c_out**2 / SD**2, torch.ones_like(sigma), rtol=0, atol=1e-12)
+    # the weight makes the raw network's effective target unit-weighted: w(sigma) c_out^2 = 1
+    torch.testing.assert_close(edm.loss_weight(sigma, SD) * c_out**2, torch.ones_like(sigma), rtol=0, atol=1e-12)
+    # the network input has unit variance for data of std sd: c_in^2 (sigma^2 + sd^2) = 1
+    torch.testing.assert_close(c_in**2 * (sigma**2 + SD**2), torch.ones_like(sigma), rtol=0, atol=1e-12)
+    # limits: identity at sigma -> 0, pure prediction at sigma -> inf
+    assert edm.c_skip(torch.tensor(1e-9), SD) == pytest.approx(1.0) and edm.c_out(torch.tensor(1e9), SD) == pytest.approx(SD)
 
 
-def test_log_normal_sigma_moments():
-    sigma = edm.sample_sigma(200_000, p_mean=-1.2, p_std=1.2, generator=torch.Generator().manual_seed(0))
-    log = sigma.log()
-    assert abs(log.mean().item() + 1.2) < 0.01
-    assert abs(log.std().item() - 1.2) < 0.01
+def test_preconditioning_values_worked_by_hand():
+    # sigma = sd: c_skip = 1/2, c_out = sd / sqrt(2), c_in = 1 / (sd sqrt(2)), w = 2 / sd^2
+    s = torch.tensor([SD], dtype=torch.float64)
+    assert edm.c_skip(s, SD).item() == pytest.approx(0.5, abs=1e-15)
+    assert edm.c_out(s, SD).item() == pytest.approx(0.5 / math.sqrt(2), abs=1e-15)
+    assert edm.c_in(s, SD).item() == pytest.approx(math.sqrt(2), abs=1e-15)
+    assert edm.loss_weight(s, SD).item() == pytest.approx(8.0, abs=1e-12)
+    # sigma = 1.5 = 3 sd: c_skip = 1/10, c_in = 1 / sqrt(2.5), c_noise = ln(1.5) / 4
+    s = torch.tensor([1.5], dtype=torch.float64)
+    assert edm.c_skip(s, SD).item() == pytest.approx(0.1, abs=1e-15)
+    assert edm.c_in(s, SD).item() == pytest.approx(1 / math.sqrt(2.5), abs=1e-15)
+    assert edm.c_noise(s).item() == pytest.approx(0.10136627702704110, abs=1e-15)
+
+
+def test_per_frame_sigma_keeps_clean_frames_at_their_own_level():
+    sigma = torch.tensor([0.1, 80.0])
+    mask = torch.tensor([True, True, False, False])
+    levels = edm.frame_sigma(sigma, mask, 1e-4)
+    torch.testing.assert_close(levels, torch.tensor([[1e-4, 1e-4, 0.1, 0.1], [1e-4, 1e-4, 80.0, 80.0]]))
+    rows = torch.tensor([[True, False, False, False], [True, True, True, False]])  # per-row clean frames
+    torch.testing.assert_close(edm.frame_sigma(sigma, rows, 1e-4),
+                               torch.tensor([[1e-4, 0.1, 0.1, 0.1], [1e-4, 1e-4, 1e-4, 80.0]]))
+
+
+def test_precondition_takes_per_frame_sigma_and_feeds_clean_frames_unscaled():
+    seen = {}
+
+    def raw(x_in, c_noise):
+        seen["x_in"], seen["c_noise"] = x_in, c_noise
+        return torch.zeros_like(x_in)
+
+    x = torch.ones(2, 3, 1, 2, 2)
+    levels = edm.frame_sigma(torch.tensor([0.1, 80.0]), torch.tensor([True, False, False]), 1e-4)
+    out = edm.precondition(raw, x, levels, SD)
+    # the clean frame enters as c_in(1e-4) x at both noise levels; the others at their own c_in
+    assert torch.equal(seen["x_in"][0, 0], seen["x_in"][1, 0])
+    assert seen["x_in"][1, 1, 0, 0, 0].item() == pytest.approx(1 / math.sqrt(80.0**2 + SD**2))
+    assert seen["c_noise"].shape == (2, 3)
+    assert out[1, 2, 0, 0, 0].item() == pytest.approx(SD**2 / (80.0**2 + SD**2))
+
+
+def test_log_normal_schedule_moments_cdf_and_quantiles():
+    schedule = edm.LogNormalSchedule(p_mean=-1.2, p_std=1.2)
+    sigma = schedule.sample(200_000, num_frames=7, generator=torch.Generator().manual_seed(0))
+    assert abs(sigma.log().mean().item() + 1.2) < 0.01 and abs(sigma.log().std().item() - 1.2) < 0.01
+    # the median of a log-normal is exp(p_mean); the 84.13 % quantile exp(p_mean + p_std)
+    assert schedule.quantile(0.5, num_frames=7) == pytest.approx(math.exp(-1.2), rel=1e-9)
+    assert schedule.cdf(math.exp(0.0), num_frames=7) == pytest.approx(0.5 * (1 + math.erf(1 / math.sqrt(2))), rel=1e-9)
+    low, high = schedule.sampling_range(7)
+    assert (sigma < low).float().mean().item() == pytest.approx(0.001, abs=3e-4)
+    assert (sigma > high).float().mean().item() == pytest.approx(0.001, abs=3e-4)
+
+
+def test_hybrid_schedule_is_cosmos_policys_mixture_scaled_by_sqrt_frames():
+    schedule = edm.HybridSchedule()  # 70 % exp(N(ln 4, 1.2^2)), 30 % U(1, 85), times sqrt(T)
+    sigma = schedule.sample(400_000, num_frames=9, generator=torch.Generator().manual_seed(1)) / 3.0  # sqrt(9)
+    uniform = (sigma > 1) & (sigma < 85)
+    # P(1 < s < 85) = 0.3 + 0.7 (Phi((ln 85 - ln 4) / 1.2) - Phi(-ln 4 / 1.2))
+    phi = lambda z: 0.5 * (1 + math.erf(z / math.sqrt(2)))
+    expected = 0.3 + 0.7 * (phi(math.log(85 / 4) / 1.2) - phi(-math.log(4) / 1.2))
+    assert uniform.float().mean().item() == pytest.approx(expected, abs=3e-3)
+    # the CDF of the scaled draw, at 3 x 4: 0.7 Phi(0) + 0.3 (4 - 1) / 84
+    assert schedule.cdf(12.0, num_frames=9) == pytest.approx(0.35 + 0.3 * 3 / 84, rel=1e-9)
+    assert schedule.quantile(schedule.cdf(30.0, num_frames=9), num_frames=9) == pytest.approx(30.0, rel=1e-6)
+    unscaled = edm.HybridSchedule(frame_scaling=False)
+    assert unscaled.quantile(0.4, num_frames=9) * 3 == pytest.approx(schedule.quantile(0.4, num_frames=9), rel=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"p_std": 0}, "p_std"), ({"uniform_fraction": 1.5}, "uniform_fraction"),
+                                           ({"uniform_min": 5, "uniform_max": 2}, "uniform_min"),
+                                           ({"coverage": 1.0}, "coverage")])
+def test_schedules_refuse_bad_constants(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        edm.HybridSchedule(**kwargs)
 
 
 def test_karras_schedule_endpoints_and_monotonicity():
@@ -35,3 +105,5 @@ def test_karras_schedule_endpoints_and_monotonicity():
     assert math.isclose(s[0].item(), 80.0, rel_tol=1e-5) and math.isclose(s[5].item(), 0.002, rel_tol=1e-4)
     assert s[6].item() == 0.0
     assert bool((s[:-1] > s[1:]).all())
+    # rho = 1 is uniform in sigma
+    assert edm.karras_sigmas(4, 1.0, 4.0, rho=1.0).tolist() == pytest.approx([4.0, 3.0, 2.0, 1.0, 0.0])

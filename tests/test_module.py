@@ -83,7 +83,7 @@ class UserNet(nn.Module):
         self.conv = nn.Conv3d(channels, channels, 3, padding=1)
 
     def forward(self, x_sigma, sigma, cond):
-        return self.conv(x_sigma.transpose(1, 2)).transpose(1, 2) / (1 + sigma.view(-1, 1, 1, 1, 1))
+        return self.conv(x_sigma.transpose(1, 2)).transpose(1, 2) / (1 + sigma.reshape(*sigma.shape, 1, 1, 1))
 
 
 def test_an_arbitrary_user_module_plugs_in_unchanged():
@@ -164,3 +164,92 @@ def test_init_weights_copies_weights_and_statistics(tmp_path):
     assert target.frame_shape == source.frame_shape and target.vector_shapes == source.vector_shapes
     with pytest.raises(FileNotFoundError, match="init_weights: no checkpoint"):
         SCVCModule(denoiser=small_denoiser(), init_weights=str(tmp_path / "missing.ckpt"))
+
+
+class Constant(nn.Module):
+    """A denoiser that ignores its input and returns fixed latents (an oracle when they are the targets)."""
+
+    def __init__(self, latents):
+        super().__init__()
+        self.register_buffer("latents", latents)
+        self.scale = nn.Parameter(torch.ones(()))
+
+    def forward(self, x_sigma, sigma, cond):
+        assert sigma.shape == x_sigma.shape[:2]  # per-frame levels
+        return self.latents[: x_sigma.shape[0]] * self.scale
+
+
+def test_rollout_actions_enter_clean_and_are_not_supervised():
+    rec = Recorder(small_denoiser())
+    with torch.no_grad():  # output layers off zero, so every input reaches the prediction
+        for p in rec.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+    module = make_module(denoiser=rec)
+    batch = make_batch(batch_size=6, num_rollout=2)
+    out = module.pair_forward(batch, generator=torch.Generator().manual_seed(0))
+    x_sigma, sigma, cond = rec.calls[0]
+    action = [f.index for f in module.block_spec.frames if f.source == "action"][0]
+    assert cond.conditioning_mask.shape == (10, 7)
+    assert cond.conditioning_mask[4:6, action].all() and not cond.conditioning_mask[:4, action].any()
+    assert torch.equal(x_sigma[4:6, action], out["target_0"][4:6, action])  # fed clean ...
+    assert torch.allclose(sigma[4:6, action], torch.tensor(module.sigma_conditioning))  # ... at its own level
+    # ... and not a target: the prediction keeps the clean chunk, so the row's action error is zero ...
+    assert torch.equal(out["denoised_0"][4:6, action], out["target_0"][4:6, action])
+    # ... while the chunk is an input: other actions change what the row predicts for its other frames
+    other = dict(batch)
+    other[S.ACTIONS] = batch[S.ACTIONS].clone()
+    other[S.ACTIONS][4:6] += 1.0
+    changed = module.pair_forward(other, generator=torch.Generator().manual_seed(0))
+    assert not torch.allclose(changed["terms"].supervised[4:6], out["terms"].supervised[4:6])
+    assert torch.equal(changed["terms"].supervised[:4], out["terms"].supervised[:4])
+    supervised = make_module(denoiser=small_denoiser(), rollout_actions="supervised")
+    assert supervised.pair_forward(batch, generator=torch.Generator().manual_seed(0))["terms"].supervised.shape == (6,)
+
+
+def test_validation_action_metric_is_zero_for_an_oracle_and_one_for_the_mean_predictor():
+    batch = make_batch(batch_size=6, num_rollout=2)
+    stats = make_stats()
+    stats[S.ACTIONS]["mean"] = [0.25] * 7
+    probe = make_module()
+    probe.set_normalization(stats)
+    asm = probe.assembler(batch)
+    rows = torch.arange(6)
+    views = torch.cat([torch.zeros(6, dtype=torch.long), torch.ones(4, dtype=torch.long)])
+    truth = asm.assemble(batch, views, torch.cat([rows, rows[:4]]))  # nominal rows, then the pairs' perturbed views
+    oracle = make_module(denoiser=Constant(truth))
+    oracle.set_normalization(stats)
+    errors = oracle.sampled_action_errors(batch, torch.Generator().manual_seed(0))
+    assert errors["nominal"].shape == (6,) and errors["perturbed"].shape == (4,)
+    assert float(errors["nominal"].abs().max()) < 1e-5 and float(errors["perturbed"].abs().max()) < 1e-5
+    mean_latents = truth.clone()
+    action = [f.index for f in probe.block_spec.frames if f.source == "action"][0]
+    mean_latents[:, action] = probe.normalizer.normalize(S.ACTIONS, torch.full((1, 7), 0.25)).mean()
+    mean_model = make_module(denoiser=Constant(mean_latents))
+    mean_model.set_normalization(stats)
+    errors = mean_model.sampled_action_errors(batch, torch.Generator().manual_seed(0))
+    manual = (batch[S.ACTIONS] - 0.25).abs().flatten(1).mean(1)
+    torch.testing.assert_close(errors["nominal"], manual, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(errors["nominal_mean"], manual, rtol=1e-6, atol=1e-6)
+
+
+def test_sigma_data_reaches_the_preconditioner_and_a_mismatch_is_refused():
+    module = SCVCModule(sigma_data=0.3)
+    assert module.denoiser.sigma_data == 0.3 and module.objective.sigma_data == 0.3
+    with pytest.raises(ValueError, match=r"sigma_data=0.5 but model.sigma_data=0.3"):
+        SCVCModule(denoiser=small_denoiser(), sigma_data=0.3)
+
+
+def test_sampler_range_comes_from_the_schedule_and_travels_in_the_checkpoint():
+    from scvc_lightning.edm import HybridSchedule, LogNormalSchedule
+
+    module = make_module()
+    assert (module.sample_sigma_min, module.sample_sigma_max) == HybridSchedule().sampling_range(7)
+    edm_module = make_module(noise_schedule=LogNormalSchedule(), sampler="euler")
+    low, high = LogNormalSchedule().sampling_range(7)
+    assert (edm_module.sample_sigma_min, edm_module.sample_sigma_max) == (low, high)
+    checkpoint = {}
+    edm_module.on_save_checkpoint(checkpoint)
+    module.on_load_checkpoint(checkpoint)  # a module built with another schedule samples what was trained
+    assert (module.sample_sigma_min, module.sample_sigma_max) == (low, high)
+    with pytest.raises(ValueError, match="sample_sigma_min < sample_sigma_max"):
+        make_module(sample_sigma_min=5.0, sample_sigma_max=1.0)

@@ -12,7 +12,7 @@ SD = 0.5
 
 def gaussian_denoiser(x_sigma, sigma, cond):
     """The exact x0 estimator for zero-mean Gaussian data of std SD: E[x0 | x_sigma] = x_sigma SD^2/(sigma^2+SD^2)."""
-    s = sigma.view(-1, 1, 1, 1, 1)
+    s = sigma.reshape(*sigma.shape, 1, 1, 1)  # per-frame levels (B, T)
     return x_sigma * SD**2 / (s**2 + SD**2)
 
 

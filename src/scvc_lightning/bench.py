@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime as dt
 import io
 import os
@@ -240,22 +241,24 @@ def _branch_inputs(device: torch.device, batch_size: int):
 def make_branch_pass(module, x_sigma, sigma, clean, cond, batched: bool) -> Callable[[], None]:
     """Forward + backward of both branches, in one call of 2B rows or two calls of B rows."""
     from scvc_lightning.denoisers.base import Conditioning
+    from scvc_lightning.sampling import denoise
 
     half = x_sigma.shape[0] // 2
 
     def cond_rows(sl: slice) -> Conditioning:
-        return Conditioning(frame_roles=cond.frame_roles, conditioning_mask=cond.conditioning_mask,
-                            text=None if cond.text is None else cond.text[sl], text_embeddings=None)
+        return dataclasses.replace(cond, text=None if cond.text is None else cond.text[sl], text_embeddings=None)
 
     def run() -> None:
         module.zero_grad(set_to_none=True)
         if batched:
-            out = module._denoise(x_sigma, sigma, clean, cond)
+            out = denoise(module.denoiser, x_sigma, sigma, clean, cond, module.sigma_conditioning)
             loss = ((out - clean) ** 2).mean()
         else:
             first, second = slice(0, half), slice(half, 2 * half)
-            out_0 = module._denoise(x_sigma[first], sigma[first], clean[first], cond_rows(first))
-            out_p = module._denoise(x_sigma[second], sigma[second], clean[second], cond_rows(second))
+            out_0 = denoise(module.denoiser, x_sigma[first], sigma[first], clean[first], cond_rows(first),
+                            module.sigma_conditioning)
+            out_p = denoise(module.denoiser, x_sigma[second], sigma[second], clean[second], cond_rows(second),
+                            module.sigma_conditioning)
             loss = 0.5 * (((out_0 - clean[first]) ** 2).mean() + ((out_p - clean[second]) ** 2).mean())
         loss.backward()
 

@@ -11,7 +11,9 @@ user sets. Averaging the consistency sum over the invariant elements alone would
 (supervised elements / invariant elements).
 
 Rollout-mode rows (``is_pair`` False) pass single-view: supervised once with the weight of a pair's view average,
-masked out of the consistency term.
+masked out of the consistency term. ``unsupervised`` (B, T) removes further frames of single rows from the
+supervised sum (a rollout row's action chunk, which enters as conditioning); the element count that normalises
+every row stays that of a full row, so a supervised element weighs the same in every row.
 """
 
 from __future__ import annotations
@@ -90,6 +92,7 @@ def selective_consistency_loss(
     sigma_data: float,
     sigma_p: torch.Tensor | None = None,
     is_pair: torch.Tensor | None = None,
+    unsupervised: torch.Tensor | None = None,
 ) -> ConsistencyTerms:
     """Eq. (1) per sample.
 
@@ -103,6 +106,8 @@ def selective_consistency_loss(
         consistency_mask: (T,) bool, frames under the consistency term (the invariant block by default).
         lambda_cv: the consistency weight at this step.
         is_pair: (B,) bool, False for single-view (rollout) rows. Default: all pairs.
+        unsupervised: (B, T) bool, frames of single-view rows left out of the supervised term (e.g. a rollout
+            row's action frame, fed as a clean input). Pair rows must have none.
     """
     if denoised_0.shape != target_0.shape or denoised_p.shape != target_p.shape or denoised_0.shape != target_p.shape:
         raise ValueError(
@@ -127,6 +132,14 @@ def selective_consistency_loss(
     if num_supervised == 0:
         raise ValueError("no supervised frame: every frame is conditioning")
     sup = _frame_mask(supervised_mask, denoised_0)
+    if unsupervised is not None:
+        if unsupervised.shape != (batch, num_frames) or unsupervised.dtype != torch.bool:
+            raise ValueError(f"unsupervised must be a bool tensor of shape ({batch}, {num_frames}), got "
+                             f"{unsupervised.dtype} {tuple(unsupervised.shape)}")
+        if bool((unsupervised.any(1) & is_pair.to(unsupervised.device)).any()):
+            raise ValueError("unsupervised removes frames of a pair row; it applies to single-view rows only")
+        keep = (~unsupervised).to(denoised_0.dtype).reshape(batch, num_frames, *([1] * (denoised_0.dim() - 2)))
+        sup = sup * keep
     cons = _frame_mask(consistency_mask, denoised_0)
     reduce_dims = tuple(range(1, denoised_0.dim()))
 
@@ -184,7 +197,9 @@ class SelectiveConsistency(nn.Module):
             which ghosts the covariant block by Proposition 2).
         noise: "shared" (one (sigma, n) per pair for both branches, Proposition 3) or "independent".
         pairing: "matched" (same-state pairs) or "derangement" (the shuffled-state control).
-        sigma_data, p_mean, p_std: EDM constants (Karras et al. 2022 defaults).
+        sigma_data: EDM's data standard deviation (the loss weight w(sigma)).
+        noise_schedule: draws the per-pair training sigma (default: EDM's log-normal,
+            :class:`~scvc_lightning.edm.LogNormalSchedule`; Cosmos Policy's is :class:`~scvc_lightning.edm.HybridSchedule`).
     """
 
     def __init__(
@@ -196,8 +211,7 @@ class SelectiveConsistency(nn.Module):
         noise: Literal["shared", "independent"] = "shared",
         pairing: Literal["matched", "derangement"] = "matched",
         sigma_data: float = 0.5,
-        p_mean: float = -1.2,
-        p_std: float = 1.2,
+        noise_schedule: edm.NoiseSchedule | None = None,
     ) -> None:
         super().__init__()
         if not (isinstance(lambda_cv, (int, float)) and math.isfinite(lambda_cv) and lambda_cv >= 0):
@@ -217,8 +231,10 @@ class SelectiveConsistency(nn.Module):
         self.noise = noise
         self.pairing = pairing
         self.sigma_data = float(sigma_data)
-        self.p_mean = float(p_mean)
-        self.p_std = float(p_std)
+        self.noise_schedule = noise_schedule if noise_schedule is not None else edm.LogNormalSchedule()
+        if not isinstance(self.noise_schedule, edm.NoiseSchedule):
+            raise TypeError(f"noise_schedule must implement scvc_lightning.edm.NoiseSchedule (sample, cdf, "
+                            f"sampling_range), got {type(self.noise_schedule).__name__}")
         roles = (FrameRole.INVARIANT, FrameRole.COVARIANT) if frames == "invariant_and_covariant" else (FrameRole.INVARIANT,)
         self.register_buffer("supervised_mask", self.block_spec.mask((FrameRole.INVARIANT, FrameRole.COVARIANT)), persistent=False)
         self.register_buffer("consistency_mask", self.block_spec.mask(roles), persistent=False)
@@ -231,10 +247,10 @@ class SelectiveConsistency(nn.Module):
 
     def draw_noise(self, target_0: torch.Tensor, generator: torch.Generator | None = None) -> NoiseDraw:
         """One (sigma, n) per pair; with ``noise="independent"`` a second, independent draw for the perturbed branch."""
-        batch, device = target_0.shape[0], target_0.device
+        batch, num_frames, device = target_0.shape[0], target_0.shape[1], target_0.device
 
         def one():
-            sigma = edm.sample_sigma(batch, self.p_mean, self.p_std, generator=generator, device=device)
+            sigma = self.noise_schedule.sample(batch, num_frames=num_frames, generator=generator, device=device)
             noise = torch.randn(target_0.shape, generator=generator, device=device, dtype=target_0.dtype)
             return sigma.to(target_0.dtype), noise
 
@@ -273,14 +289,16 @@ class SelectiveConsistency(nn.Module):
         *,
         step: int = 0,
         total_steps: int | None = None,
+        unsupervised: torch.Tensor | None = None,
     ) -> ConsistencyTerms:
         return selective_consistency_loss(
             denoised_0, target_0, denoised_p, target_p, sigma_0,
             supervised_mask=self.supervised_mask, consistency_mask=self.consistency_mask,
             lambda_cv=self.lambda_at(step, total_steps), sigma_data=self.sigma_data,
-            sigma_p=sigma_p, is_pair=is_pair,
+            sigma_p=sigma_p, is_pair=is_pair, unsupervised=unsupervised,
         )
 
     def extra_repr(self) -> str:
         return (f"lambda_cv={self.lambda_cv}, ramp_fraction={self.ramp_fraction}, frames={self.frames!r}, "
-                f"noise={self.noise!r}, pairing={self.pairing!r}, sigma_data={self.sigma_data}")
+                f"noise={self.noise!r}, pairing={self.pairing!r}, sigma_data={self.sigma_data}, "
+                f"noise_schedule={self.noise_schedule!r}")

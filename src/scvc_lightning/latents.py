@@ -85,11 +85,14 @@ class VectorNormalizer:
     """Min-max normalisation of each vector key to [-1, 1], per feature (last dim), from training-shard statistics.
 
     A feature with max == min maps to 0. Stored in checkpoints as plain lists (loads with ``weights_only=True``).
+    The per-feature training ``mean`` is kept when the statistics have it (the mean-action predictor that
+    ``val/action_mae_vs_mean`` compares against).
     """
 
     def __init__(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         self.low: dict[str, torch.Tensor] = {}
         self.high: dict[str, torch.Tensor] = {}
+        self.mean: dict[str, torch.Tensor] = {}
         for key in schema.VECTOR_KEYS:
             if key not in stats:
                 raise ValueError(
@@ -101,9 +104,20 @@ class VectorNormalizer:
             if low.shape != high.shape or not bool(torch.isfinite(low).all() & torch.isfinite(high).all()):
                 raise ValueError(f"statistics of {key!r} must be finite min/max of one shape, got {low} / {high}")
             self.low[key], self.high[key] = low, high
+            if stats[key].get("mean") is not None:
+                self.mean[key] = torch.as_tensor(np.asarray(stats[key]["mean"], dtype=np.float32)).flatten()
 
     def to_dict(self) -> dict[str, dict[str, list[float]]]:
-        return {k: {"min": self.low[k].tolist(), "max": self.high[k].tolist()} for k in self.low}
+        out = {k: {"min": self.low[k].tolist(), "max": self.high[k].tolist()} for k in self.low}
+        for k, mean in self.mean.items():
+            out[k]["mean"] = mean.tolist()
+        return out
+
+    def differs_from(self, stats: Mapping[str, Mapping[str, Any]], rtol: float = 1e-6) -> list[str]:
+        """The vector keys whose min/max in ``stats`` differ from this normaliser's."""
+        other = VectorNormalizer(stats)
+        return [k for k in self.low if not (torch.allclose(self.low[k], other.low[k], rtol=rtol)
+                                            and torch.allclose(self.high[k], other.high[k], rtol=rtol))]
 
     def _span(self, key: str, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         low = self.low[key].to(like.device, like.dtype)

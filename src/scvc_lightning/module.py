@@ -16,29 +16,36 @@ import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import nn
 
+from torchmetrics import MeanMetric
+
 from scvc_lightning import guard
-from scvc_lightning.blocks import BlockSpec
+from scvc_lightning.blocks import SOURCES, BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, check_invariant_targets
 from scvc_lightning.data import schema
 from scvc_lightning.denoisers.base import Conditioning
 from scvc_lightning.denoisers.reference import ReferenceDenoiser
+from scvc_lightning.edm import HybridSchedule, NoiseSchedule
 from scvc_lightning.latents import LatentAssembler, SpaceToDepthCodec, VectorNormalizer
-from scvc_lightning.sampling import replace_frames, sample
+from scvc_lightning.sampling import DEFAULT_SIGMA_CONDITIONING, denoise, sample
+from scvc_lightning.seeding import derive_seed
 
 CHECKPOINT_KEY = "scvc"
+# validation action metric accumulators: sampled-chunk MAE and the mean-action predictor's, per view
+ACTION_METRICS = ("nominal", "nominal_mean", "perturbed", "perturbed_mean")
 
 
 class NonFiniteError(FloatingPointError):
     """A NaN or inf in a batch or in the loss; the message names the step and the sample keys."""
 
 
-def _unsaved_arguments(**modules: nn.Module | None) -> list[str]:
+def _unsaved_arguments(**components: Any) -> list[str]:
     """Constructor arguments to keep out of ``hparams``.
 
-    Under LightningCLI the hyperparameters are the parsed config (``class_path`` / ``init_args`` of the denoiser
-    and codec), which lets ``load_from_checkpoint`` rebuild any architecture from a ``weights_only`` checkpoint.
-    Built in Python, a denoiser or codec is a live module: it stays out (its weights are in the state dict), and
-    loading then needs it passed again (``load_for_inference(path, denoiser=...)``)."""
+    Under LightningCLI the hyperparameters are the parsed config (``class_path`` / ``init_args`` of the denoiser,
+    codec and noise schedule), which lets ``load_from_checkpoint`` rebuild any architecture from a
+    ``weights_only`` checkpoint. Built in Python, a component is a live object: it stays out (a module's weights
+    are in the state dict, the sampler range in the checkpoint's ``scvc`` entry), and loading then needs it passed
+    again (``load_for_inference(path, denoiser=...)``)."""
     try:
         from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 
@@ -47,7 +54,7 @@ def _unsaved_arguments(**modules: nn.Module | None) -> list[str]:
         from_cli = False
     unsaved = ["optimizer", "scheduler"]  # callables; the optimizer state is in the checkpoint anyway
     if not from_cli:
-        unsaved += [name for name, value in modules.items() if isinstance(value, nn.Module)]
+        unsaved += [name for name, value in components.items() if value is not None]
     return unsaved
 
 
@@ -64,11 +71,28 @@ class SCVCModule(L.LightningModule):
         codec: the image frame codec (default: space-to-depth with factor 8, no weights).
         lambda_cv, ramp_fraction, frames, noise, pairing: the objective (see :class:`SelectiveConsistency`);
             ``lambda_cv: 0.0`` is the camera-augmented control.
-        sigma_data, p_mean, p_std: EDM constants.
+        sigma_data: EDM's data standard deviation: the loss weight and the default denoiser's preconditioner (a
+            given denoiser with another ``sigma_data`` is refused).
+        noise_schedule: the training noise levels (default :class:`~scvc_lightning.edm.HybridSchedule`, Cosmos
+            Policy's; :class:`~scvc_lightning.edm.LogNormalSchedule` is EDM's). The sampler covers the same range.
+        sigma_conditioning: the noise level the clean conditioning frames are given (Cosmos-Predict2: 1e-4).
+        sample_sigma_min, sample_sigma_max: the sampler's range; None takes it from ``noise_schedule``
+            (:meth:`~scvc_lightning.edm.NoiseSchedule.sampling_range`).
+        rollout_actions: ``"conditioning"`` (default, Cosmos Policy): a rollout row's action chunk enters as a
+            clean input and is not supervised, so the policy never imitates the noise injected into rollouts; its
+            future frames and value are still trained. ``"supervised"``: rollout actions are targets like demos'.
         optimizer, scheduler: LightningCLI callables (``class_path`` / ``init_args``); no optimizer gives AdamW
             (lr 3e-4, weight decay 0.01).
         check_invariant_targets: assert bitwise-identical invariant targets across a pair's branches every step.
-        num_sample_steps: steps of the deterministic sampler used by ``predict``.
+            With :class:`PairDataModule` batches this holds by construction for every shipped layout (a pair
+            stores its action chunk, proprio and value once, and the wrist image once for both slots); it guards
+            data modules that build the two branches separately.
+        num_sample_steps: steps of the deterministic sampler used by ``predict``, the policy and the validation
+            action metric.
+        sampler: ``"heun"`` (EDM's Algorithm 1, two evaluations per step but the last) or ``"euler"`` (one).
+        val_action_batches: held-out batches on which each validation samples action chunks and logs
+            ``val/action_mae`` (nominal view), ``val/action_mae_perturbed`` (the held-out camera of each pair) and
+            their ratios to the training mean-action predictor (``..._vs_mean``); 0 turns it off, None uses all.
         noise_seed: seeds the per-step noise generator (with the global step and rank), so a resumed run draws
             the same noise. (Named apart from the data module's ``seed``: LightningCLI merges both into one
             hyperparameter namespace.)
@@ -76,7 +100,8 @@ class SCVCModule(L.LightningModule):
             reference policy that the control and the method start from (paper Sec. V-C).
         init_weights: a checkpoint (``scvc fit`` output) whose weights (its ``state_dict``: the EMA average when
             the run used EMA) and normalisation statistics initialise this module, as the paper's arms start from one
-            base checkpoint. Ignored when resuming with ``--ckpt_path``, which restores everything.
+            base checkpoint. The checkpoint's statistics are kept (the weights were trained in those units), with a
+            warning when the training shards' own differ. Ignored when resuming with ``--ckpt_path``.
     """
 
     def __init__(
@@ -90,33 +115,66 @@ class SCVCModule(L.LightningModule):
         noise: Literal["shared", "independent"] = "shared",
         pairing: Literal["matched", "derangement"] = "matched",
         sigma_data: float = 0.5,
-        p_mean: float = -1.2,
-        p_std: float = 1.2,
+        noise_schedule: NoiseSchedule | None = None,
+        sigma_conditioning: float = DEFAULT_SIGMA_CONDITIONING,
+        sample_sigma_min: float | None = None,
+        sample_sigma_max: float | None = None,
+        rollout_actions: Literal["conditioning", "supervised"] = "conditioning",
         optimizer: OptimizerCallable | None = None,
         scheduler: LRSchedulerCallable | None = None,
         check_invariant_targets: bool = True,
         num_sample_steps: int = 8,
+        sampler: Literal["heun", "euler"] = "heun",
+        val_action_batches: int | None = None,
         noise_seed: int = 0,
         single_view: bool = False,
         init_weights: str | None = None,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=_unsaved_arguments(denoiser=denoiser, codec=codec))
+        self.save_hyperparameters(ignore=_unsaved_arguments(denoiser=denoiser, codec=codec,
+                                                            noise_schedule=noise_schedule))
+        if rollout_actions not in ("conditioning", "supervised"):
+            raise ValueError(f"rollout_actions must be 'conditioning' or 'supervised', got {rollout_actions!r}")
+        if not sigma_conditioning > 0:
+            raise ValueError(f"sigma_conditioning must be > 0 (c_noise = ln(sigma) / 4), got {sigma_conditioning}")
+        if val_action_batches is not None and val_action_batches < 0:
+            raise ValueError(f"val_action_batches must be >= 0 or None (all), got {val_action_batches}")
         self.block_spec = BlockSpec.coerce(block_spec)
-        self.denoiser = denoiser if denoiser is not None else ReferenceDenoiser(num_frames=self.block_spec.num_frames)
+        if denoiser is None:
+            denoiser = ReferenceDenoiser(num_frames=self.block_spec.num_frames, sigma_data=sigma_data)
+        own = getattr(denoiser, "sigma_data", None)
+        if own is not None and float(own) != float(sigma_data):
+            raise ValueError(f"the denoiser preconditions with sigma_data={own} but model.sigma_data={sigma_data} "
+                             "weights the loss; set both to the same value (model.denoiser.init_args.sigma_data)")
+        self.denoiser = denoiser
         self.codec = codec if codec is not None else SpaceToDepthCodec(8)
+        self.noise_schedule = noise_schedule if noise_schedule is not None else HybridSchedule()
         self.objective = SelectiveConsistency(self.block_spec, lambda_cv, ramp_fraction, frames, noise, pairing,
-                                              sigma_data, p_mean, p_std)
+                                              sigma_data, self.noise_schedule)
+        self.sigma_conditioning = float(sigma_conditioning)
+        low, high = self.noise_schedule.sampling_range(self.block_spec.num_frames)
+        self.sample_sigma_min = float(sample_sigma_min) if sample_sigma_min is not None else low
+        self.sample_sigma_max = float(sample_sigma_max) if sample_sigma_max is not None else high
+        if not 0 < self.sample_sigma_min < self.sample_sigma_max:
+            raise ValueError(f"the sampler range must satisfy 0 < sample_sigma_min < sample_sigma_max, got "
+                             f"[{self.sample_sigma_min}, {self.sample_sigma_max}]")
+        self.rollout_actions = rollout_actions
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.check_targets = check_invariant_targets
         self.num_sample_steps = num_sample_steps
+        if sampler not in ("heun", "euler"):
+            raise ValueError(f"sampler must be 'heun' or 'euler', got {sampler!r}")
+        self.sampler = sampler
+        self.val_action_batches = val_action_batches
         self.noise_seed = noise_seed
         self.normalizer: VectorNormalizer | None = None
         self.frame_shape: tuple[int, int, int] | None = None
         self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
         self._warned_ramp = False
         self.single_view = single_view
+        self.action_metrics = nn.ModuleDict({name: MeanMetric() for name in ACTION_METRICS})
+        self._init_weights_stats: dict | None = None
         if init_weights is not None:
             self.load_initial_weights(init_weights)
 
@@ -128,18 +186,29 @@ class SCVCModule(L.LightningModule):
             raise FileNotFoundError(f"init_weights: no checkpoint at {path!r}")
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         missing, unexpected = self.load_state_dict(checkpoint["state_dict"], strict=False)
+        missing = [k for k in missing if not k.startswith("action_metrics.")]
         if missing or unexpected:
             raise ValueError(f"init_weights {path}: the checkpoint does not match this architecture "
                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
         self.on_load_checkpoint(checkpoint)
+        self._init_weights_stats = {"path": path}
 
     # ---- setup and checkpoint state -----------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
-        if self.normalizer is not None:
-            return
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        if datamodule is not None and hasattr(datamodule, "normalization_stats"):
-            self.set_normalization(datamodule.normalization_stats())
+        stats = datamodule.normalization_stats() if datamodule is not None and hasattr(
+            datamodule, "normalization_stats") else None
+        if self.normalizer is None:
+            if stats is not None:
+                self.set_normalization(stats)
+            return
+        if self._init_weights_stats is not None and stats is not None:
+            changed = self.normalizer.differs_from(stats)
+            if changed:
+                warnings.warn(f"init_weights {self._init_weights_stats['path']}: keeping its normalisation "
+                              f"statistics (the weights were trained in those units), which differ from these "
+                              f"training shards' for {changed}", stacklevel=2)
+            self._init_weights_stats = None
 
     def set_normalization(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         self.normalizer = VectorNormalizer(stats)
@@ -150,6 +219,9 @@ class SCVCModule(L.LightningModule):
             "normalization": None if self.normalizer is None else self.normalizer.to_dict(),
             "frame_shape": None if self.frame_shape is None else list(self.frame_shape),
             "vector_shapes": None if self.vector_shapes is None else {k: list(v) for k, v in self.vector_shapes.items()},
+            "sampler": {"sigma_min": self.sample_sigma_min, "sigma_max": self.sample_sigma_max,
+                        "sigma_conditioning": self.sigma_conditioning, "num_steps": self.num_sample_steps,
+                        "kind": self.sampler},
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -165,6 +237,10 @@ class SCVCModule(L.LightningModule):
             self.frame_shape = tuple(state["frame_shape"])
         if state.get("vector_shapes"):
             self.vector_shapes = {k: tuple(v) for k, v in state["vector_shapes"].items()}
+        sampler = state.get("sampler")
+        if sampler is not None:  # the range the network was trained for, however the module was built
+            self.sample_sigma_min, self.sample_sigma_max = float(sampler["sigma_min"]), float(sampler["sigma_max"])
+            self.sigma_conditioning = float(sampler["sigma_conditioning"])
 
     # ---- latent assembly ----------------------------------------------------------------------------------------
     def assembler(self, batch: Mapping[str, Any]) -> LatentAssembler:
@@ -186,25 +262,38 @@ class SCVCModule(L.LightningModule):
                 )
         return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape)
 
-    def conditioning(self, batch: Mapping[str, Any], rows: torch.Tensor) -> Conditioning:
+    def frame_layout(self) -> tuple[tuple[str, ...], tuple[int, ...]]:
+        """Per frame its kind ("blank", "image", "vector") and the length of the vector tiled into it (else 0)."""
+        kinds, lengths = [], []
+        for f in self.block_spec.frames:
+            kind, key = SOURCES[f.source]
+            kinds.append(kind)
+            shape = (self.vector_shapes or {}).get(key) if kind == "vector" else None
+            lengths.append(math.prod(shape) if shape else (1 if kind == "vector" else 0))
+        return tuple(kinds), tuple(lengths)
+
+    def _action_frame_mask(self) -> torch.Tensor:
+        return torch.tensor([f.source == "action" for f in self.block_spec.frames], device=self.device)
+
+    def conditioning(self, batch: Mapping[str, Any], rows: torch.Tensor,
+                     conditioning_mask: torch.Tensor | None = None) -> Conditioning:
+        """The :class:`Conditioning` of batch ``rows``; ``conditioning_mask`` (len(rows), T) for per-row clean frames."""
         text = batch.get(schema.LANGUAGE)
         emb = batch.get("text_embeddings")
+        kinds, lengths = self.frame_layout()
         return Conditioning(
             frame_roles=self.block_spec.role_ids(self.device),
-            conditioning_mask=self.objective.conditioning_mask,
+            conditioning_mask=self.objective.conditioning_mask if conditioning_mask is None else conditioning_mask,
             text=None if text is None else [text[i] for i in rows.tolist()],
             text_embeddings=None if emb is None else emb[rows],
+            frame_kinds=kinds,
+            vector_lengths=lengths,
         )
-
-    def _denoise(self, x_sigma, sigma, clean, cond):
-        mask = self.objective.conditioning_mask
-        out = self.denoiser(replace_frames(x_sigma, clean, mask), sigma, cond)
-        return replace_frames(out, clean, mask)
 
     def _generators(self, stream: int, index: int) -> tuple[torch.Generator, torch.Generator]:
         """Noise and permutation generators seeded by (seed, stream, index, rank): a resumed run redraws the same."""
         rank = self.global_rank if self._trainer is not None else 0
-        seed = hash((self.noise_seed, stream, int(index), rank)) % (2**63)
+        seed = derive_seed(self.noise_seed, stream, int(index), rank)
         return torch.Generator(device=self.device).manual_seed(seed), torch.Generator().manual_seed(seed)
 
     def _check_finite(self, batch: Mapping[str, Any]) -> None:
@@ -215,6 +304,21 @@ class SCVCModule(L.LightningModule):
                 keys = [batch[schema.KEY][r] for r in rows] if schema.KEY in batch else rows
                 raise NonFiniteError(f"step {self.global_step}: NaN/inf in batch entry {key!r} of samples {keys}")
 
+    def _check_targets(self, batch: Mapping[str, Any], target_0: torch.Tensor, target_pp: torch.Tensor,
+                       pair_rows: torch.Tensor) -> None:
+        """Invariant targets of a pair's two branches must agree. Vector frames and the wrist image are stored once
+        per pair, so with PairDataModule batches this holds by construction; it is checked (on the image-sourced
+        invariant frames, the only ones two branches can disagree on) for data modules that build the views apart."""
+        image_invariant = torch.tensor([f.role is FrameRole.INVARIANT and SOURCES[f.source][0] == "image"
+                                        for f in self.block_spec.frames], device=self.device)
+        if not bool(image_invariant.any()) or not pair_rows.numel():
+            return
+        keys = batch.get(schema.KEY)
+        check_invariant_targets(target_0[pair_rows], target_pp, image_invariant,
+                                torch.ones(pair_rows.numel(), dtype=torch.bool, device=self.device),
+                                keys=None if keys is None else [keys[i] for i in pair_rows.tolist()],
+                                frame_names=[f.name for f in self.block_spec.frames])
+
     # ---- the objective ------------------------------------------------------------------------------------------
     def pair_forward(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
                      total_steps: int | None = None, perm_generator: torch.Generator | None = None) -> dict[str, Any]:
@@ -223,21 +327,22 @@ class SCVCModule(L.LightningModule):
         ``generator`` draws the noise (on the module's device), ``perm_generator`` (CPU) the derangement."""
         self._check_finite(batch)
         asm = self.assembler(batch)
-        is_pair = batch[schema.IS_PAIR].to(self.device).bool()
-        if self.single_view:
-            is_pair = torch.zeros_like(is_pair)
+        is_demo = batch[schema.IS_PAIR].to(self.device).bool()
+        is_pair = torch.zeros_like(is_demo) if self.single_view else is_demo
         batch_size = is_pair.shape[0]
         perm = self.objective.pair_permutation(is_pair, generator=perm_generator)
         pair_rows = is_pair.nonzero().flatten()
         all_rows = torch.arange(batch_size, device=self.device)
         target_0 = asm.assemble(batch, torch.zeros(batch_size, dtype=torch.long), all_rows)  # (B, T, C, H, W)
         target_pp = asm.assemble(batch, torch.ones(pair_rows.numel(), dtype=torch.long), perm[pair_rows])  # (P, ...)
-        if self.check_targets and self.objective.pairing == "matched" and pair_rows.numel():
-            keys = batch.get(schema.KEY)
-            check_invariant_targets(target_0[pair_rows], target_pp, self.objective.invariant_mask,
-                                    torch.ones(pair_rows.numel(), dtype=torch.bool, device=self.device),
-                                    keys=None if keys is None else [keys[i] for i in pair_rows.tolist()],
-                                    frame_names=[f.name for f in self.block_spec.frames])
+        if self.check_targets and self.objective.pairing == "matched":
+            self._check_targets(batch, target_0, target_pp, pair_rows)
+        # a rollout row's action chunk is a clean input, not a target (Cosmos Policy's world-model samples)
+        unsupervised = torch.zeros(batch_size, self.block_spec.num_frames, dtype=torch.bool, device=self.device)
+        if self.rollout_actions == "conditioning":
+            unsupervised = (~is_demo)[:, None] & self._action_frame_mask()[None]
+        cond_0 = self.objective.conditioning_mask[None] | unsupervised  # (B, T)
+        cond_rows = torch.cat([cond_0, cond_0[pair_rows]])  # pair rows are demos: the shared mask
         draw = self.objective.draw_noise(target_0, generator=generator)
         sigma_pp, noise_pp = draw.sigma_p[pair_rows], draw.noise_p[pair_rows]
         x_sigma = torch.cat([target_0 + self.objective_sigma(draw.sigma_0, target_0) * draw.noise_0,
@@ -245,7 +350,8 @@ class SCVCModule(L.LightningModule):
         sigma = torch.cat([draw.sigma_0, sigma_pp])
         rows = torch.cat([all_rows, perm[pair_rows]])
         clean = torch.cat([target_0, target_pp])
-        denoised = self._denoise(x_sigma, sigma, clean, self.conditioning(batch, rows))  # ONE forward, B + P rows
+        cond = self.conditioning(batch, rows, conditioning_mask=cond_rows)
+        denoised = denoise(self.denoiser, x_sigma, sigma, clean, cond, self.sigma_conditioning)  # ONE forward
         denoised_0, denoised_pp = denoised[:batch_size], denoised[batch_size:]
         denoised_p = denoised_0.clone()
         denoised_p[pair_rows] = denoised_pp
@@ -255,7 +361,8 @@ class SCVCModule(L.LightningModule):
         sigma_p[pair_rows] = sigma_pp
         step = int(self.global_step) if self._trainer is not None else 0
         terms = self.objective(denoised_0, target_0, denoised_p, target_p, draw.sigma_0, sigma_p, is_pair,
-                               step=step, total_steps=total_steps)
+                               step=step, total_steps=total_steps,
+                               unsupervised=unsupervised if bool(unsupervised.any()) else None)
         return {"terms": terms, "is_pair": is_pair, "pair_rows": pair_rows, "denoised_0": denoised_0,
                 "denoised_p": denoised_p, "target_0": target_0, "target_p": target_p}
 
@@ -295,7 +402,10 @@ class SCVCModule(L.LightningModule):
         self.log(f"{stage}/pair_fraction", out["is_pair"].float().mean(), **log)
         if stage == "train":
             self.log("train/lambda_cv", terms.lambda_cv, **log)
-        if pr.numel():
+        # The training monitor is the guard ratio of matched, same-noise pairs; under a derangement the branches
+        # show different states and under independent noise different noise, so it would measure something else.
+        comparable = self.objective.pairing == "matched" and self.objective.noise == "shared"
+        if pr.numel() and comparable:
             num, den = guard.guard_sums(out["denoised_0"][pr], out["denoised_p"][pr], out["target_0"][pr],
                                         out["target_p"][pr], self.objective.covariant_mask)
             ratio = guard.pooled_ratio(num.detach(), den)
@@ -307,10 +417,58 @@ class SCVCModule(L.LightningModule):
         return self._shared_step(batch, "train", int(self.global_step))
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
-        return self._shared_step(batch, "val", batch_idx)  # same noise for every validation pass
+        loss = self._shared_step(batch, "val", batch_idx)  # same noise for every validation pass
+        if self.val_action_batches is None or batch_idx < self.val_action_batches:
+            self._update_action_metrics(batch, batch_idx)
+        return loss
 
     def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
         return self._shared_step(batch, "test", batch_idx)
+
+    # ---- the validation action metric -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def sampled_action_errors(self, batch: Mapping[str, Any], generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """Per-row MAE (raw units) of action chunks sampled as the policy samples them, from each row's nominal view
+        and (pair rows) its perturbed view, beside the training mean-action predictor's. Values (N,) per key."""
+        asm = self.assembler(batch)
+        b = batch[schema.ACTIONS].shape[0]
+        rows = torch.arange(b, device=self.device)
+        is_pair = batch[schema.IS_PAIR].to(self.device).bool()
+        pair_rows = rows[is_pair]
+        views = torch.cat([torch.zeros(b, dtype=torch.long), torch.ones(pair_rows.numel(), dtype=torch.long)])
+        all_rows = torch.cat([rows, pair_rows])
+        clean = asm.assemble(batch, views, all_rows)
+        latents = sample(self.denoiser, clean, self.conditioning(batch, all_rows), self.num_sample_steps,
+                         sigma_min=self.sample_sigma_min, sigma_max=self.sample_sigma_max, generator=generator,
+                         sigma_conditioning=self.sigma_conditioning, heun=self.sampler == "heun")
+        truth = batch[schema.ACTIONS].to(self.device).float()[all_rows]  # (N, K, A)
+        predicted = asm.read_vector(latents, "action", tuple(truth.shape[1:]))
+        error = (predicted - truth).abs().flatten(1).mean(1)
+        out = {"nominal": error[:b], "perturbed": error[b:]}
+        mean = self.normalizer.mean.get(schema.ACTIONS)
+        if mean is not None:
+            mean_error = (mean.to(truth)[None, None] - truth).abs().flatten(1).mean(1)
+            out["nominal_mean"], out["perturbed_mean"] = mean_error[:b], mean_error[b:]
+        return out
+
+    def _update_action_metrics(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        generator, _ = self._generators(4, batch_idx)  # fixed per held-out batch: every validation the same noise
+        for name, values in self.sampled_action_errors(batch, generator).items():
+            if values.numel():
+                self.action_metrics[name].update(values)
+
+    def on_validation_epoch_end(self) -> None:
+        metrics = self.action_metrics
+        names = {"nominal": "val/action_mae", "perturbed": "val/action_mae_perturbed"}
+        for view, key in names.items():
+            if metrics[view].update_count == 0:
+                continue
+            value = metrics[view].compute()
+            self.log(key, value, sync_dist=False)
+            if metrics[f"{view}_mean"].update_count:
+                self.log(f"{key}_vs_mean", value / metrics[f"{view}_mean"].compute(), sync_dist=False)
+        for metric in metrics.values():
+            metric.reset()
 
     # ---- inference ------------------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -328,21 +486,24 @@ class SCVCModule(L.LightningModule):
         noise = noise.to(self.device)
         clean = torch.cat([target_0, target_p])
         cond = self.conditioning(batch, torch.cat([rows, rows]))
-        denoised = self._denoise(torch.cat([target_0 + s * noise, target_p + s * noise]),
-                                 torch.cat([sigma, sigma]).to(self.device), clean, cond)
+        denoised = denoise(self.denoiser, torch.cat([target_0 + s * noise, target_p + s * noise]),
+                           torch.cat([sigma, sigma]).to(self.device), clean, cond, self.sigma_conditioning)
         return {"denoised_0": denoised[:b], "denoised_p": denoised[b:], "target_0": target_0, "target_p": target_p,
                 "is_pair": is_pair}
 
     @torch.no_grad()
     def predict_latents(self, batch: Mapping[str, Any], view: int = 0, generator: torch.Generator | None = None,
-                        num_steps: int | None = None) -> torch.Tensor:
-        """Sample the latent sequence given the conditioning frames of ``view``; (B, T, C, H, W)."""
+                        num_steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Sample the latent sequence given the conditioning frames of ``view``; (B, T, C, H, W).
+
+        The initial noise comes from ``generator`` or, per row, from ``noise`` (unit variance, (B, T, C, H, W))."""
         asm = self.assembler(batch)
         b = batch[schema.ACTIONS].shape[0]
         rows = torch.arange(b, device=self.device)
         clean = asm.assemble(batch, torch.full((b,), view, dtype=torch.long), rows)
         return sample(self.denoiser, clean, self.conditioning(batch, rows), num_steps or self.num_sample_steps,
-                      generator=generator)
+                      sigma_min=self.sample_sigma_min, sigma_max=self.sample_sigma_max, generator=generator,
+                      sigma_conditioning=self.sigma_conditioning, noise=noise, heun=self.sampler == "heun")
 
     def decode_outputs(self, batch: Mapping[str, Any], latents: torch.Tensor) -> dict[str, torch.Tensor]:
         """Read the action chunk, future proprio, value and future scene back out of sampled latents."""

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 from pathlib import Path
 
 import lightning as L
 import numpy as np
 import pytest
+import torch
 
 from scvc_lightning.callbacks.bucketed_eval import BucketedEval, bucket_success, rank_cells
 from scvc_lightning.data import schema
@@ -65,16 +67,21 @@ def test_construction_plans_the_paired_cells_and_checks_them():
 
 
 class RecordingEval(BucketedEval):
-    """Counts evaluations and remembers which module was evaluated."""
+    """Counts evaluations and remembers the weights evaluated, beside the EMA average and the raw weights then."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.evaluated: list[tuple[int, object]] = []
+        self.evaluated: list[tuple[int, object, dict, dict, dict]] = []
 
-    def evaluation_module(self, trainer, pl_module):
-        module = super().evaluation_module(trainer, pl_module)
-        self.evaluated.append((trainer.global_step, module))
-        return module
+    @contextlib.contextmanager
+    def evaluation_weights(self, trainer, pl_module):
+        ema = next(c for c in trainer.callbacks if isinstance(c, L.pytorch.callbacks.WeightAveraging))
+        raw = {k: v.clone() for k, v in pl_module.state_dict().items()}
+        average = {k: v.clone() for k, v in ema._average_model.module.state_dict().items()}
+        with super().evaluation_weights(trainer, pl_module) as module:
+            self.evaluated.append((trainer.global_step, module, {k: v.clone() for k, v in module.state_dict().items()},
+                                   average, raw))
+            yield module
 
 
 @pytest.mark.sim
@@ -92,8 +99,11 @@ def test_logs_bucket_success_during_fit(tmp_path):
                         callbacks=[ema, callback], enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, limit_val_batches=0)
     trainer.fit(module, datamodule=PairDataModule(str(shard_dir), batch_size=2, num_workers=0, shuffle_buffer=0))
-    [(step, evaluated)] = callback.evaluated
-    assert step == 1 and evaluated is not module and evaluated is ema._average_model.module  # the EMA weights
+    [(step, evaluated, weights, average, raw)] = callback.evaluated
+    assert step == 1 and evaluated is module
+    assert all(torch.equal(weights[k], average[k]) for k in weights)  # the EMA weights were evaluated ...
+    assert any(not torch.equal(average[k], raw[k]) for k in weights)  # ... and they differ from the raw ones
+    assert all(torch.equal(v, raw[k]) for k, v in module.state_dict().items())  # the raw weights are back
     with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     logged = {k: float(v) for row in rows for k, v in row.items() if v != "" and k.startswith("eval/")}

@@ -28,7 +28,8 @@ ACTION_DIM = 7
 PROPRIO_DIM = 8
 
 
-def write_synthetic_shards(shard_dir: Path, num_train_shards: int = 2, per_shard: int = 4, seed: int = 0) -> None:
+def write_synthetic_shards(shard_dir: Path, num_train_shards: int = 2, per_shard: int = 4, seed: int = 0,
+                           chunk: int = CHUNK) -> None:
     rng = np.random.default_rng(seed)
 
     def image() -> np.ndarray:
@@ -45,7 +46,7 @@ def write_synthetic_shards(shard_dir: Path, num_train_shards: int = 2, per_shard
             samples.append(encode_sample(
                 f"{split}-{episode:04d}", nominal_current=image(), nominal_future=image(), perturbed_current=image(),
                 perturbed_future=image(), proprio=rng.normal(size=PROPRIO_DIM),
-                proprio_future=rng.normal(size=PROPRIO_DIM), actions=rng.uniform(-1, 1, size=(CHUNK, ACTION_DIM)),
+                proprio_future=rng.normal(size=PROPRIO_DIM), actions=rng.uniform(-1, 1, size=(chunk, ACTION_DIM)),
                 value=float(rng.uniform(-1, 1)), meta=meta))
         entry = write_shard_atomic(shard_dir / f"{split}-{j:04d}.tar", samples, split)
         update_index(shard_dir, entry)
@@ -71,12 +72,12 @@ def tiny_fit_config(shard_dir: Path, root: Path, max_steps: int = 2) -> dict:
     }
 
 
-def build_tiny_checkpoint(root: Path) -> Path:
+def build_tiny_checkpoint(root: Path, chunk: int = CHUNK) -> Path:
     """Shards + a 2-step fit with EMA; returns the checkpoint ModelCheckpoint wrote at the last step."""
     from scvc_lightning.cli import lightning_cli
 
     shard_dir = root / "shards"
-    write_synthetic_shards(shard_dir)
+    write_synthetic_shards(shard_dir, chunk=chunk)
     config = root / "fit.yaml"
     config.write_text(yaml.safe_dump(tiny_fit_config(shard_dir, root)))
     cli = lightning_cli(["--config", str(config)], run=False)
@@ -215,3 +216,22 @@ def test_wrist_layout_conditions_on_the_wrist_image():
     policy.reset(0)
     other_wrist = Observation(obs.scene, obs.proprio, obs.language, wrist=np.zeros_like(obs.wrist))
     assert not np.array_equal(a, policy.plan(other_wrist).actions)
+
+
+def test_a_checkpoint_with_another_chunk_length_executes_its_own_chunk(tmp_path):
+    from scvc_lightning.evaluation.cli import EvalConfig
+    from scvc_lightning.evaluation.rollout import Evaluator, WorkerSettings
+
+    ckpt = build_tiny_checkpoint(tmp_path, chunk=8)
+    policy = SCVCPolicy.from_checkpoint(ckpt)
+    assert policy.chunk_size == 8 and policy.num_execute_steps == 8
+    plan = policy.plan(observation())
+    assert plan.actions.shape == (8, ACTION_DIM)
+    queued = [policy.next_action() for _ in range(8)]
+    np.testing.assert_array_equal(np.stack(queued), plan.actions.astype(np.float64))
+    assert policy.needs_observation  # replans after its 8 actions, never re-executes rows
+    with pytest.raises(ValueError, match=r"chunk_size=16 but the checkpoint was trained on chunks of K=8"):
+        SCVCPolicy.from_checkpoint(ckpt, chunk_size=16)
+    with pytest.raises(ValueError, match=r"chunk_size=16 but the checkpoint"):
+        Evaluator(WorkerSettings(ckpt=str(ckpt), chunk_size=16))
+    assert EvalConfig().chunk_size is None  # the eval default reads K from the checkpoint

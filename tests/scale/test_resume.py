@@ -44,13 +44,14 @@ class KeyLog(L.Callback):
         self.keys[trainer.global_step] = list(batch[schema.KEY])
 
 
-def _fit(shard_dir: Path, root: Path, version: int, num_workers: int, callbacks: list, ckpt_path: str | None = None):
+def _fit(shard_dir: Path, root: Path, version: int, num_workers: int, callbacks: list, ckpt_path: str | None = None,
+         max_steps: int = MAX_STEPS):
     L.seed_everything(0)
     module = small_module(lambda_cv=2.0, ramp_fraction=0.5)  # lambda still ramping at the stop
     dm = PairDataModule(str(shard_dir), batch_size=4, num_workers=num_workers, shuffle_buffer=8)
     ema = EMAWeightAveraging(decay=0.9)
     keys = KeyLog()
-    trainer = L.Trainer(max_steps=MAX_STEPS, accelerator="cpu", devices=1, limit_val_batches=0,
+    trainer = L.Trainer(max_steps=max_steps, accelerator="cpu", devices=1, limit_val_batches=0,
                         logger=CSVLogger(str(root), name="run", version=version), log_every_n_steps=1,
                         callbacks=[ema, keys, *callbacks], enable_progress_bar=False, enable_model_summary=False,
                         num_sanity_val_steps=0, deterministic=True)
@@ -105,6 +106,20 @@ def test_resumed_run_matches_the_uninterrupted_run_exactly(runs, stop: int) -> N
     full_avg = full_ema._average_model.module.state_dict()
     for name, value in resumed_ema._average_model.module.state_dict().items():
         assert torch.equal(value, full_avg[name]), f"EMA {name}"
+
+
+@pytest.mark.slow
+def test_extending_a_finished_run_matches_the_longer_run_exactly(runs) -> None:
+    """`fit --trainer.max_steps=k`, then `--trainer.max_steps=MAX --ckpt_path last.ckpt`: the same as one MAX run."""
+    shard_dir, root, num_workers, (_, full_module, full_ema, full_keys) = runs
+    if num_workers:
+        pytest.skip("the in-process run covers it; the stream is the same with a worker")
+    saver = ModelCheckpoint(dirpath=str(root / "short"), save_last=True, every_n_train_steps=1, save_top_k=0)
+    _fit(shard_dir, root, 30, num_workers, [saver], max_steps=4)  # stops mid-epoch, at max_steps
+    _, extended, extended_ema, keys = _fit(shard_dir, root, 31, num_workers, [], ckpt_path=str(root / "short" / "last.ckpt"))
+    assert keys.keys == {s: k for s, k in full_keys.keys.items() if s >= 4}
+    for name, value in full_module.state_dict().items():
+        assert torch.equal(value, extended.state_dict()[name]), name
 
 
 def test_loader_state_refuses_a_changed_layout(shard_dir: Path) -> None:

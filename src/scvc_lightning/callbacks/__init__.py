@@ -1,4 +1,4 @@
-"""Lightning callbacks: the held-out covariant guard and the bucketed closed-loop evaluation.
+"""Lightning callbacks: the held-out covariant guard, the bucketed closed-loop evaluation and a warm-up EMA.
 
 ``BucketedEval`` loads the simulator lazily, so importing this package does not import robosuite.
 """
@@ -11,6 +11,7 @@ from typing import Any
 _EXPORTS = {
     "CovariantGuard": "scvc_lightning.callbacks.covariant_guard",
     "BucketedEval": "scvc_lightning.callbacks.bucketed_eval",
+    "WarmupEMA": "scvc_lightning.callbacks.ema",
 }
 __all__ = sorted(_EXPORTS)
 

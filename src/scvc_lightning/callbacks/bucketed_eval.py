@@ -14,17 +14,18 @@ without one, and with ``"current"``, the module's live weights.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Literal, Sequence
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback, WeightAveraging
+from lightning.pytorch.callbacks import Callback
 from typing_extensions import override
 
+from scvc_lightning.callbacks.ema import averaged_weights
 from scvc_lightning.evaluation.policy import SCVCPolicy
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, bucket_cameras, env_for, plan_cells,
                                                run_episode)
-from scvc_lightning.sim.pairs import CHUNK
 
 
 def rank_cells(cells: Sequence[EvalCell], rank: int, world_size: int) -> list[EvalCell]:
@@ -61,7 +62,7 @@ class BucketedEval(Callback):
         max_steps: step limit per task (one int for every task, or a mapping).
         num_execute_steps: open-loop actions per chunk (None = the whole chunk).
         num_sample_steps: sampler steps per chunk (None = the module's).
-        chunk_size: K of the action chunk.
+        chunk_size: K of the action chunk; None (default) uses the module's trained K, another value is refused.
         seed: base seed of the initial states (``scvc eval``'s ``seed``).
         weights: ``"ema"`` or ``"current"`` (module docstring).
     """
@@ -78,7 +79,7 @@ class BucketedEval(Callback):
         max_steps: int | dict[str, int] = 150,
         num_execute_steps: int | None = None,
         num_sample_steps: int | None = None,
-        chunk_size: int = CHUNK,
+        chunk_size: int | None = None,
         seed: int = 0,
         weights: Literal["ema", "current"] = "ema",
     ) -> None:
@@ -105,18 +106,11 @@ class BucketedEval(Callback):
         self.last_results: dict[str, float] = {}
 
     # ---- which weights -------------------------------------------------------------------------------------------
-    def evaluation_module(self, trainer: L.Trainer, pl_module: L.LightningModule) -> Any:
-        """The module whose weights are evaluated (override to evaluate something else)."""
+    def evaluation_weights(self, trainer: L.Trainer, pl_module: L.LightningModule):
+        """A context in which ``pl_module`` holds the weights to evaluate (override to evaluate something else)."""
         if self.weights == "current":
-            return pl_module
-        for callback in trainer.callbacks:
-            average = getattr(callback, "_average_model", None) if isinstance(callback, WeightAveraging) else None
-            if average is not None:
-                module = average.module
-                # the average is a deep copy made before the module set up its statistics and frame shape
-                module.normalizer, module.frame_shape = pl_module.normalizer, pl_module.frame_shape
-                return module
-        return pl_module
+            return contextlib.nullcontext(pl_module)
+        return averaged_weights(trainer, pl_module, self)
 
     # ---- hooks ---------------------------------------------------------------------------------------------------
     @override
@@ -134,16 +128,17 @@ class BucketedEval(Callback):
 
     def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, float]:
         """Run this rank's cells, gather every rank's results, return the success rates (every rank the same)."""
-        module = self.evaluation_module(trainer, pl_module)
-        policy = SCVCPolicy(module, num_execute_steps=self.num_execute_steps,
-                            num_sample_steps=self.num_sample_steps, chunk_size=self.chunk_size, weights=self.weights)
-        env_size = policy.image_size[0]
         mine: list[tuple[str, bool]] = []
-        for cell in rank_cells(self.cells, trainer.global_rank, trainer.world_size):
-            env = env_for(cell.env_task, env_size)
-            result = run_episode(env, policy, camera=cell.camera, seed=cell.seed,
-                                 max_steps=self.max_steps[cell.env_task])
-            mine.append((cell.bucket, result.success))
+        with self.evaluation_weights(trainer, pl_module) as module:
+            policy = SCVCPolicy(module, num_execute_steps=self.num_execute_steps,
+                                num_sample_steps=self.num_sample_steps, chunk_size=self.chunk_size,
+                                weights=self.weights)
+            env_size = policy.image_size[0]
+            for cell in rank_cells(self.cells, trainer.global_rank, trainer.world_size):
+                env = env_for(cell.env_task, env_size)
+                result = run_episode(env, policy, camera=cell.camera, seed=cell.seed,
+                                     max_steps=self.max_steps[cell.env_task])
+                mine.append((cell.bucket, result.success))
         if trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
             gathered: list[list[tuple[str, bool]] | None] = [None] * trainer.world_size
             torch.distributed.all_gather_object(gathered, mine)

@@ -13,8 +13,9 @@ the first evaluation and stored in the callback state, so every later evaluation
 same pairs. Near 1 the future scene stays view-specific; the selective method and the control should stay there,
 the wrong-coordinate ablation should fall (method-notes, "The covariant guard").
 
-It runs at the end of a validation loop, where Lightning has swapped the EMA weights in when
-``EMAWeightAveraging`` is active, so it measures the weights that are validated and checkpointed.
+It runs at the end of a validation loop and measures the averaged (EMA) weights when the run averages them,
+whatever the order of the callbacks (:func:`~scvc_lightning.callbacks.ema.averaged_weights`): the weights that are
+validated, checkpointed and evaluated.
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from typing_extensions import override
 
+from scvc_lightning.callbacks.ema import averaged_weights
 from scvc_lightning.metrics import DEFAULT_SIGMAS, CovariantGuardRatio, InvariantDisagreement
+from scvc_lightning.seeding import derive_seed
 
 
 class CovariantGuard(Callback):
@@ -94,7 +97,8 @@ class CovariantGuard(Callback):
         if isinstance(loader, list) and not loader:
             raise RuntimeError("CovariantGuard: the data has no held-out shards; render held-out episodes "
                                "(configs/render.yaml, episodes.num_heldout) or remove the callback")
-        values = self.evaluate(pl_module, loader)
+        with averaged_weights(trainer, pl_module, self):
+            values = self.evaluate(pl_module, loader)
         values["guard/reference"] = self.reference_level(pl_module)
         self.last = {k: float(v) for k, v in values.items()}
         pl_module.log_dict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in values.items()},
@@ -140,7 +144,7 @@ class CovariantGuard(Callback):
             shape = (num_rows, spec.num_frames, *pl_module.assembler(batch).frame_shape)
             for sigma_idx, sigma in enumerate(self.sigmas):
                 # the same noise for the same held-out pair, sigma and seed: shared by both views, every checkpoint
-                gen.manual_seed(hash((self.seed, batch_idx, sigma_idx)) % (2**63))
+                gen.manual_seed(derive_seed(self.seed, batch_idx, sigma_idx))
                 noise = torch.randn(shape, generator=gen, device=pl_module.device)
                 sig = torch.full((num_rows,), sigma, device=pl_module.device)
                 out = pl_module.denoise_pairs(batch, sig, noise)

@@ -470,9 +470,13 @@ class PairLoader(DataLoader):
             epoch, delivered = self._resume_state["epoch"], self._resume_state["num_batches_delivered"]
             if self._resume_state["complete"]:
                 delivered = len(self.dataset)
+            complete = bool(self._resume_state["complete"])
             self._resume_state = None
-            if outer > epoch:  # the trainer has already moved past the stored epoch: start the next one
+            if outer > epoch and complete:  # the trainer has already moved past the finished epoch: the next one
                 epoch, delivered = epoch + 1, 0
+            # An unfinished epoch is continued even when the trainer counts a later one: a run stopped by
+            # max_steps mid-epoch is checkpointed with its epoch marked done, and extending it (a larger max_steps,
+            # --ckpt_path last.ckpt) must see the rest of that epoch, as the longer uninterrupted run did.
             # From here on the loader counts epochs itself. Lightning 2.6 resuming from a checkpoint taken on the
             # last batch of an epoch (every_n_train_steps dividing the epoch) first replays that finished epoch
             # empty and then reports current_epoch one too high; the data must continue with the next epoch.

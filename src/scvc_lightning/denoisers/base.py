@@ -1,17 +1,22 @@
 """The Denoiser protocol: what any Cosmos-style network must implement to be wrapped by :class:`SCVCModule`.
 
 A denoiser takes the noisy latent sequence ``x_sigma`` (B, T, C, H, W) — with conditioning frames already
-substituted by their clean latents — the noise level ``sigma`` (B,) and a :class:`Conditioning`, and returns the
-x0 prediction (B, T, C, H, W). It knows nothing about pairs or views; EDM preconditioning is its own business
-(wrap a raw network with :func:`scvc_lightning.edm.precondition`, as :class:`ReferenceDenoiser` does).
+substituted by their clean latents — the per-frame noise level ``sigma`` (B, T) and a :class:`Conditioning`, and
+returns the x0 prediction (B, T, C, H, W). The generated frames of a row share one level; the clean conditioning
+frames carry their own small level (``sigma_conditioning``, as Cosmos-Predict2 gives its conditioning latents their
+own timestep), so a network can feed them unscaled whatever the noise of the rest. It knows nothing about pairs
+or views; preconditioning is its own business (wrap a raw network with :func:`scvc_lightning.edm.precondition`,
+as :class:`ReferenceDenoiser` does).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
 import torch
+
+FRAME_KINDS = ("blank", "image", "vector")
 
 
 @dataclass
@@ -19,20 +24,39 @@ class Conditioning:
     """Everything a denoiser may condition on besides the latent frames.
 
     frame_roles: (T,) long, 0 conditioning / 1 invariant / 2 covariant (BlockSpec.role_ids()).
-    conditioning_mask: (T,) bool, the clean frames.
+    conditioning_mask: the clean frames, (T,) bool, or (B, T) when they differ per row (a rollout row's action
+        frame is conditioning, Cosmos Policy's ``world_model_sample_mask``).
     text: the B task instructions, or None.
     text_embeddings: precomputed instruction embeddings (B, L, E) from the user's own text encoder, or None.
+    frame_kinds: per frame "blank", "image" or "vector" (how the frame was built), or None if unknown.
+    vector_lengths: per frame the length L of the vector tiled into it (0 for other frames), or None: element j of
+        a vector frame's flattened C x H x W holds vector[j mod L] (:func:`scvc_lightning.latents.inject`). A
+        network may use the layout (the reference network reads a vector frame as one token); a Cosmos network
+        ignores it and sees the frames as they are.
     """
 
     frame_roles: torch.Tensor
     conditioning_mask: torch.Tensor
     text: list[str] | None = None
     text_embeddings: torch.Tensor | None = None
+    frame_kinds: tuple[str, ...] | None = None
+    vector_lengths: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.frame_kinds is not None and any(k not in FRAME_KINDS for k in self.frame_kinds):
+            raise ValueError(f"Conditioning.frame_kinds must be drawn from {FRAME_KINDS}, got {self.frame_kinds}")
 
     def select(self, rows: torch.Tensor) -> "Conditioning":
         text = None if self.text is None else [self.text[i] for i in rows.tolist()]
         emb = None if self.text_embeddings is None else self.text_embeddings[rows]
-        return Conditioning(self.frame_roles, self.conditioning_mask, text, emb)
+        mask = self.conditioning_mask
+        mask = mask[rows.to(mask.device)] if mask.dim() == 2 else mask
+        return replace(self, conditioning_mask=mask, text=text, text_embeddings=emb)
+
+    def row_mask(self, batch: int) -> torch.Tensor:
+        """The clean frames as (B, T) bool."""
+        mask = self.conditioning_mask
+        return mask.expand(batch, -1) if mask.dim() == 1 else mask
 
 
 @runtime_checkable

@@ -1,7 +1,17 @@
-"""A small reference denoiser: a transformer over per-frame patches with frame-role, sigma and text embeddings.
+"""A small reference denoiser: a transformer over frame tokens with frame-role, per-frame sigma and text embeddings.
 
 Sized to train on 2 CPU cores. It stands in for a Cosmos backbone in tests and in the shipped default run; any
 module that follows :class:`~scvc_lightning.denoisers.base.Denoiser` can replace it.
+
+How it reads the Cosmos layout (its own business; the layout itself is unchanged):
+
+- Image frames become ``(H / p) x (W / p)`` patch tokens, EDM-preconditioned at the frame's own level, so the
+  clean conditioning image enters as ``c_in(sigma_conditioning) x`` at every noise level of the sample.
+- A vector frame (``Conditioning.vector_lengths``) holds ``n`` tiled copies of an ``L``-vector. Averaging the copies
+  is a sufficient statistic of the vector under Gaussian noise, with noise ``sigma / sqrt(n)``; the network reads
+  the average as one token and preconditions it at that effective level, and its output is the re-tiled vector,
+  so every copy of the prediction agrees (a denoiser whose output copies disagree cannot be the posterior mean).
+- Blank frames carry nothing and get no token.
 """
 
 from __future__ import annotations
@@ -15,6 +25,7 @@ from torch import nn
 
 from scvc_lightning import edm
 from scvc_lightning.denoisers.base import Conditioning
+from scvc_lightning.latents import extract, inject
 
 
 def hash_tokens(texts: list[str], vocab_size: int, max_tokens: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,27 +48,40 @@ class FourierEmbedding(nn.Module):
         self.register_buffer("freqs", torch.randn(num_features // 2, generator=torch.Generator().manual_seed(0)) * scale)
         self.mlp = nn.Sequential(nn.Linear(num_features, dim), nn.SiLU(), nn.Linear(dim, dim))
 
-    def forward(self, c_noise: torch.Tensor) -> torch.Tensor:  # (B,) -> (B, dim)
-        angles = 2 * math.pi * c_noise[:, None].float() * self.freqs[None]
+    def forward(self, c_noise: torch.Tensor) -> torch.Tensor:  # (...,) -> (..., dim)
+        angles = 2 * math.pi * c_noise[..., None].float() * self.freqs
         return self.mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))
 
 
+def copy_counts(length: int, frame_numel: int, device: torch.device) -> torch.Tensor:
+    """How many copies of each of the ``length`` vector entries :func:`inject` writes into a frame: (length,)."""
+    return torch.bincount(torch.arange(frame_numel, device=device) % length, minlength=length)
+
+
 class FrameTransformer(nn.Module):
-    """The raw network F(x_in, c_noise, cond) inside the EDM preconditioner."""
+    """The token network inside :class:`ReferenceDenoiser`: returns preconditioned x0 predictions per frame."""
 
     def __init__(self, num_frames: int, frame_channels: int, frame_height: int, frame_width: int, patch_size: int,
                  dim: int, depth: int, num_heads: int, text_vocab_size: int, max_text_tokens: int,
-                 text_embed_dim: int | None) -> None:
+                 text_embed_dim: int | None, max_vector_length: int, sigma_data: float,
+                 vector_sigma_data: float) -> None:
         super().__init__()
         if frame_height % patch_size or frame_width % patch_size:
             raise ValueError(f"frame {frame_height}x{frame_width} is not divisible by patch_size {patch_size}")
-        self.num_frames, self.patch_size = num_frames, patch_size
+        self.num_frames, self.patch_size, self.sigma_data = num_frames, patch_size, sigma_data
+        self.vector_sigma_data = vector_sigma_data
         self.frame_shape = (frame_channels, frame_height, frame_width)
         self.grid = (frame_height // patch_size, frame_width // patch_size)
+        self.max_vector_length = max_vector_length
         num_patches = self.grid[0] * self.grid[1]
         patch_dim = frame_channels * patch_size**2
         self.patch_in = nn.Linear(patch_dim, dim)
         self.patch_out = nn.Linear(dim, patch_dim)
+        # per-frame vector projections (a vector frame's entries mean different things in every frame)
+        self.vector_in = nn.Parameter(torch.randn(num_frames, max_vector_length, dim) / math.sqrt(max_vector_length))
+        self.vector_in_bias = nn.Parameter(torch.zeros(num_frames, dim))
+        self.vector_out = nn.Parameter(torch.zeros(num_frames, dim, max_vector_length))
+        self.vector_out_bias = nn.Parameter(torch.zeros(num_frames, max_vector_length))
         nn.init.zeros_(self.patch_out.weight)  # start at D = c_skip x: a sensible identity-like denoiser
         nn.init.zeros_(self.patch_out.bias)
         self.frame_embed = nn.Parameter(torch.randn(num_frames, dim) * 0.02)
@@ -86,33 +110,92 @@ class FrameTransformer(nn.Module):
         pad[:, 0] = False  # keep one (zero) token so an empty instruction never masks a whole row
         return self.text_embed(ids), pad
 
-    def forward(self, x_in: torch.Tensor, c_noise: torch.Tensor, cond: Conditioning) -> torch.Tensor:
-        b, t, c, h, w = x_in.shape
+    def _layout(self, cond: Conditioning) -> tuple[tuple[str, ...], tuple[int, ...]]:
+        kinds = cond.frame_kinds or ("image",) * self.num_frames
+        lengths = cond.vector_lengths or (0,) * self.num_frames
+        if len(kinds) != self.num_frames or len(lengths) != self.num_frames:
+            raise ValueError(f"the conditioning describes {len(kinds)} frames, the network has {self.num_frames}")
+        for t, (kind, length) in enumerate(zip(kinds, lengths)):
+            if kind == "vector" and not 1 <= length <= self.max_vector_length:
+                raise ValueError(f"frame {t} holds a vector of length {length}, outside [1, max_vector_length="
+                                 f"{self.max_vector_length}]; raise the denoiser's max_vector_length")
+        return kinds, lengths
+
+    def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
+        b, t, c, h, w = x_sigma.shape
         if (t, c, h, w) != (self.num_frames, *self.frame_shape):
             raise ValueError(f"ReferenceDenoiser expects frames (T, C, H, W) = {(self.num_frames, *self.frame_shape)}, "
                              f"got {(t, c, h, w)}")
-        p, (gh, gw) = self.patch_size, self.grid
-        patches = x_in.reshape(b, t, c, gh, p, gw, p).permute(0, 1, 3, 5, 2, 4, 6).reshape(b, t, gh * gw, c * p * p)
-        tokens = self.patch_in(patches)
-        roles = cond.frame_roles.to(x_in.device)
-        clean = cond.conditioning_mask.to(x_in.device).long()
-        frame_bias = self.frame_embed + self.role_embed(roles) + self.clean_embed(clean)  # (T, dim)
-        tokens = tokens + frame_bias[None, :, None] + self.patch_embed[None, None]
-        tokens = tokens.reshape(b, t * gh * gw, -1) + self.sigma_embed(c_noise)[:, None]
-        text, text_pad = self._text_tokens(cond, b, x_in.device)
-        seq = torch.cat([text, tokens], dim=1)
-        pad = torch.cat([text_pad, torch.zeros(b, tokens.shape[1], dtype=torch.bool, device=x_in.device)], dim=1)
-        out = self.norm(self.blocks(seq, src_key_padding_mask=pad))[:, text.shape[1]:]
-        out = self.patch_out(out).reshape(b, t, gh, gw, c, p, p).permute(0, 1, 4, 2, 5, 3, 6)
-        return out.reshape(b, t, c, h, w)
+        if sigma.shape != (b, t):
+            raise ValueError(f"sigma must be per frame (B, T) = {(b, t)}, got {tuple(sigma.shape)} "
+                             "(scvc_lightning.edm.frame_sigma builds it)")
+        kinds, lengths = self._layout(cond)
+        sd, sdv, p, (gh, gw) = self.sigma_data, self.vector_sigma_data, self.patch_size, self.grid
+        device = x_sigma.device
+        clean = cond.row_mask(b).to(device).long()  # (B, T)
+        frame_bias = (self.frame_embed[None] + self.role_embed(cond.frame_roles.to(device))[None]
+                      + self.clean_embed(clean) + self.sigma_embed(edm.c_noise(sigma)))  # (B, T, dim)
+        tokens, spans, inputs = [], [], {}
+        for f, kind in enumerate(kinds):
+            s = sigma[:, f]  # (B,)
+            if kind == "blank":
+                continue
+            if kind == "vector":
+                length = lengths[f]
+                counts = copy_counts(length, c * h * w, device).to(x_sigma.dtype)
+                s_eff = s[:, None] / counts.sqrt()  # (B, L): the noise left on the average of the copies
+                mean = extract(x_sigma[:, f], length)  # (B, L)
+                inputs[f] = (mean, s_eff)
+                padded = nn.functional.pad(edm.c_in(s_eff, sdv) * mean, (0, self.max_vector_length - length))
+                token = padded @ self.vector_in[f] + self.vector_in_bias[f]  # (B, dim)
+                tokens.append(token[:, None] + frame_bias[:, f, None])
+            else:
+                x_in = edm.c_in(s, sd)[:, None, None, None] * x_sigma[:, f]
+                patches = x_in.reshape(b, c, gh, p, gw, p).permute(0, 2, 4, 1, 3, 5).reshape(b, gh * gw, c * p * p)
+                tokens.append(self.patch_in(patches) + self.patch_embed[None] + frame_bias[:, f, None])
+            spans.append((f, tokens[-1].shape[1]))
+        text, text_pad = self._text_tokens(cond, b, device)
+        seq = torch.cat([text, *tokens], dim=1)
+        pad = torch.cat([text_pad, torch.zeros(b, seq.shape[1] - text.shape[1], dtype=torch.bool, device=device)], 1)
+        out = self.norm(self.blocks(seq, src_key_padding_mask=pad))
+        denoised = torch.zeros_like(x_sigma)  # blank frames: zeros (conditioning; replaced by the clean frame)
+        start = text.shape[1]
+        for f, num in spans:
+            hidden = out[:, start:start + num]
+            start += num
+            s = sigma[:, f]
+            if kinds[f] == "vector":
+                mean, s_eff = inputs[f]
+                length = lengths[f]
+                raw = (hidden[:, 0] @ self.vector_out[f] + self.vector_out_bias[f])[:, :length]
+                vector = edm.c_skip(s_eff, sdv) * mean + edm.c_out(s_eff, sdv) * raw
+                denoised[:, f] = inject(vector, (c, h, w))
+            else:
+                raw = self.patch_out(hidden).reshape(b, gh, gw, c, p, p).permute(0, 3, 1, 4, 2, 5).reshape(b, c, h, w)
+                denoised[:, f] = (edm.c_skip(s, sd)[:, None, None, None] * x_sigma[:, f]
+                                  + edm.c_out(s, sd)[:, None, None, None] * raw)
+        return denoised
 
 
 class ReferenceDenoiser(nn.Module):
     """EDM-preconditioned :class:`FrameTransformer`; a :class:`Denoiser` that trains on 2 CPU cores.
 
     Defaults match the shipped shards: 64 x 64 images through the space-to-depth codec (factor 8) give
-    192 x 8 x 8 frames; 7 frames (the scene-only layout); 4 x 4 patches give 4 tokens per frame, which keeps a
-    training step well under a second on 2 CPU cores.
+    192 x 8 x 8 frames; 7 frames (the scene-only layout); 2 x 2 patches give 16 tokens per image frame and each
+    vector frame is one token.
+
+    Args:
+        num_frames, frame_channels, frame_height, frame_width: the latent sequence's T, C, H, W.
+        patch_size: side of the square patch of an image frame's token.
+        dim, depth, num_heads: transformer width, layers and heads.
+        sigma_data: EDM's data standard deviation (set by :class:`SCVCModule` from its own ``sigma_data``).
+        text_vocab_size, max_text_tokens: hashed-word instruction embedding.
+        text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch), if used.
+        max_vector_length: the longest vector a vector frame may hold (the 16 x 7 action chunk: 112).
+        vector_sigma_data: the data spread the vector frames are preconditioned for (None: ``sigma_data``). EDM's
+            skip weight ``c_skip`` is the optimal linear shrinkage of the noisy input for data of that spread; a
+            strongly conditioned target (an action chunk given the observation) spreads much less than its
+            marginal, and preconditioning for the marginal makes the network cancel a large skip term instead.
     """
 
     def __init__(
@@ -121,7 +204,7 @@ class ReferenceDenoiser(nn.Module):
         frame_channels: int = 192,
         frame_height: int = 8,
         frame_width: int = 8,
-        patch_size: int = 4,
+        patch_size: int = 2,
         dim: int = 128,
         depth: int = 4,
         num_heads: int = 4,
@@ -129,13 +212,17 @@ class ReferenceDenoiser(nn.Module):
         text_vocab_size: int = 4096,
         max_text_tokens: int = 16,
         text_embed_dim: int | None = None,
+        max_vector_length: int = 128,
+        vector_sigma_data: float | None = None,
     ) -> None:
         super().__init__()
         self.sigma_data = sigma_data
         self.frame_shape = (frame_channels, frame_height, frame_width)
         self.num_frames = num_frames
         self.network = FrameTransformer(num_frames, frame_channels, frame_height, frame_width, patch_size, dim, depth,
-                                        num_heads, text_vocab_size, max_text_tokens, text_embed_dim)
+                                        num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
+                                        max_vector_length, sigma_data,
+                                        sigma_data if vector_sigma_data is None else vector_sigma_data)
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
-        return edm.precondition(self.network, x_sigma, sigma, self.sigma_data, cond=cond)
+        return self.network(x_sigma, sigma, cond)

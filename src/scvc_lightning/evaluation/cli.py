@@ -70,7 +70,8 @@ class EvalConfig:
     max_steps: per-task step limit (20 Hz control steps); the scripted experts need ~34 (Lift) to ~150 steps.
     num_execute_steps: actions of each chunk executed open loop before replanning; null = the whole chunk (16).
     num_sample_steps: sampler steps per chunk; null = the checkpoint's ``num_sample_steps``.
-    chunk_size: K, the action chunk the checkpoint was trained with.
+    chunk_size: K of the action chunk; null (default) reads it from the checkpoint, and a value that disagrees
+        with the checkpoint's K is refused (it would execute rows past the trained chunk, or repeat them).
     weights: ``ema`` (the checkpoint's state_dict; the EMA average when the run used EMAWeightAveraging) or
         ``current`` (the raw weights).
     mask / fill: the masking audit (Sec. VI-B): blank ``scene`` or ``wrist`` with ``black``, ``gray``, ``noise``.
@@ -89,7 +90,7 @@ class EvalConfig:
     max_steps: dict[str, int] = field(default_factory=lambda: {"Lift": 150, "Stack": 300, "PickPlaceCan": 300})
     num_execute_steps: int | None = None
     num_sample_steps: int | None = None
-    chunk_size: int = 16
+    chunk_size: int | None = None
     weights: str = "ema"
     mask: str | None = None
     fill: str = "black"
@@ -115,8 +116,10 @@ class EvalConfig:
              "max_steps", "map each task to a positive step limit, e.g. {Lift: 150}")
         missing = [t for t in self.tasks if t not in self.max_steps]
         need(not missing, "max_steps", f"add a step limit for {missing}")
-        need(self.num_execute_steps is None or 1 <= self.num_execute_steps <= self.chunk_size, "num_execute_steps",
-             f"use 1..chunk_size ({self.chunk_size}) or null")
+        need(self.chunk_size is None or self.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
+        need(self.num_execute_steps is None or (self.num_execute_steps >= 1 and (
+            self.chunk_size is None or self.num_execute_steps <= self.chunk_size)), "num_execute_steps",
+             f"use 1..chunk_size ({self.chunk_size or 'the checkpoint K'}) or null")
         need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
         need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
         need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")

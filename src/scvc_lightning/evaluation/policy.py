@@ -73,7 +73,8 @@ class SCVCPolicy:
             Default K = 16, the chunk Cosmos Policy executes.
         num_sample_steps: sampler steps per chunk; None = the module's ``num_sample_steps``.
         chunk_size: K, the action-chunk length; None reads it from the checkpoint (``vector_shapes``), falling
-            back to the data pipeline's default :data:`scvc_lightning.sim.pairs.CHUNK` = 16.
+            back to the data pipeline's default :data:`scvc_lightning.sim.pairs.CHUNK` = 16 for a module that has
+            never seen a batch. A value that disagrees with the checkpoint's K is refused.
         weights: a label for reports: which weights the module holds ("ema", "current" or "single").
     """
 
@@ -85,9 +86,12 @@ class SCVCPolicy:
         if module.frame_shape is None:
             raise ValueError("the module does not know its latent frame shape (it has never seen an image): load it "
                              "from a checkpoint written after training, or set module.frame_shape")
-        if chunk_size is None:
-            shapes = getattr(module, "vector_shapes", None) or {}
-            chunk_size = int(shapes[schema.ACTIONS][0]) if schema.ACTIONS in shapes else CHUNK
+        shapes = getattr(module, "vector_shapes", None) or {}
+        trained = int(shapes[schema.ACTIONS][0]) if schema.ACTIONS in shapes else None
+        if chunk_size is not None and trained is not None and int(chunk_size) != trained:
+            raise ValueError(f"chunk_size={chunk_size} but the checkpoint was trained on chunks of K={trained} "
+                             "actions; leave chunk_size unset (null) to use the checkpoint's K")
+        chunk_size = trained if chunk_size is None and trained is not None else (chunk_size or CHUNK)
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         num_execute_steps = chunk_size if num_execute_steps is None else int(num_execute_steps)

@@ -233,7 +233,7 @@ class WorkerSettings:
     max_steps: dict[str, int] = field(default_factory=dict)
     num_execute_steps: int | None = None
     num_sample_steps: int | None = None
-    chunk_size: int = 16
+    chunk_size: int | None = None  # None: the checkpoint's K
     mask: MaskSpec = MaskSpec()
     msaa: bool = False
     reflections: bool = False

@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from scvc_lightning import edm
+from scvc_lightning.edm import LogNormalSchedule
 from scvc_lightning.blocks import BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, selective_consistency_loss
 from scvc_lightning.guard import guard_sums, pooled_ratio
@@ -180,7 +181,8 @@ def train_one(
     torch.manual_seed(config.seed)
     spec = task.block_spec
     objective = SelectiveConsistency(spec, lambda_cv=lambda_cv, ramp_fraction=0.02, frames="invariant_and_covariant",
-                                     sigma_data=config.sigma_data, p_mean=config.p_mean, p_std=config.p_std)
+                                     sigma_data=config.sigma_data,
+                                     noise_schedule=LogNormalSchedule(config.p_mean, config.p_std))
     cond = objective.conditioning_mask
     net = OwnViewDenoiser(spec.num_frames, task.frame_dim, cond, config.sigma_data, config.width, config.depth)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
