@@ -90,32 +90,63 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def _rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """The rotation matrix of a unit (w, x, y, z) quaternion in the w^2 + x^2 - y^2 - z^2 form the benchmark's
+    rotation library evaluates, so that rotated positions agree with it to the last bit before rounding."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array([
+        [x * x - y * y - z * z + w * w, 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), -x * x + y * y - z * z + w * w, 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), -x * x - y * y + z * z + w * w],
+    ])
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    return q / math.sqrt(sum(float(v) * float(v) for v in q))
+
+
+def benchmark_degrees(angle: float) -> float:
+    """An angle as the benchmark uses it: the integer written in the task name, i.e. modulo 360 in [0, 360).
+
+    R(350) and R(-10) are the same rotation but opposite quaternions; using the written value keeps even the
+    quaternion's sign equal to the benchmark's.
+    """
+    return float(angle) % 360.0
+
+
 def perturbed_pose(
     p0, q0, params: CameraParams, pivot=PIVOT, round_decimals: int | None = 4
 ) -> tuple[np.ndarray, np.ndarray]:
     """Place a camera with canonical pose (p0, q0) under ``params`` (camera-geometry.md, steps 1-5).
 
-    ``round_decimals=4`` reproduces the benchmark, which rounds every component after each step; ``None`` gives
-    exact maths. Returns (position (3,), unit quaternion (4,) in (w, x, y, z)).
+    ``round_decimals=4`` reproduces the benchmark exactly (all 1,599 official camera tasks, every scene type, to
+    1e-9; ``tests/sim/liberoplus/test_liberoplus_camera_exactness.py``): like it, every step starts from the unit quaternion
+    of the previous (rounded) one, angles are taken modulo 360 as written in task names, and every component is
+    rounded with Python's ``round()`` (correctly rounded, half to even) after each step. ``None`` gives exact
+    maths. Returns (position (3,), unit quaternion (4,) in (w, x, y, z)), the quaternion MuJoCo compiles.
     """
     p = np.asarray(p0, dtype=float).copy()
     q = np.asarray(q0, dtype=float).copy()
     c = np.asarray(pivot, dtype=float)
 
     def rnd(v):
-        return np.round(v, round_decimals) if round_decimals is not None else v
+        return np.array([round(float(x), round_decimals) for x in v]) if round_decimals is not None else v
 
-    def rotate(axis, deg, p, q, about):
-        r = quat_axis_angle(axis, deg)
-        return rnd(about + quat_to_matrix(r) @ (p - about)), rnd(quat_mul(r, q))
+    def turn(axis, deg, q):
+        return rnd(quat_mul(quat_axis_angle(axis, deg), _unit(q)))
+
+    def move(axis, deg, p, about):
+        return rnd(about + _rotation_matrix(quat_axis_angle(axis, deg)) @ (p - about))
 
     if params.elevation != 0:
-        p, q = rotate("y", -params.elevation, p, q, c)
-    p, q = rotate("z", params.azimuth, p, q, np.zeros(3))
+        deg = -benchmark_degrees(params.elevation)
+        p, q = move("y", deg, p, c), turn("y", deg, q)
+    deg = benchmark_degrees(params.azimuth)
+    p, q = move("z", deg, p, np.zeros(3)), turn("z", deg, q)
     if params.scale != 100:
-        p = rnd(c + (params.scale / 100.0) * (p - c))
+        p = rnd(c + (p - c) * (params.scale / 100.0))
     if params.endpoint_yaw != 0:
-        q = rnd(quat_mul(quat_axis_angle("z", params.endpoint_yaw), q))
+        q = turn("z", benchmark_degrees(params.endpoint_yaw), q)
     if params.endpoint_pitch != 0:
-        q = rnd(quat_mul(quat_axis_angle("y", -params.endpoint_pitch), q))
-    return p, q / np.linalg.norm(q)
+        q = turn("y", -benchmark_degrees(params.endpoint_pitch), q)
+    return p, _unit(q)

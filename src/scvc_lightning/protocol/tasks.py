@@ -11,6 +11,7 @@ parse are returned in ``OfficialTasks.unparsed`` with the reason, never dropped.
 
 from __future__ import annotations
 
+import gzip
 import json
 import re
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from scvc_lightning.cameras import CameraParams, wrap_degrees
 
+PACKAGED_CLASSIFICATION = "data/liberoplus_task_classification.json.gz"  # the benchmark's JSON, see data/README.md
 CAMERA_CATEGORY = "Camera Viewpoints"  # the camera track's category in task_classification.json
 _TASK_RE = re.compile(r"^(?P<base>.+?)_view_(?P<params>[^_]+(?:_[^_]+){4})_initstate_(?P<init>[^_]+)$")
 _INT_RE = re.compile(r"^-?\d+$")
@@ -84,17 +86,34 @@ def parse_task_name(name: str, suite: str | None = None) -> CameraTask:
                       init_state=int(match.group("init")), suite=suite)
 
 
+def packaged_classification() -> Path:
+    """The copy of LIBERO-Plus's ``task_classification.json`` shipped with the package (gzip; data/README.md)."""
+    return Path(__file__).resolve().parent / PACKAGED_CLASSIFICATION
+
+
+def read_task_list_text(path: str | Path) -> str:
+    """The text of a task list file; ``.gz`` files are decompressed."""
+    path = Path(path)
+    if path.suffix.lower() == ".gz":
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            return f.read()
+    return path.read_text()
+
+
 def load_official_tasks(path: str | Path) -> OfficialTasks:
     """Read ``task_classification.json`` (suites -> entries, category "Camera Viewpoints" kept) or a ``.txt`` list.
 
     A ``.json`` file (or any file whose first non-blank character is ``{``) is read as the classification JSON;
-    anything else as one task name per line, blank lines and ``#`` comments ignored.
+    anything else as one task name per line, blank lines and ``#`` comments ignored. ``.gz`` files are read
+    decompressed (:func:`packaged_classification` is one).
     """
     path = Path(path)
     if not path.is_file():
         raise TaskListError(f"task list {str(path)!r} does not exist; point --tasks at LIBERO-Plus's "
                             "libero/libero/benchmark/task_classification.json or a text file of task names")
-    text = path.read_text()
+    text = read_task_list_text(path)
+    if path.suffix.lower() == ".gz":
+        path = path.with_suffix("")
     if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
         return _from_classification_json(text, path)
     return _from_name_list(text, path)

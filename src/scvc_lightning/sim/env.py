@@ -67,6 +67,7 @@ class SimEnv:
     render_enabled: bool
     canonical_agentview: tuple[np.ndarray, np.ndarray]
     agentview_id: int
+    orientation: str = "upright"  # or "libero": rotated 180 degrees from the GL read-out (see render)
 
     @property
     def sim(self) -> Any:
@@ -231,16 +232,20 @@ def set_agentview(env: SimEnv, params: CameraParams) -> tuple[np.ndarray, np.nda
 
 
 def render(env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
-    """Render ``camera`` at the configured size as upright uint8 (H, W, 3).
+    """Render ``camera`` at the configured size as uint8 (H, W, 3) in the env's ``orientation``.
 
     MuJoCo reads pixels with the OpenGL origin at the bottom-left, so rows come bottom-up; this is the one place
-    in the package that flips them (row 0 is the top of the image afterwards).
+    in the package that flips them. ``"upright"``: rows flipped (row 0 is the top of the image). ``"libero"``: rows
+    and columns flipped, the 180-degree rotation of the read-out that LIBERO's evaluation applies to every camera
+    (``obs["agentview_image"][::-1, ::-1]``) and that LIBERO-trained policies expect.
     """
     if not env.render_enabled:
         raise RuntimeError(f"{env.task}: this env was built with render=False; build it with make_env(..., render=True)")
     size = env.settings.image_size
+    # robosuite renders into whichever GL context is current; with two envs in one process that may be the other's
+    env.sim._render_context_offscreen.gl_ctx.make_current()
     image = env.sim.render(width=size, height=size, camera_name=camera)
-    return np.ascontiguousarray(image[::-1])
+    return np.ascontiguousarray(image[::-1, ::-1] if env.orientation == "libero" else image[::-1])
 
 
 def quat_xyzw_to_axis_angle(quat: np.ndarray) -> np.ndarray:
