@@ -363,6 +363,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fill", choices=FILLS, help="fill of the masked stream (default black)")
     parser.add_argument("--videos", type=int, help="episodes that get a GIF + PNG strip")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
+    benchmark.add_argument("--suites", nargs="+", help="override suites")
+    benchmark.add_argument("--shard-index", type=int, help="this job-array part (with --num-shards)")
+    benchmark.add_argument("--num-shards", type=int, help="number of job-array parts")
+    benchmark.add_argument("--merge", action="store_true", help="merge the --num-shards parts into --out")
     return parser
 
 
@@ -382,6 +387,14 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from scvc_lightning.evaluation import liberoplus
+
+    if liberoplus.is_liberoplus_config(args.config):
+        return liberoplus.main_from_args(args)
+    if args.suites or args.shard_index is not None or args.num_shards is not None or args.merge:
+        print("scvc eval: --suites, --shard-index, --num-shards and --merge are for LIBERO-Plus configs "
+              "(benchmark: liberoplus, e.g. configs/eval_liberoplus.yaml)", file=sys.stderr)
+        return 2
     from scvc_lightning.sim.backend import RenderBackendError
 
     try:

@@ -1,0 +1,529 @@
+"""``scvc eval`` on the real LIBERO-Plus camera track (a config with ``benchmark: liberoplus``).
+
+    scvc eval --config configs/eval_liberoplus.yaml --ckpt last.ckpt --out evals/method [--workers 2]
+    scvc eval ... --shard-index $SLURM_ARRAY_TASK_ID --num-shards 64     # one job-array part
+    scvc eval ... --merge                                                # after the array: one run directory
+
+Cells. The official tasks of each requested bucket (the carve spec decides, as for the robosuite evaluation;
+``nominal`` is the base tasks under the benchmark's nominal camera) in the requested suites, or an explicit
+``tasks`` list of official names. Trial ``k`` of a task starts from the benchmark's initial state ``k`` of its
+base task (50 per task; LIBERO-Plus asks for 1 trial, the paper's bucketed comparisons 10), after LIBERO's
+``num_wait_steps`` no-op steps, and the policy's sampler noise is seeded by ``episode_seed(seed, base task, k)``;
+neither depends on the camera or the checkpoint, so two arms are paired. The episode then runs as
+:func:`scvc_lightning.evaluation.rollout.run_episode` describes, under the suite's step limit, and succeeds when
+the benchmark's own goal predicates hold. Records are the robosuite evaluation's: ``task_id`` is
+``<base task>_view_<H>_<V>_<S>_<ER>_<EV>``, ``env_task`` the base task, so ``scvc compare`` works unchanged.
+
+Parallel, resumable, split. ``--workers W`` spawns W processes (one policy and one env at a time each; cells of
+one task run one after another, so a task's env is built once per worker). Records go to ``OUT/episodes.jsonl``
+one at a time and a rerun skips finished cells. ``--shard-index I --num-shards N`` runs the cells of every N-th
+task (from task I, in plan order) into ``OUT/part-I-of-N/``, a run directory of its own; ``--merge`` with the same
+arguments checks that every part holds exactly its cells under the same settings and writes their union to
+``OUT/episodes.jsonl`` with the summary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import yaml
+
+from scvc_lightning.cameras import CameraParams
+from scvc_lightning.data.shards import sha256_file
+from scvc_lightning.evaluation.cli import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError, _check_fingerprint,
+                                           _exclusive, _torch_threads, write_summary)
+from scvc_lightning.evaluation.compare import RESULTS_FILENAME
+from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec, ObservationMask
+from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
+from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EvalPlanError, _video_frame,
+                                               episode_seed, observe, select_tuples, write_video)
+
+BENCHMARK = "liberoplus"
+ALL_BUCKETS = "all"
+
+
+@dataclass
+class LiberoEvalConfig:
+    """``configs/eval_liberoplus.yaml``; keys shared with the robosuite ``EvalConfig`` mean the same.
+
+    suites: camera-track suites to draw tasks from (libero_spatial, libero_object, libero_goal, libero_10).
+    tasks: explicit official names (camera tasks or base tasks), instead of buckets x suites; their buckets still
+        come from the carve spec.
+    buckets: ``nominal`` and/or carve-spec buckets, or ``all`` (nominal plus every bucket: the 1,599 camera tasks
+        and the 40 base tasks).
+    tuples_per_bucket: distinct official cameras per bucket, spread over its range (every task with one of them
+        runs); null = every official task of the bucket.
+    official_tasks: the benchmark's task_classification.json; null = the packaged copy.
+    trials: initial states per task (trial k = the benchmark's state k); 1 as LIBERO-Plus asks.
+    max_steps: policy steps per suite after the wait (the LIBERO evaluation scripts' limits).
+    num_wait_steps: no-op steps after each initial state while objects settle (LIBERO: 10).
+    """
+
+    benchmark: str = BENCHMARK
+    suites: list[str] = field(default_factory=lambda: ["libero_spatial", "libero_object", "libero_goal", "libero_10"])
+    tasks: list[str] | None = None
+    buckets: list[str] | str = field(default_factory=lambda: [NOMINAL_BUCKET, "c2_azimuth/interp",
+                                                               "c2_azimuth/extrap"])
+    tuples_per_bucket: int | None = None
+    official_tasks: str | None = None
+    carve: str | None = None
+    trials: int = 1
+    seed: int = 0
+    max_steps: dict[str, int] = field(default_factory=lambda: {"libero_spatial": 220, "libero_object": 280,
+                                                               "libero_goal": 300, "libero_10": 520})
+    num_wait_steps: int = 10
+    num_execute_steps: int | None = None
+    num_sample_steps: int | None = None
+    chunk_size: int = 16
+    weights: str = "ema"
+    mask: str | None = None
+    fill: str = "black"
+    msaa: bool = False
+    reflections: bool = False
+    workers: int = 1
+    threads_per_worker: int = 1
+    videos: int = 0
+
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos")
+
+    def __post_init__(self) -> None:
+        from scvc_lightning.sim.liberoplus.tasks import SUITES
+
+        def need(ok: bool, key: str, what: str) -> None:
+            if not ok:
+                raise EvalConfigError(f"eval config: {key}={getattr(self, key)!r} is invalid; {what}")
+
+        need(self.benchmark == BENCHMARK, "benchmark", f"this evaluator runs benchmark: {BENCHMARK}")
+        need(isinstance(self.suites, list) and bool(self.suites) and all(s in SUITES for s in self.suites),
+             "suites", f"list some of {list(SUITES)}")
+        need(self.tasks is None or (isinstance(self.tasks, list) and bool(self.tasks)), "tasks",
+             "list official task names or use null")
+        need(self.buckets == ALL_BUCKETS or (isinstance(self.buckets, list) and bool(self.buckets)), "buckets",
+             f"list e.g. [nominal, c2_azimuth/extrap] or use {ALL_BUCKETS!r}")
+        need(self.tuples_per_bucket is None or self.tuples_per_bucket >= 1, "tuples_per_bucket", "use >= 1 or null")
+        need(1 <= self.trials <= 50, "trials", "use 1..50 (the benchmark ships 50 initial states per task)")
+        need(isinstance(self.max_steps, dict) and all(self.max_steps.get(s, 0) >= 1 for s in self.suites),
+             "max_steps", "map every suite to a positive step limit, e.g. {libero_goal: 300}")
+        need(self.num_wait_steps >= 0, "num_wait_steps", "use >= 0")
+        need(self.num_execute_steps is None or 1 <= self.num_execute_steps <= self.chunk_size, "num_execute_steps",
+             f"use 1..chunk_size ({self.chunk_size}) or null")
+        need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
+        need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
+        need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
+        need(self.fill in FILLS, "fill", f"use one of {FILLS}")
+        need(self.workers >= 1, "workers", "use >= 1")
+        need(self.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
+        need(self.videos >= 0, "videos", "use >= 0")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> "LiberoEvalConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise EvalConfigError(f"{source}: unknown key(s) {unknown}; the LIBERO-Plus eval keys are {sorted(known)}")
+        return cls(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def mask_spec(self) -> MaskSpec:
+        return MaskSpec(self.mask, self.fill)
+
+
+@dataclass(frozen=True)
+class LiberoCell:
+    """One episode: an official task (or base task), its bucket and a trial (= the initial state's index)."""
+
+    name: str
+    suite: str
+    base_task: str
+    camera: CameraParams
+    bucket: str
+    trial: int
+    seed: int
+
+    @property
+    def task_id(self) -> str:
+        return make_task_id(self.base_task, self.camera)
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return (self.task_id, self.trial)
+
+
+def plan_tasks(config: LiberoEvalConfig) -> list[tuple[Any, str]]:
+    """(task, bucket) pairs in plan order: suites as listed, then buckets as listed, then task names."""
+    from scvc_lightning.protocol import CarveSpec, assign_buckets, bucket_of, parse_task_name
+    from scvc_lightning.sim.liberoplus.tasks import catalogue, resolve_task
+
+    carve = CarveSpec.from_yaml(config.carve) if config.carve is not None else CarveSpec.default()
+    cat = catalogue(config.official_tasks)
+    if config.tasks is not None:
+        out = []
+        for name in config.tasks:
+            task = resolve_task(name, config.official_tasks)
+            bucket = NOMINAL_BUCKET if task.is_nominal else bucket_of(carve, task.camera)[0]
+            if bucket is None:
+                raise EvalPlanError(f"{name}: {bucket_of(carve, task.camera)[1]}")
+            out.append((task, bucket))
+        return out
+    names = [NOMINAL_BUCKET, *carve.bucket_names] if config.buckets == ALL_BUCKETS else list(config.buckets)
+    if len(set(names)) != len(names):
+        raise EvalPlanError(f"buckets lists a bucket twice: {names}")
+    unknown = [b for b in names if b != NOMINAL_BUCKET and b not in carve.bucket_names]
+    if unknown:
+        raise EvalPlanError(f"unknown bucket(s) {unknown}; the carve spec defines {list(carve.bucket_names)} "
+                            f"(plus {NOMINAL_BUCKET!r})")
+    out = []
+    for suite in config.suites:
+        camera_tasks = cat.camera_tasks((suite,))
+        assignment = assign_buckets(carve, [parse_task_name(t.name, suite) for t in camera_tasks])
+        by_name = {t.name: t for t in camera_tasks}
+        for bucket in names:
+            if bucket == NOMINAL_BUCKET:
+                out += [(t, bucket) for t in sorted(cat.base_tasks((suite,)), key=lambda t: t.name)]
+                continue
+            members = assignment.buckets[bucket]
+            chosen = set(select_tuples(sorted({t.camera for t in members}, key=CameraParams.as_list),
+                                       config.tuples_per_bucket))
+            out += [(by_name[t.name], bucket) for t in sorted(members, key=lambda t: t.name) if t.camera in chosen]
+    return out
+
+
+def plan_cells(config: LiberoEvalConfig) -> list[LiberoCell]:
+    """Every cell in plan order (task-major, then trial)."""
+    cells = [LiberoCell(task.name, task.suite, task.base_task, task.camera, bucket, trial,
+                        episode_seed(config.seed, task.base_task, trial))
+             for task, bucket in plan_tasks(config) for trial in range(config.trials)]
+    if not cells:
+        raise EvalPlanError("the plan has no cells: no official task of the requested suites falls in the buckets")
+    seen: set[tuple[str, int]] = set()
+    for cell in cells:
+        if cell.key in seen:
+            raise EvalPlanError(f"{cell.name} is planned twice (listed twice, or in two requested buckets)")
+        seen.add(cell.key)
+    return cells
+
+
+def shard_cells(cells: Sequence[LiberoCell], shard_index: int, num_shards: int) -> list[LiberoCell]:
+    """The cells of part ``shard_index`` of ``num_shards``: every ``num_shards``-th task, whole."""
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise EvalConfigError(f"--shard-index must be in [0, --num-shards) and --num-shards >= 1, got {shard_index} "
+                              f"and {num_shards}")
+    order = {name: i for i, name in enumerate(dict.fromkeys(c.name for c in cells))}
+    return [c for c in cells if order[c.name] % num_shards == shard_index]
+
+
+def part_dir(out: Path, shard_index: int, num_shards: int) -> Path:
+    return out / f"part-{shard_index:04d}-of-{num_shards:04d}"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Episodes and workers
+
+
+def run_liberoplus_episode(env: Any, policy: Any, *, init_state: int, seed: int, max_steps: int,
+                           num_wait_steps: int, mask: ObservationMask, record_video: bool = False) -> EpisodeResult:
+    """Initial state ``init_state`` and the wait, then the closed loop of ``rollout.run_episode``."""
+    success = env.set_init_state(init_state, num_wait_steps)
+    policy.reset(seed)
+    mask.reset(seed)
+    frames: list[np.ndarray] = []
+    plans_before, steps = policy.num_plans, 0
+    while steps < max_steps and not success:
+        if policy.needs_observation or record_video:
+            seen = mask(observe(env, policy.needs_wrist))
+            if policy.needs_observation:
+                policy.plan(seen)
+            if record_video:
+                frames.append(_video_frame(seen.scene, policy.last_plan.future_scene))
+        _, success = env.step(policy.next_action())
+        steps += 1
+    if record_video:
+        last = policy.last_plan.future_scene if policy.last_plan is not None else None
+        frames.append(_video_frame(mask(observe(env, policy.needs_wrist)).scene, last))
+    return EpisodeResult(success=success, steps=steps, num_plans=policy.num_plans - plans_before, frames=frames)
+
+
+@dataclass(frozen=True)
+class LiberoWorkerSettings:
+    ckpt: str
+    weights: str = "ema"
+    max_steps: dict[str, int] = field(default_factory=dict)
+    num_wait_steps: int = 10
+    num_execute_steps: int | None = None
+    num_sample_steps: int | None = None
+    chunk_size: int = 16
+    mask: MaskSpec = MaskSpec()
+    msaa: bool = False
+    reflections: bool = False
+    official_tasks: str | None = None
+    video_dir: str | None = None
+    num_threads: int = 1
+
+
+class LiberoEvaluator:
+    """One policy; one benchmark env at a time (built when the task changes, the previous one closed)."""
+
+    def __init__(self, settings: LiberoWorkerSettings, policy: Any = None) -> None:
+        from scvc_lightning.evaluation.policy import SCVCPolicy
+
+        self.settings = settings
+        self.policy = policy if policy is not None else SCVCPolicy.from_checkpoint(
+            settings.ckpt, weights=settings.weights, num_execute_steps=settings.num_execute_steps,
+            num_sample_steps=settings.num_sample_steps, chunk_size=settings.chunk_size)
+        if settings.mask.target == "wrist" and not self.policy.needs_wrist:
+            raise EvalPlanError("mask='wrist' but this checkpoint's layout never sees the wrist camera; the wrist "
+                                "audit needs a wrist-enabled (cosmos_wrist) checkpoint")
+        height, width = self.policy.image_size
+        if height != width:
+            raise EvalPlanError(f"the checkpoint's images are {height}x{width}; the simulator renders square images")
+        self.mask = ObservationMask(settings.mask)
+        self._env: Any = None
+
+    def env_for(self, name: str) -> Any:
+        from scvc_lightning.sim.liberoplus.env import make_liberoplus_env
+
+        if self._env is None or self._env.benchmark_task.name != name:
+            self.close()
+            self._env = make_liberoplus_env(name, image_size=self.policy.image_size[0], msaa=self.settings.msaa,
+                                            reflections=self.settings.reflections,
+                                            classification=self.settings.official_tasks)
+        return self._env
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    def run(self, cell: LiberoCell, record_video: bool = False) -> tuple[EpisodeRecord, list[str]]:
+        env = self.env_for(cell.name)
+        result = run_liberoplus_episode(env, self.policy, init_state=cell.trial, seed=cell.seed,
+                                        max_steps=self.settings.max_steps[cell.suite],
+                                        num_wait_steps=self.settings.num_wait_steps, mask=self.mask,
+                                        record_video=record_video)
+        videos: list[str] = []
+        if record_video and self.settings.video_dir is not None:
+            stem = Path(self.settings.video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
+            videos = [str(p) for p in write_video(stem, result.frames)]
+        extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "num_plans": result.num_plans,
+                  "benchmark": BENCHMARK, "suite": cell.suite, "official_name": cell.name, "init_state": cell.trial}
+        record = EpisodeRecord(task_id=cell.task_id, env_task=cell.base_task, camera=cell.camera.as_list(),
+                               bucket=cell.bucket, trial=cell.trial, seed=cell.seed, success=result.success,
+                               steps=result.steps, extras=extras)
+        return record, videos
+
+
+_WORKER: LiberoEvaluator | None = None
+
+
+def init_worker(settings: LiberoWorkerSettings) -> None:
+    import torch
+
+    global _WORKER
+    torch.set_num_threads(settings.num_threads)
+    _WORKER = LiberoEvaluator(settings)
+
+
+def run_in_worker(task: tuple[LiberoCell, bool]) -> tuple[dict, list[str]]:
+    cell, record_video = task
+    if _WORKER is None:
+        raise RuntimeError("run_in_worker called in a process without init_worker")
+    record, videos = _WORKER.run(cell, record_video)
+    return record.to_dict(), videos
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Runs
+
+
+def fingerprint(config: LiberoEvalConfig, ckpt: Path) -> dict[str, Any]:
+    """What decides the results (the config's result keys, the checkpoint and file hashes)."""
+    from scvc_lightning.protocol.tasks import packaged_classification
+
+    settings = {k: v for k, v in config.to_dict().items() if k not in LiberoEvalConfig.NON_RESULT_KEYS}
+    tasks_file = Path(config.official_tasks) if config.official_tasks is not None else packaged_classification()
+    settings["official_tasks"] = {"path": str(config.official_tasks), "sha256": sha256_file(tasks_file)}
+    if config.carve is not None and Path(config.carve).is_file():
+        settings["carve"] = {"path": config.carve, "sha256": sha256_file(Path(config.carve))}
+    return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": sha256_file(ckpt)}}
+
+
+def _video_keys(cells: Sequence[LiberoCell], num: int) -> set[tuple[str, int]]:
+    order = sorted(range(len(cells)), key=lambda i: (cells[i].trial, i))
+    return {cells[i].key for i in order[: max(0, num)]}
+
+
+def _run(config: LiberoEvalConfig, settings: LiberoWorkerSettings, todo: list[LiberoCell],
+         videos: set[tuple[str, int]], results: Path, show_progress: bool) -> None:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), unit="ep", desc="scvc eval liberoplus", disable=not show_progress, file=sys.stderr)
+    counts = [0, 0]
+
+    def record(record_dict: dict) -> None:
+        rec = EpisodeRecord.from_dict(record_dict)
+        append_record(results, rec)
+        counts[0] += int(rec.success)
+        counts[1] += 1
+        bar.update(1)
+        bar.set_postfix_str(f"success {counts[0]}/{counts[1]}")
+
+    try:
+        if config.workers == 1 or len(todo) <= 1:
+            with _torch_threads(config.threads_per_worker):
+                evaluator = LiberoEvaluator(settings)
+                try:
+                    for cell in todo:
+                        rec, _ = evaluator.run(cell, cell.key in videos)
+                        record(rec.to_dict())
+                finally:
+                    evaluator.close()
+        else:
+            # chunks of one task's trials keep a worker on one env; the result does not depend on the split
+            context = mp.get_context("spawn")
+            with context.Pool(min(config.workers, len(todo)), initializer=init_worker, initargs=(settings,)) as pool:
+                jobs = [(c, c.key in videos) for c in todo]
+                for record_dict, _ in pool.imap_unordered(run_in_worker, jobs, chunksize=max(1, config.trials)):
+                    record(record_dict)
+    finally:
+        bar.close()
+
+
+def _summary_settings(config: LiberoEvalConfig, ckpt: Path, records: list[EpisodeRecord], num_planned: int,
+                      num_run: int, start: float) -> dict[str, Any]:
+    weights = sorted({r.extras.get("weights", config.weights) for r in records}) or [config.weights]
+    return {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights), "num_planned_episodes": num_planned,
+            "num_run_now": num_run, "seconds_this_call": round(time.perf_counter() - start, 2)}
+
+
+def evaluate(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, *, shard_index: int | None = None,
+             num_shards: int | None = None, show_progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the evaluation, or one job-array part of it; returns the summary dict."""
+    ckpt, out = Path(ckpt), Path(out)
+    if not ckpt.is_file():
+        raise EvalConfigError(f"--ckpt {str(ckpt)!r} does not exist; pass the .ckpt written by `scvc fit`")
+    cells = plan_cells(config)
+    current = fingerprint(config, ckpt)
+    if num_shards is not None:
+        cells = shard_cells(cells, shard_index or 0, num_shards)
+        out = part_dir(out, shard_index or 0, num_shards)
+        current = {**current, "part": [shard_index or 0, num_shards]}
+    _check_fingerprint(out, current)
+    results = out / RESULTS_FILENAME
+    start = time.perf_counter()
+    with _exclusive(out):
+        done = done_cells(results)
+        stray = sorted(done - {c.key for c in cells})
+        if stray:
+            raise EvalConfigError(f"{results} holds cells this config does not plan, e.g. {stray[:3]}; it was written "
+                                  "by another evaluation: use another --out")
+        todo = [c for c in cells if c.key not in done]
+        settings = LiberoWorkerSettings(
+            ckpt=str(ckpt), weights=config.weights, max_steps=dict(config.max_steps),
+            num_wait_steps=config.num_wait_steps, num_execute_steps=config.num_execute_steps,
+            num_sample_steps=config.num_sample_steps, chunk_size=config.chunk_size, mask=config.mask_spec,
+            msaa=config.msaa, reflections=config.reflections, official_tasks=config.official_tasks,
+            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker)
+        if todo:
+            _run(config, settings, todo, _video_keys(cells, config.videos), results, show_progress)
+        records = read_records(results)
+    data, text = write_summary(out, _summary_settings(config, ckpt, records, len(cells), len(todo), start))
+    print(text)
+    return data
+
+
+def merge(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, num_shards: int) -> dict[str, Any]:
+    """Check every job-array part and write their union to ``out/episodes.jsonl`` (idempotent)."""
+    ckpt, out = Path(ckpt), Path(out)
+    cells = plan_cells(config)
+    base = fingerprint(config, ckpt)
+    start = time.perf_counter()
+    records: list[EpisodeRecord] = []
+    problems: list[str] = []
+    for index in range(num_shards):
+        part = part_dir(out, index, num_shards)
+        expected = {c.key for c in shard_cells(cells, index, num_shards)}
+        stored = part / FINGERPRINT_FILENAME
+        if not (part / RESULTS_FILENAME).is_file() or not stored.is_file():
+            problems.append(f"{part.name}: not run yet ({len(expected)} episodes)")
+            continue
+        if json.loads(stored.read_text()) != {**base, "part": [index, num_shards]}:
+            problems.append(f"{part.name}: written with other settings or another checkpoint")
+            continue
+        part_records = read_records(part / RESULTS_FILENAME)
+        missing = expected - {r.cell for r in part_records}
+        if missing:
+            problems.append(f"{part.name}: {len(missing)} of {len(expected)} episodes missing (rerun that part)")
+        records += part_records
+    if problems:
+        raise EvalConfigError(f"cannot merge {out}: " + "; ".join(problems))
+    _check_fingerprint(out, base)
+    with _exclusive(out):
+        tmp = out / f".{RESULTS_FILENAME}.{os.getpid()}.tmp"
+        tmp.write_text("".join(r.to_json() + "\n" for r in records))
+        os.replace(tmp, out / RESULTS_FILENAME)
+        merged = read_records(out / RESULTS_FILENAME)
+    data, text = write_summary(out, _summary_settings(config, ckpt, merged, len(cells), 0, start))
+    print(text)
+    return data
+
+
+def is_liberoplus_config(path: str | Path) -> bool:
+    """Whether an eval YAML names ``benchmark: liberoplus``."""
+    path = Path(path)
+    if not path.is_file():
+        return False
+    data = yaml.safe_load(path.read_text()) or {}
+    return isinstance(data, dict) and data.get("benchmark") == BENCHMARK
+
+
+def config_from_args(args: Any) -> LiberoEvalConfig:
+    """The YAML of ``--config`` with the command line's overrides (the robosuite evaluator's flags)."""
+    data = yaml.safe_load(Path(args.config).read_text()) or {}
+    simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
+              "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
+              "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
+              "fill": args.fill, "videos": args.videos, "suites": args.suites}
+    data.update({k: v for k, v in simple.items() if v is not None})
+    if data.get("buckets") == [ALL_BUCKETS]:
+        data["buckets"] = ALL_BUCKETS
+    if args.mask is not None:
+        data["mask"] = None if args.mask == "none" else args.mask
+    if args.max_steps is not None:
+        data["max_steps"] = {suite: args.max_steps for suite in data.get("suites", LiberoEvalConfig().suites)}
+    return LiberoEvalConfig.from_dict(data, "command line")
+
+
+def main_from_args(args: Any) -> int:
+    """``scvc eval`` for a ``benchmark: liberoplus`` config (dispatched from ``evaluation.cli.main``)."""
+    from scvc_lightning.evaluation.policy import CheckpointError
+    from scvc_lightning.sim.backend import RenderBackendError
+    from scvc_lightning.sim.liberoplus import LiberoPlusMissingError, NotACameraTaskError, UnknownTaskError
+
+    try:
+        config = config_from_args(args)
+        if args.merge:
+            if args.num_shards is None:
+                raise EvalConfigError("--merge needs --num-shards N, the size of the job array that ran the parts")
+            merge(config, args.ckpt, args.out, args.num_shards)
+        else:
+            if args.shard_index is not None and args.num_shards is None:
+                raise EvalConfigError("--shard-index needs --num-shards")
+            evaluate(config, args.ckpt, args.out, shard_index=args.shard_index, num_shards=args.num_shards,
+                     show_progress=not args.no_progress)
+    except (EvalConfigError, EvalPlanError, CheckpointError, RenderBackendError, FileNotFoundError,
+            LiberoPlusMissingError, UnknownTaskError, NotACameraTaskError) as exc:
+        print(f"scvc eval: {exc}", file=sys.stderr)
+        return 2
+    return 0
