@@ -33,7 +33,7 @@ import sys
 import time
 import uuid
 from collections import Counter
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -117,10 +117,15 @@ class RenderConfig:
     episodes: EpisodeOptions = field(default_factory=EpisodeOptions)
     pairs: PairOptions = field(default_factory=PairOptions)
     cameras: CameraOptions = field(default_factory=CameraOptions)
+    # LIBERO demonstration HDF5 files (docs/liberoplus.md): when given, the episodes are their demos (in file order:
+    # the first episodes.num_train train, the next num_heldout held out) and the tasks are their base tasks,
+    # rendered in the LIBERO-Plus environments (liberoplus extra) instead of scripted robosuite episodes.
+    libero_demos: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
+        out["libero_demos"] = list(self.libero_demos)
         return out
 
     def fingerprint(self) -> dict[str, Any]:
@@ -147,7 +152,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
     for name, value in data.items():
         if name in _SECTIONS and cls is RenderConfig:
             kwargs[name] = _build(_SECTIONS[name], value, f"{where}.{name}" if where else name)
-        elif name == "tasks":
+        elif name in ("tasks", "libero_demos"):
             kwargs[name] = tuple(value) if isinstance(value, (list, tuple)) else (value,)
         else:
             kwargs[name] = value
@@ -161,9 +166,11 @@ def _validate(config: RenderConfig) -> None:
         if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
             raise RenderConfigError(f"{where} must be an integer >= {minimum}, got {value!r}")
 
-    if not config.tasks:
+    if config.libero_demos:
+        _validate_libero(config)
+    elif not config.tasks:
         raise RenderConfigError("tasks is empty; list at least one of " + ", ".join(sorted(TASKS)))
-    for task in config.tasks:
+    for task in config.tasks if not config.libero_demos else ():
         if task not in TASKS:
             raise RenderConfigError(f"tasks: unknown task {task!r}; supported tasks are {sorted(TASKS)}")
     positive_int("seed", config.seed, 0)
@@ -203,6 +210,41 @@ def _validate(config: RenderConfig) -> None:
                     raise RenderConfigError(f"cameras.explicit.{split}: {exc}") from None
 
 
+def _validate_libero(config: RenderConfig) -> None:
+    from scvc_lightning.sim.hdf5_demos import DemoFileError, read_demo_file
+    from scvc_lightning.sim.liberoplus.tasks import NotACameraTaskError, UnknownTaskError, resolve_task
+
+    e = config.episodes
+    if e.num_rollout:
+        raise RenderConfigError("episodes.num_rollout must be 0 with libero_demos: rollout rows come from the scripted "
+                                "robosuite experts, which LIBERO tasks do not have")
+    for path in config.libero_demos:
+        try:
+            demo_file = read_demo_file(path)
+            resolve_task(demo_file.task)
+        except (DemoFileError, UnknownTaskError, NotACameraTaskError) as exc:
+            raise RenderConfigError(f"libero_demos: {exc}") from None
+        if e.num_train + e.num_heldout > demo_file.num_demos:
+            raise RenderConfigError(f"libero_demos: {path} has {demo_file.num_demos} demos, fewer than "
+                                    f"episodes.num_train + episodes.num_heldout = {e.num_train + e.num_heldout}")
+
+
+def _libero_tasks(config: RenderConfig) -> RenderConfig:
+    """The config with ``tasks`` set to the base tasks of its ``libero_demos`` files (one file per task)."""
+    from scvc_lightning.sim.hdf5_demos import DemoFileError, read_demo_file
+
+    try:
+        tasks = [read_demo_file(p).task for p in config.libero_demos]
+    except DemoFileError as exc:
+        raise RenderConfigError(f"libero_demos: {exc}") from None
+    if len(set(tasks)) != len(tasks):
+        raise RenderConfigError(f"libero_demos: two files record the same task ({tasks}); give one file per task")
+    if config.tasks and config.tasks not in (("Lift",), tuple(tasks)):
+        raise RenderConfigError(f"tasks {list(config.tasks)} and libero_demos disagree: with libero_demos the tasks "
+                                f"are the files' tasks {tasks}; drop tasks from the config")
+    return replace(config, tasks=tuple(tasks))
+
+
 def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> RenderConfig:
     """Parse a render YAML (None: all defaults), apply top-level ``overrides`` and validate."""
     import yaml
@@ -219,6 +261,8 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         data = dict(loaded or {})
     data.update({k: v for k, v in (overrides or {}).items() if v is not None})
     config = _build(RenderConfig, data, "")
+    if config.libero_demos:
+        config = _libero_tasks(config)
     _validate(config)
     return config
 
@@ -365,6 +409,11 @@ def _env_for(config: RenderConfig, task: str):
 
     r = config.render
     key = (task, r.image_size, r.msaa, r.reflections)
+    if key not in _ENVS and config.libero_demos:
+        from scvc_lightning.sim.liberoplus.env import make_liberoplus_env
+
+        _ENVS[key] = make_liberoplus_env(task, image_size=r.image_size, msaa=r.msaa, reflections=r.reflections,
+                                         seed=config.seed)
     if key not in _ENVS:
         _ENVS[key] = make_env(task, image_size=r.image_size, render=True, msaa=r.msaa, reflections=r.reflections,
                               horizon=config.episodes.max_steps + 10, seed=config.seed)
@@ -386,6 +435,13 @@ def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
     if path.is_file():
         return load_episode(path)
     env = _env_for(config, task)
+    if config.libero_demos:
+        from scvc_lightning.sim.hdf5_demos import demo_episode, read_demo_file
+
+        demo_file = next(f for f in map(read_demo_file, config.libero_demos) if f.task == task)
+        episode = demo_episode(env, demo_file, index)
+        save_episode(path, episode)
+        return episode
     noise = config.episodes.rollout_noise_std if kind == schema.KIND_ROLLOUT else 0.0
     expert = make_expert(task)
     if kind == schema.KIND_ROLLOUT:

@@ -1,0 +1,179 @@
+"""LIBERO demonstration files (robomimic HDF5 layout) as :class:`~scvc_lightning.sim.episodes.Episode` objects.
+
+The layout LIBERO's dataset scripts write (one file per task, e.g. ``put_the_bowl_on_top_of_the_cabinet_demo.hdf5``)::
+
+    data                      attrs: env_name, problem_info (JSON: problem_name, language_instruction, ...),
+                              bddl_file_name (.../bddl_files/<suite>/<task>.bddl), bddl_file_content,
+                              env_args (JSON: env_name, problem_name, bddl_file, env_kwargs), macros_image_convention
+    data/demo_<N>             attrs: num_samples, model_file (MJCF), init_state
+    data/demo_<N>/states      float64 (T, 1 + nq + nv)   flattened MuJoCo state before each action
+    data/demo_<N>/actions     float (T, 7)               OSC_POSE deltas, 20 Hz
+    data/demo_<N>/obs/...     agentview_rgb, eye_in_hand_rgb (T, H, W, 3), ee_pos, ee_ori, gripper_states, ...
+
+Only ``states`` and ``actions`` are read: every image is re-rendered from the restored state under the cameras a
+pair needs (the recorded images are of the original LIBERO camera, in the GL read-out orientation). A demo of T
+recorded states gives an episode of T - 1 actions (the state after the last action is not recorded). The task is
+the file's BDDL stem; it must be a base task of the LIBERO-Plus camera track. Values follow
+:mod:`scvc_lightning.sim.episodes` (sparse terminal reward, discount 0.99), with success read from the benchmark's
+own predicates at the last state. Fixtures (top-level bodies without joints: cabinets, stoves, racks) are not part
+of a state; the benchmark's reset samples their places. Each demo's recorded scene (``model_file``) says where they
+stood, and :func:`apply_fixture_poses` puts them there before its states are restored.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scvc_lightning.sim.episodes import DISCOUNT, Episode, monte_carlo_returns, rescale_value
+
+_DEMO = re.compile(r"^demo_(\d+)$")
+
+
+class DemoFileError(ValueError):
+    """A demonstration file that is not in LIBERO's layout; the message names the file, the problem and the fix."""
+
+
+@dataclass(frozen=True)
+class DemoFile:
+    path: Path
+    task: str  # the base task (BDDL stem)
+    suite: str | None  # the BDDL's folder, when the file records it
+    language: str  # the file's problem_info instruction (for reference; pairs use the benchmark's)
+    demos: tuple[str, ...]  # demo group names, in numeric order
+
+    @property
+    def num_demos(self) -> int:
+        return len(self.demos)
+
+
+def _h5py():
+    try:
+        import h5py
+    except ImportError:
+        raise DemoFileError("reading LIBERO demonstration files needs h5py, installed by the extra: "
+                            'pip install -e ".[liberoplus]"') from None
+    return h5py
+
+
+def read_demo_file(path: str | Path) -> DemoFile:
+    """The task and the demos of one LIBERO HDF5 file (metadata only)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DemoFileError(f"demonstration file {str(path)!r} does not exist; LIBERO's files are "
+                            "<suite>/<task>_demo.hdf5 (docs/liberoplus.md says where to get them)")
+    h5py = _h5py()
+    try:
+        handle = h5py.File(path, "r")
+    except OSError as exc:
+        raise DemoFileError(f"{path} is not an HDF5 file ({exc})") from None
+    with handle as f:
+        if "data" not in f:
+            raise DemoFileError(f"{path}: no 'data' group; LIBERO's (robomimic) layout is data/demo_N/{{states, "
+                                "actions, obs}}")
+        data = f["data"]
+        demos = sorted((k for k in data if _DEMO.match(k)), key=lambda k: int(_DEMO.match(k).group(1)))
+        if not demos:
+            raise DemoFileError(f"{path}: 'data' holds no demo_N groups")
+        for key in demos:
+            for member in ("states", "actions"):
+                if member not in data[key]:
+                    raise DemoFileError(f"{path}: data/{key} has no '{member}' dataset")
+        bddl = data.attrs.get("bddl_file_name")
+        if bddl is None:
+            env_args = json.loads(data.attrs.get("env_args", "{}"))
+            bddl = env_args.get("bddl_file") or env_args.get("env_kwargs", {}).get("bddl_file_name")
+        if not bddl:
+            raise DemoFileError(f"{path}: neither data.attrs['bddl_file_name'] nor env_args names the task's BDDL "
+                                "file; LIBERO's files carry both")
+        bddl = Path(str(bddl))
+        info = json.loads(data.attrs.get("problem_info", "{}"))
+    return DemoFile(path=path, task=bddl.stem, suite=bddl.parent.name or None,
+                    language=str(info.get("language_instruction", "")), demos=tuple(demos))
+
+
+def fixture_poses(model_xml: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """name -> (pos (3,), quat (4,) w-x-y-z) of every top-level body without joints in an MJCF string."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        world = ET.fromstring(model_xml).find("worldbody")
+    except ET.ParseError as exc:
+        raise DemoFileError(f"a demo's model_file is not valid MJCF ({exc})") from None
+    out = {}
+    for body in (world if world is not None else []):
+        if body.tag != "body" or body.get("name") is None or body.find("joint") is not None \
+                or body.find("freejoint") is not None:
+            continue
+        pos = np.array([float(v) for v in body.get("pos", "0 0 0").split()])
+        quat = np.array([float(v) for v in body.get("quat", "1 0 0 0").split()])
+        out[body.get("name")] = (pos, quat)
+    return out
+
+
+def apply_fixture_poses(env: Any, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> int:
+    """Place the env's fixtures as ``poses`` says (bodies of the same name only); returns how many moved."""
+    import mujoco
+
+    model = env.sim.model
+    moved = 0
+    for name, (pos, quat) in poses.items():
+        body = mujoco.mj_name2id(model._model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if body < 0 or int(model.body_jntnum[body]) != 0:
+            continue
+        model.body_pos[body] = pos
+        model.body_quat[body] = quat / np.linalg.norm(quat)
+        moved += 1
+    env.sim.forward()
+    return moved
+
+
+def load_demo(demo_file: DemoFile, index: int) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """(states (T, D) float64, actions (T, 7) float32, model_file or None) of the ``index``-th demo."""
+    if not 0 <= index < demo_file.num_demos:
+        raise DemoFileError(f"{demo_file.path}: demo {index} does not exist ({demo_file.num_demos} demos)")
+    with _h5py().File(demo_file.path, "r") as f:
+        group = f["data"][demo_file.demos[index]]
+        states = np.asarray(group["states"], dtype=np.float64)
+        actions = np.asarray(group["actions"], dtype=np.float32)
+        model_xml = group.attrs.get("model_file")
+    if states.ndim != 2 or actions.shape != (states.shape[0], 7) or states.shape[0] < 2:
+        raise DemoFileError(f"{demo_file.path}: {demo_file.demos[index]} has states {states.shape} and actions "
+                            f"{actions.shape}; expected (T, D) and (T, 7) with T >= 2")
+    return states, actions, (None if model_xml is None else str(model_xml))
+
+
+def demo_episode(env: Any, demo_file: DemoFile, index: int, *, split_kind: str = "demo") -> Episode:
+    """Restore every state of demo ``index`` in ``env`` (the task's LIBERO-Plus env) into an :class:`Episode`."""
+    from scvc_lightning.sim.env import proprio, restore_state
+
+    if env.task != demo_file.task:
+        raise DemoFileError(f"{demo_file.path} records task {demo_file.task!r}, the env is {env.task!r}")
+    states, actions, model_xml = load_demo(demo_file, index)
+    if model_xml is not None:
+        apply_fixture_poses(env, fixture_poses(model_xml))
+    expected = 1 + env.sim.model.nq + env.sim.model.nv
+    if states.shape[1] != expected:
+        raise DemoFileError(f"{demo_file.path}: {demo_file.demos[index]} states have {states.shape[1]} values but "
+                            f"the LIBERO-Plus scene of {env.task} has {expected} (1 + nq + nv); the file was "
+                            "recorded in another scene")
+    props, successes = [], []
+    for state in states:
+        restore_state(env, state)
+        props.append(proprio(env))
+        successes.append(env.success())
+    actions = np.clip(actions[:-1], -1.0, 1.0)  # T - 1 actions between the T recorded states
+    success = bool(successes[-1])
+    rewards = np.zeros(len(actions), dtype=np.float64)
+    rewards[-1] = 1.0 if success else 0.0
+    values = rescale_value(monte_carlo_returns(rewards, DISCOUNT))
+    return Episode(task=env.task, language=env.language, kind=split_kind, index=int(index), seed=-1, noise_std=0.0,
+                   discount=DISCOUNT, success=success, states=states, actions=actions.astype(np.float32),
+                   proprio=np.stack(props).astype(np.float32), rewards=rewards.astype(np.float32),
+                   env_rewards=rewards.astype(np.float32), successes=np.asarray(successes, dtype=bool),
+                   values=values.astype(np.float32))
