@@ -547,6 +547,10 @@ def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str
              else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
     rows += (bench_eval(num_procs, quick, shards) if "eval" not in skip
              else [not_measured("closed-loop evaluation episodes/min", "skipped with --skip eval")])
+    if "liberoplus" not in skip:
+        from scvc_lightning.bench_liberoplus import bench_liberoplus
+
+        rows += bench_liberoplus(num_procs, quick, shards)
     rows += bench_bootstrap(3 if quick else 5)
     return rows, facts
 
@@ -557,13 +561,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
-    parser.add_argument("--skip", default="", help="comma-separated rows to skip: data, render, eval")
+    parser.add_argument("--skip", default="", help="comma-separated rows to skip: data, render, eval, liberoplus")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     args = parser.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"data", "render", "eval"}
+    unknown = skip - {"data", "render", "eval", "liberoplus"}
     if unknown:
-        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval")
+        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval, liberoplus")
     via_module = Path(sys.argv[0]).parent.name == "benchmarks"  # `python -m benchmarks` runs its __main__.py
     prefix = "python -m benchmarks " if via_module else "scvc bench "
     command = prefix + " ".join(sys.argv[1:] if argv is None else argv)

@@ -1,0 +1,68 @@
+"""The LIBERO-Plus rows of ``scvc bench``: episodes per minute with 1 and N workers, and the raw env step rate.
+
+Measured in one run on the same machine: the raw rate is ``env.step`` of one built camera task with zero actions
+(no rendering, no policy); the episode rate is ``scvc eval`` on official camera tasks with a config-size
+checkpoint, including env construction (seconds per task), the init state, LIBERO's 10 wait steps, renders and
+the policy. Needs the liberoplus extra; without it the rows say "not measured" and why.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import tempfile
+import time
+from pathlib import Path
+
+TASKS = ["put_the_bowl_on_top_of_the_cabinet_view_0_0_100_10_6_initstate_0",
+         "put_the_bowl_on_top_of_the_cabinet_view_30_0_100_0_0_initstate_0"]
+
+
+def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list:
+    from scvc_lightning.bench import Row, _eval_checkpoint, not_measured
+
+    figure = "LIBERO-Plus evaluation episodes/min"
+    try:
+        import numpy as np
+
+        from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, evaluate
+        from scvc_lightning.sim.liberoplus import ensure_liberoplus, make_liberoplus_env
+
+        ensure_liberoplus()
+    except Exception as exc:
+        return [not_measured(figure, f"liberoplus extra unavailable ({type(exc).__name__}: {exc})"[:200])]
+    num_steps = 100 if quick else 400
+    env = make_liberoplus_env(TASKS[0], image_size=64)
+    try:
+        env.set_init_state(0)
+        start = time.perf_counter()
+        for _ in range(num_steps):
+            env.step(np.zeros(7))
+        raw_rate = num_steps / (time.perf_counter() - start)
+    finally:
+        env.close()
+    rows = [Row("LIBERO-Plus raw env steps/s", f"{raw_rate:.1f} steps/s",
+                note=f"{TASKS[0]}, {num_steps} zero actions, no rendering, no policy")]
+    max_steps = 20 if quick else 60
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            ckpt = _eval_checkpoint(Path(tmp), shards)
+        except Exception as exc:
+            return rows + [not_measured(figure, f"no checkpoint ({type(exc).__name__}: {exc})"[:200])]
+        for n in sorted({1, num_workers}):
+            trials = 2 if quick else 4
+            config = LiberoEvalConfig(tasks=TASKS, trials=trials, max_steps={s: max_steps for s in
+                                                                             LiberoEvalConfig().suites}, workers=n)
+            start = time.perf_counter()
+            try:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    evaluate(config, ckpt, Path(tmp) / f"eval{n}", show_progress=False)
+            except Exception as exc:
+                return rows + [not_measured(f"{figure}, {n} worker(s)", f"{type(exc).__name__}: {exc}"[:200])]
+            minutes = (time.perf_counter() - start) / 60
+            episodes = trials * len(TASKS)
+            rows.append(Row(f"{figure}, {n} worker(s)", f"{episodes / minutes:.1f} episodes/min",
+                            reference=rows[0].measured,
+                            note=f"{len(TASKS)} camera tasks x {trials} init states, {max_steps} policy steps + 10 "
+                                 "wait steps each (untrained policy), incl. env construction per task and worker"))
+    return rows
