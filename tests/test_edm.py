@@ -71,9 +71,10 @@ def test_log_normal_schedule_moments_cdf_and_quantiles():
     # the median of a log-normal is exp(p_mean); the 84.13 % quantile exp(p_mean + p_std)
     assert schedule.quantile(0.5, num_frames=7) == pytest.approx(math.exp(-1.2), rel=1e-9)
     assert schedule.cdf(math.exp(0.0), num_frames=7) == pytest.approx(0.5 * (1 + math.erf(1 / math.sqrt(2))), rel=1e-9)
-    low, high = schedule.sampling_range(7)
-    assert (sigma < low).float().mean().item() == pytest.approx(0.001, abs=3e-4)
+    low, high = schedule.sampling_range(7)  # the 5 % and 99.9 % quantiles by default
+    assert (sigma < low).float().mean().item() == pytest.approx(0.05, abs=2e-3)
     assert (sigma > high).float().mean().item() == pytest.approx(0.001, abs=3e-4)
+    assert low == pytest.approx(math.exp(-1.2 - 1.6448536 * 1.2), rel=1e-6)
 
 
 def test_hybrid_schedule_is_cosmos_policys_mixture_scaled_by_sqrt_frames():
@@ -93,7 +94,7 @@ def test_hybrid_schedule_is_cosmos_policys_mixture_scaled_by_sqrt_frames():
 
 @pytest.mark.parametrize("kwargs, match", [({"p_std": 0}, "p_std"), ({"uniform_fraction": 1.5}, "uniform_fraction"),
                                            ({"uniform_min": 5, "uniform_max": 2}, "uniform_min"),
-                                           ({"coverage": 1.0}, "coverage")])
+                                           ({"sampler_quantiles": (0.5, 0.2)}, "sampler_quantiles")])
 def test_schedules_refuse_bad_constants(kwargs, match):
     with pytest.raises(ValueError, match=match):
         edm.HybridSchedule(**kwargs)

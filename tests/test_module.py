@@ -253,3 +253,51 @@ def test_sampler_range_comes_from_the_schedule_and_travels_in_the_checkpoint():
     assert (module.sample_sigma_min, module.sample_sigma_max) == (low, high)
     with pytest.raises(ValueError, match="sample_sigma_min < sample_sigma_max"):
         make_module(sample_sigma_min=5.0, sample_sigma_max=1.0)
+
+
+@pytest.mark.parametrize("arm, logged", [({}, True), ({"pairing": "derangement"}, False),
+                                         ({"noise": "independent"}, False)])
+def test_training_guard_monitor_is_logged_only_where_it_is_comparable(arm, logged):
+    module = make_module(**arm)
+    seen = {}
+    module.log = lambda name, value, **kw: seen.__setitem__(name, value)
+    module._shared_step(make_batch(), "train", 0)
+    assert ("train/covariant_guard" in seen) == logged
+
+
+def test_init_weights_keeps_its_statistics_and_says_when_the_shards_differ(tmp_path):
+    import lightning as L
+
+    source = make_module()
+    source.pair_forward(make_batch())
+    trainer = L.Trainer(logger=False, enable_checkpointing=False)
+    trainer.strategy.connect(source)
+    path = tmp_path / "base.ckpt"
+    trainer.save_checkpoint(path)
+    from scvc_lightning.latents import SpaceToDepthCodec
+
+    class Data:
+        def __init__(self, stats):
+            self.stats = stats
+
+        def normalization_stats(self):
+            return self.stats
+
+    for shards_stats, warns in ((make_stats(), False), ({**make_stats(), S.VALUE: {"min": [-2.0], "max": [2.0]}}, True)):
+        target = SCVCModule(denoiser=small_denoiser(), codec=SpaceToDepthCodec(2), init_weights=str(path))
+        target._trainer = type("T", (), {"datamodule": Data(shards_stats)})()
+        with pytest.warns(UserWarning, match=r"keeping its normalisation statistics.*\['value'\]") if warns else \
+                _no_warning():
+            target.setup("fit")
+        assert target.normalizer.to_dict() == source.normalizer.to_dict()  # kept either way
+
+
+class _no_warning:
+    def __enter__(self):
+        import warnings
+        self._catch = warnings.catch_warnings()
+        self._catch.__enter__()
+        warnings.simplefilter("error")
+
+    def __exit__(self, *exc):
+        return self._catch.__exit__(*exc)

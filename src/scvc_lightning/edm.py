@@ -89,12 +89,14 @@ class NoiseSchedule:
     """Draws the per-sample training noise level and says which levels a sampler should cover.
 
     Subclasses implement :meth:`sample` and :meth:`_unscaled_cdf`; ``frame_scaling`` multiplies every draw by
-    sqrt(number of latent frames) (Cosmos Policy). ``sampling_range`` gives the ``(1 - coverage) / 2`` and
-    ``(1 + coverage) / 2`` quantiles of the training draw, so a sampler starts where training still put mass and
-    stops where the denoiser was last trained."""
+    sqrt(number of latent frames) (Cosmos Policy). ``sampling_range`` gives the ``sampler_quantiles`` (low, high)
+    of the training draw: a sampler starts at a level training still drew (where the noise swamps the data) and
+    stops at one it drew often enough to be trained well. Stopping lower buys nothing: the last step returns the
+    denoiser's output there, and a level training hardly ever drew is where it is least accurate (measured on Lift:
+    stopping at the 0.1 % quantile instead of the 5 % one pushed 10 % of sampled action values out of range)."""
 
     frame_scaling: bool = False
-    coverage: float = 0.998
+    sampler_quantiles: tuple[float, float] = (0.05, 0.999)
 
     def sample(self, num: int, *, num_frames: int, generator: torch.Generator | None = None,
                device: torch.device | None = None) -> torch.Tensor:  # (num,)
@@ -121,12 +123,14 @@ class NoiseSchedule:
         return math.exp(0.5 * (low + high))
 
     def sampling_range(self, num_frames: int) -> tuple[float, float]:
-        tail = (1.0 - self.coverage) / 2.0
-        return self.quantile(tail, num_frames=num_frames), self.quantile(1.0 - tail, num_frames=num_frames)
+        low, high = self.sampler_quantiles
+        return self.quantile(low, num_frames=num_frames), self.quantile(high, num_frames=num_frames)
 
     def _check(self) -> None:
-        if not 0.0 < self.coverage < 1.0:
-            raise ValueError(f"{type(self).__name__}: coverage must lie in (0, 1), got {self.coverage}")
+        low, high = self.sampler_quantiles
+        if not 0.0 < low < high < 1.0:
+            raise ValueError(f"{type(self).__name__}: sampler_quantiles must satisfy 0 < low < high < 1, got "
+                             f"{self.sampler_quantiles}")
 
 
 def _normal_cdf(z: float) -> float:
@@ -139,14 +143,16 @@ class LogNormalSchedule(NoiseSchedule):
     Args:
         p_mean, p_std: mean and std of ln(sigma).
         frame_scaling: multiply every draw by sqrt(number of latent frames) (off in EDM).
-        coverage: the central mass of the training draw a sampler covers (:meth:`sampling_range`).
+        sampler_quantiles: the (low, high) quantiles of the training draw a sampler runs between
+            (:meth:`sampling_range`).
     """
 
     def __init__(self, p_mean: float = -1.2, p_std: float = 1.2, frame_scaling: bool = False,
-                 coverage: float = 0.998) -> None:
+                 sampler_quantiles: tuple[float, float] = (0.05, 0.999)) -> None:
         if not p_std > 0:
             raise ValueError(f"LogNormalSchedule: p_std must be > 0, got {p_std}")
-        self.p_mean, self.p_std, self.frame_scaling, self.coverage = float(p_mean), float(p_std), frame_scaling, coverage
+        self.p_mean, self.p_std, self.frame_scaling = float(p_mean), float(p_std), frame_scaling
+        self.sampler_quantiles = tuple(float(q) for q in sampler_quantiles)
         self._check()
 
     def sample(self, num: int, *, num_frames: int, generator: torch.Generator | None = None,
@@ -158,7 +164,7 @@ class LogNormalSchedule(NoiseSchedule):
 
     def __repr__(self) -> str:
         return (f"LogNormalSchedule(p_mean={self.p_mean}, p_std={self.p_std}, frame_scaling={self.frame_scaling}, "
-                f"coverage={self.coverage})")
+                f"sampler_quantiles={self.sampler_quantiles})")
 
 
 class HybridSchedule(NoiseSchedule):
@@ -167,12 +173,12 @@ class HybridSchedule(NoiseSchedule):
 
     Defaults are Cosmos Policy's (``HybridEDMSDE``: 70 % exp(N(ln 4, 1.2^2)), 30 % U(1, 85), frame scaling on).
     The uniform branch keeps training mass at the high levels where the action must be predicted from the
-    observation rather than read back from its noisy copies.
+    observation rather than read back from its noisy copies. ``sampler_quantiles`` as in :class:`NoiseSchedule`.
     """
 
     def __init__(self, p_mean: float = math.log(4.0), p_std: float = 1.2, uniform_fraction: float = 0.3,
                  uniform_min: float = 1.0, uniform_max: float = 85.0, frame_scaling: bool = True,
-                 coverage: float = 0.998) -> None:
+                 sampler_quantiles: tuple[float, float] = (0.05, 0.999)) -> None:
         if not p_std > 0:
             raise ValueError(f"HybridSchedule: p_std must be > 0, got {p_std}")
         if not 0.0 <= uniform_fraction <= 1.0:
@@ -182,7 +188,8 @@ class HybridSchedule(NoiseSchedule):
         self.p_mean, self.p_std = float(p_mean), float(p_std)
         self.uniform_fraction = float(uniform_fraction)
         self.uniform_min, self.uniform_max = float(uniform_min), float(uniform_max)
-        self.frame_scaling, self.coverage = frame_scaling, coverage
+        self.frame_scaling = frame_scaling
+        self.sampler_quantiles = tuple(float(q) for q in sampler_quantiles)
         self._check()
 
     def sample(self, num: int, *, num_frames: int, generator: torch.Generator | None = None,
@@ -201,4 +208,4 @@ class HybridSchedule(NoiseSchedule):
     def __repr__(self) -> str:
         return (f"HybridSchedule(p_mean={self.p_mean:.4f}, p_std={self.p_std}, uniform_fraction="
                 f"{self.uniform_fraction}, uniform=[{self.uniform_min}, {self.uniform_max}], frame_scaling="
-                f"{self.frame_scaling}, coverage={self.coverage})")
+                f"{self.frame_scaling}, sampler_quantiles={self.sampler_quantiles})")

@@ -89,7 +89,9 @@ class SCVCModule(L.LightningModule):
             data modules that build the two branches separately.
         num_sample_steps: steps of the deterministic sampler used by ``predict``, the policy and the validation
             action metric.
-        sampler: ``"heun"`` (EDM's Algorithm 1, two evaluations per step but the last) or ``"euler"`` (one).
+        sampler: ``"euler"`` (one evaluation per step) or ``"heun"`` (EDM's Algorithm 1, a second evaluation per
+            step but the last). Euler is the default by measurement: on the shipped shards Heun's sampled chunks were
+            further from the demonstrations (val/action_mae 0.19 vs 0.13 at 1,000 steps) and failed more episodes.
         val_action_batches: held-out batches on which each validation samples action chunks and logs
             ``val/action_mae`` (nominal view), ``val/action_mae_perturbed`` (the held-out camera of each pair) and
             their ratios to the training mean-action predictor (``..._vs_mean``); 0 turns it off, None uses all.
@@ -124,7 +126,7 @@ class SCVCModule(L.LightningModule):
         scheduler: LRSchedulerCallable | None = None,
         check_invariant_targets: bool = True,
         num_sample_steps: int = 8,
-        sampler: Literal["heun", "euler"] = "heun",
+        sampler: Literal["heun", "euler"] = "euler",
         val_action_batches: int | None = None,
         noise_seed: int = 0,
         single_view: bool = False,

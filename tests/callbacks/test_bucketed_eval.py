@@ -82,6 +82,7 @@ class RecordingEval(BucketedEval):
             self.evaluated.append((trainer.global_step, module, {k: v.clone() for k, v in module.state_dict().items()},
                                    average, raw))
             yield module
+        self.after = {k: v.clone() for k, v in pl_module.state_dict().items()}
 
 
 @pytest.mark.sim
@@ -91,19 +92,19 @@ def test_logs_bucket_success_during_fit(tmp_path):
     module = SCVCModule(denoiser=ReferenceDenoiser(num_frames=7, frame_channels=192, frame_height=4, frame_width=4,
                                                    patch_size=2, dim=32, depth=1, num_heads=2),
                         codec=SpaceToDepthCodec(8), num_sample_steps=2)
-    callback = RecordingEval(every_n_steps=1, buckets=["nominal", "c2_azimuth/extrap"], official_tasks=str(TASK_JSON),
+    callback = RecordingEval(every_n_steps=2, buckets=["nominal", "c2_azimuth/extrap"], official_tasks=str(TASK_JSON),
                              tuples_per_bucket=1, trials=1, max_steps=3)
     ema = L.pytorch.callbacks.EMAWeightAveraging(decay=0.5)
     logger = L.pytorch.loggers.CSVLogger(tmp_path, name="run", version=0)
-    trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=logger, log_every_n_steps=1,
+    trainer = L.Trainer(max_steps=2, accelerator="cpu", devices=1, logger=logger, log_every_n_steps=1,
                         callbacks=[ema, callback], enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, limit_val_batches=0)
     trainer.fit(module, datamodule=PairDataModule(str(shard_dir), batch_size=2, num_workers=0, shuffle_buffer=0))
     [(step, evaluated, weights, average, raw)] = callback.evaluated
-    assert step == 1 and evaluated is module
+    assert step == 2 and evaluated is module  # step 2: the average (0.5 each) is not yet the raw weights
     assert all(torch.equal(weights[k], average[k]) for k in weights)  # the EMA weights were evaluated ...
     assert any(not torch.equal(average[k], raw[k]) for k in weights)  # ... and they differ from the raw ones
-    assert all(torch.equal(v, raw[k]) for k, v in module.state_dict().items())  # the raw weights are back
+    assert all(torch.equal(v, raw[k]) for k, v in callback.after.items())  # training goes on with the raw weights
     with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     logged = {k: float(v) for row in rows for k, v in row.items() if v != "" and k.startswith("eval/")}
@@ -111,4 +112,4 @@ def test_logs_bucket_success_during_fit(tmp_path):
     assert all(v in (0.0, 1.0) for k, v in logged.items() if k != "eval/success")
     assert logged["eval/success"] == pytest.approx((logged["eval/nominal/success"]
                                                     + logged["eval/c2_azimuth/extrap/success"]) / 2)
-    assert callback.state_dict()["last_eval_step"] == 1
+    assert callback.state_dict()["last_eval_step"] == 2

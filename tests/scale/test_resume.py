@@ -45,9 +45,9 @@ class KeyLog(L.Callback):
 
 
 def _fit(shard_dir: Path, root: Path, version: int, num_workers: int, callbacks: list, ckpt_path: str | None = None,
-         max_steps: int = MAX_STEPS):
+         max_steps: int = MAX_STEPS, ramp_fraction: float = 0.5):
     L.seed_everything(0)
-    module = small_module(lambda_cv=2.0, ramp_fraction=0.5)  # lambda still ramping at the stop
+    module = small_module(lambda_cv=2.0, ramp_fraction=ramp_fraction)  # by default lambda still ramps at the stop
     dm = PairDataModule(str(shard_dir), batch_size=4, num_workers=num_workers, shuffle_buffer=8)
     ema = EMAWeightAveraging(decay=0.9)
     keys = KeyLog()
@@ -110,13 +110,17 @@ def test_resumed_run_matches_the_uninterrupted_run_exactly(runs, stop: int) -> N
 
 @pytest.mark.slow
 def test_extending_a_finished_run_matches_the_longer_run_exactly(runs) -> None:
-    """`fit --trainer.max_steps=k`, then `--trainer.max_steps=MAX --ckpt_path last.ckpt`: the same as one MAX run."""
-    shard_dir, root, num_workers, (_, full_module, full_ema, full_keys) = runs
+    """`fit --trainer.max_steps=k`, then `--trainer.max_steps=MAX --ckpt_path last.ckpt`: the same as one MAX run.
+
+    Without a lambda ramp: the ramp is a fraction of max_steps, so a run planned shorter ramps faster."""
+    shard_dir, root, num_workers, _ = runs
     if num_workers:
         pytest.skip("the in-process run covers it; the stream is the same with a worker")
+    _, full_module, _, full_keys = _fit(shard_dir, root, 29, num_workers, [], ramp_fraction=0.0)
     saver = ModelCheckpoint(dirpath=str(root / "short"), save_last=True, every_n_train_steps=1, save_top_k=0)
-    _fit(shard_dir, root, 30, num_workers, [saver], max_steps=4)  # stops mid-epoch, at max_steps
-    _, extended, extended_ema, keys = _fit(shard_dir, root, 31, num_workers, [], ckpt_path=str(root / "short" / "last.ckpt"))
+    _fit(shard_dir, root, 30, num_workers, [saver], max_steps=4, ramp_fraction=0.0)  # stops mid-epoch, at max_steps
+    _, extended, _, keys = _fit(shard_dir, root, 31, num_workers, [], ckpt_path=str(root / "short" / "last.ckpt"),
+                                ramp_fraction=0.0)
     assert keys.keys == {s: k for s, k in full_keys.keys.items() if s >= 4}
     for name, value in full_module.state_dict().items():
         assert torch.equal(value, extended.state_dict()[name]), name

@@ -196,6 +196,8 @@ class ReferenceDenoiser(nn.Module):
             skip weight ``c_skip`` is the optimal linear shrinkage of the noisy input for data of that spread; a
             strongly conditioned target (an action chunk given the observation) spreads much less than its
             marginal, and preconditioning for the marginal makes the network cancel a large skip term instead.
+            Measured on the shipped shards (1,000 steps, docs/results.md): sampled-chunk MAE 0.41 at 0.5, 0.22 at
+            0.15, 0.19 at 0.05.
     """
 
     def __init__(
@@ -213,7 +215,7 @@ class ReferenceDenoiser(nn.Module):
         max_text_tokens: int = 16,
         text_embed_dim: int | None = None,
         max_vector_length: int = 128,
-        vector_sigma_data: float | None = None,
+        vector_sigma_data: float | None = 0.05,
     ) -> None:
         super().__init__()
         self.sigma_data = sigma_data

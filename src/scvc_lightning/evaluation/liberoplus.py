@@ -83,7 +83,7 @@ class LiberoEvalConfig:
     num_wait_steps: int = 10
     num_execute_steps: int | None = None
     num_sample_steps: int | None = None
-    chunk_size: int = 16
+    chunk_size: int | None = None  # null: the checkpoint's K (another value is refused)
     weights: str = "ema"
     mask: str | None = None
     fill: str = "black"
@@ -114,8 +114,10 @@ class LiberoEvalConfig:
         need(isinstance(self.max_steps, dict) and all(self.max_steps.get(s, 0) >= 1 for s in self.suites),
              "max_steps", "map every suite to a positive step limit, e.g. {libero_goal: 300}")
         need(self.num_wait_steps >= 0, "num_wait_steps", "use >= 0")
-        need(self.num_execute_steps is None or 1 <= self.num_execute_steps <= self.chunk_size, "num_execute_steps",
-             f"use 1..chunk_size ({self.chunk_size}) or null")
+        need(self.chunk_size is None or self.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
+        need(self.num_execute_steps is None or (self.num_execute_steps >= 1 and (
+            self.chunk_size is None or self.num_execute_steps <= self.chunk_size)), "num_execute_steps",
+             f"use 1..chunk_size ({self.chunk_size or 'the checkpoint K'}) or null")
         need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
         need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
         need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
@@ -263,7 +265,7 @@ class LiberoWorkerSettings:
     num_wait_steps: int = 10
     num_execute_steps: int | None = None
     num_sample_steps: int | None = None
-    chunk_size: int = 16
+    chunk_size: int | None = None
     mask: MaskSpec = MaskSpec()
     msaa: bool = False
     reflections: bool = False

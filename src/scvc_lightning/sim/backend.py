@@ -9,8 +9,10 @@ backend otherwise surfaces as a deep PyOpenGL/EGL traceback (e.g. ``'NoneType' o
 
 from __future__ import annotations
 
+import gc
 import os
 import platform
+import sys
 from types import ModuleType
 
 _DEFAULT_LINUX_GL = "egl"
@@ -57,6 +59,34 @@ def import_robosuite(probe: bool = True) -> ModuleType:
             context.make_current()
             context.free()
         except Exception as exc:
-            raise RenderBackendError(_backend_message(exc)) from None
+            message = _backend_message(exc)
+            _discard_failed_context(exc)
+            raise RenderBackendError(message) from None
         _PROBED = True
     return robosuite
+
+
+def _discard_failed_context(exc: BaseException) -> None:
+    """Collect a GL context whose constructor failed, now and quietly.
+
+    MuJoCo's OSMesa/EGL context classes free themselves in ``__del__``, which raises AttributeError on an object
+    whose ``__init__`` failed before setting its handles; Python reports that as an "Exception ignored in"
+    traceback at whatever moment the half-built object is collected (often at exit, after our one clear error).
+    The object lives on in the exception's traceback frames, so drop those and collect while ignoring exactly
+    that report."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        obj = getattr(unraisable, "object", None)
+        if isinstance(unraisable.exc_value, AttributeError) and "GLContext" in getattr(obj, "__qualname__", ""):
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        exc.__traceback__ = None
+        exc.__context__ = None
+        del exc
+        gc.collect()
+    finally:
+        sys.unraisablehook = previous

@@ -40,10 +40,10 @@ class Episode:
 
     task: str
     language: str
-    kind: str  # "demo" (clean expert) or "rollout" (noisy expert)
+    kind: str  # "demo" (expert-labelled: clean, or DART with execution noise) or "rollout" (noisy expert)
     index: int  # episode number within (task, kind)
     seed: int  # env reset seed
-    noise_std: float  # action noise of the expert (0 for demos)
+    noise_std: float  # execution noise on the arm actions (0 for clean demos)
     discount: float
     success: bool
     states: np.ndarray  # float64 (T + 1, 1 + nq + nv), after sim.forward()
@@ -123,7 +123,9 @@ def record_episode(
     while len(actions) < max_steps and held < num_hold_steps:
         action = np.asarray(expert.act(env), dtype=np.float64)
         reward, _ = env.step(action)
-        actions.append(np.clip(action, -1.0, 1.0))  # robosuite clips internally; store what was applied
+        # robosuite clips internally; store what was applied, or the expert's own action (DART labels)
+        label = expert.intended if getattr(expert, "labels", "executed") == "intended" else action
+        actions.append(np.clip(label, -1.0, 1.0))
         env_rewards.append(reward)
         observe()
         held = held + 1 if successes[-1] else 0

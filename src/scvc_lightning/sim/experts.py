@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -266,14 +266,24 @@ class NoisyExpert:
 
     The gripper command stays clean so that noise perturbs the path, not the grasp logic. The noise stream is
     re-seeded by :meth:`reset` from ``seed``, so an episode is reproducible from (env seed, noise seed).
+
+    ``labels`` says which action an episode records: ``"executed"`` (the noisy one the robot applied: rollout
+    rows, whose actions are never supervised) or ``"intended"`` (the expert's own, clean action at the perturbed
+    state: DART, Laskey et al. 2017). Intended labels make demonstrations visit the states a slightly wrong policy
+    drifts into and say how the expert recovers from them; :attr:`intended` holds the last one.
     """
 
-    def __init__(self, expert: Expert, noise_std: float = 0.2, seed: int = 0) -> None:
+    def __init__(self, expert: Expert, noise_std: float = 0.2, seed: int = 0,
+                 labels: Literal["executed", "intended"] = "executed") -> None:
         if not noise_std >= 0.0:
             raise ValueError(f"NoisyExpert.noise_std is a standard deviation and must be >= 0, got {noise_std!r}")
+        if labels not in ("executed", "intended"):
+            raise ValueError(f"NoisyExpert.labels must be 'executed' or 'intended', got {labels!r}")
         self.expert = expert
         self.noise_std = float(noise_std)
         self.seed = int(seed)
+        self.labels = labels
+        self.intended: np.ndarray | None = None
         self._rng = np.random.default_rng(self.seed)
 
     def reset(self, env: SimEnv) -> None:
@@ -282,5 +292,6 @@ class NoisyExpert:
 
     def act(self, env: SimEnv) -> np.ndarray:
         action = np.array(self.expert.act(env), dtype=np.float64)
+        self.intended = action.copy()
         action[:6] = np.clip(action[:6] + self._rng.normal(0.0, self.noise_std, size=6), -1.0, 1.0)
         return action

@@ -71,12 +71,16 @@ class EpisodeOptions:
 
     ``num_train`` / ``num_heldout``: clean-expert demo episodes whose pairs go to the train / held-out split.
     ``num_rollout``: noisy-expert episodes (``rollout_noise_std`` per arm action dim), single-view train rows.
+    ``demo_noise_std``: execution noise of the demo episodes (DART): the robot applies the expert's action plus
+    seeded noise of this std per arm dim, and the expert's own action is the recorded label, so the demos cover the
+    states a policy's small errors lead to, with the expert's recovery. 0 (default) records clean demos.
     """
 
     num_train: int = 36
     num_heldout: int = 6
     num_rollout: int = 8
     rollout_noise_std: float = 0.2
+    demo_noise_std: float = 0.0
     max_steps: int = 300
     num_hold_steps: int = 5
 
@@ -188,6 +192,8 @@ def _validate(config: RenderConfig) -> None:
                                 "training shards)")
     if not (isinstance(e.rollout_noise_std, (int, float)) and e.rollout_noise_std >= 0):
         raise RenderConfigError(f"episodes.rollout_noise_std must be >= 0, got {e.rollout_noise_std!r}")
+    if not (isinstance(e.demo_noise_std, (int, float)) and e.demo_noise_std >= 0):
+        raise RenderConfigError(f"episodes.demo_noise_std must be >= 0, got {e.demo_noise_std!r}")
     for name in ("chunk", "per_episode", "rollout_per_episode", "episodes_per_shard"):
         positive_int(f"pairs.{name}", getattr(p, name))
     if c.carve is None and c.explicit is None:
@@ -442,10 +448,12 @@ def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
         episode = demo_episode(env, demo_file, index)
         save_episode(path, episode)
         return episode
-    noise = config.episodes.rollout_noise_std if kind == schema.KIND_ROLLOUT else 0.0
+    rollout = kind == schema.KIND_ROLLOUT
+    noise = config.episodes.rollout_noise_std if rollout else config.episodes.demo_noise_std
     expert = make_expert(task)
-    if kind == schema.KIND_ROLLOUT:
-        expert = NoisyExpert(expert, noise_std=noise, seed=derived_seed(config.seed, task, kind, index, "noise"))
+    if noise > 0:
+        expert = NoisyExpert(expert, noise_std=noise, seed=derived_seed(config.seed, task, kind, index, "noise"),
+                             labels="executed" if rollout else "intended")
     episode = record_episode(env, expert, kind=kind, index=index, seed=episode_seed(config.seed, task, kind, index),
                              max_steps=config.episodes.max_steps, num_hold_steps=config.episodes.num_hold_steps,
                              noise_std=noise)
