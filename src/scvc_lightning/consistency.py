@@ -27,6 +27,7 @@ from torch import nn
 
 from scvc_lightning import edm
 from scvc_lightning.blocks import BlockSpec, FrameRole
+from scvc_lightning.preconditioning import EDMPreconditioning, Preconditioning
 
 FRAMES_OPTIONS = ("invariant", "invariant_and_covariant")
 NOISE_OPTIONS = ("shared", "independent")
@@ -93,6 +94,7 @@ def selective_consistency_loss(
     sigma_p: torch.Tensor | None = None,
     is_pair: torch.Tensor | None = None,
     unsupervised: torch.Tensor | None = None,
+    preconditioning: Preconditioning | None = None,
 ) -> ConsistencyTerms:
     """Eq. (1) per sample.
 
@@ -108,6 +110,8 @@ def selective_consistency_loss(
         is_pair: (B,) bool, False for single-view (rollout) rows. Default: all pairs.
         unsupervised: (B, T) bool, frames of single-view rows left out of the supervised term (e.g. a rollout
             row's action frame, fed as a clean input). Pair rows must have none.
+        preconditioning: the parameterisation whose loss weight w(sigma) multiplies both sums (default: EDM at
+            ``sigma_data``); either way one pair's supervised and consistency sums share one weight.
     """
     if denoised_0.shape != target_0.shape or denoised_p.shape != target_p.shape or denoised_0.shape != target_p.shape:
         raise ValueError(
@@ -143,8 +147,10 @@ def selective_consistency_loss(
     cons = _frame_mask(consistency_mask, denoised_0)
     reduce_dims = tuple(range(1, denoised_0.dim()))
 
-    w_0 = edm.loss_weight(sigma_0, sigma_data)
-    w_p = edm.loss_weight(sigma_p, sigma_data)
+    weight = preconditioning.loss_weight if preconditioning is not None else (
+        lambda sigma: edm.loss_weight(sigma, sigma_data))
+    w_0 = weight(sigma_0)
+    w_p = weight(sigma_p)
     err_0 = w_0 * ((denoised_0 - target_0) ** 2 * sup).sum(reduce_dims) / num_supervised
     err_p = w_p * ((denoised_p - target_p) ** 2 * sup).sum(reduce_dims) / num_supervised
     pair = is_pair.to(err_0.dtype)
@@ -197,9 +203,13 @@ class SelectiveConsistency(nn.Module):
             which ghosts the covariant block by Proposition 2).
         noise: "shared" (one (sigma, n) per pair for both branches, Proposition 3) or "independent".
         pairing: "matched" (same-state pairs) or "derangement" (the shuffled-state control).
-        sigma_data: EDM's data standard deviation (the loss weight w(sigma)).
-        noise_schedule: draws the per-pair training sigma (default: EDM's log-normal,
-            :class:`~scvc_lightning.edm.LogNormalSchedule`; Cosmos Policy's is :class:`~scvc_lightning.edm.HybridSchedule`).
+        sigma_data: EDM's data standard deviation (the loss weight w(sigma)); None: 0.5, or the given
+            ``preconditioning``'s own (a different value is refused).
+        noise_schedule: draws the per-pair training sigma (default: the parameterisation's own, for EDM its
+            log-normal :class:`~scvc_lightning.edm.LogNormalSchedule`; Cosmos Policy's is
+            :class:`~scvc_lightning.edm.HybridSchedule`).
+        preconditioning: the denoiser's parameterisation, whose loss weight the objective uses
+            (:mod:`scvc_lightning.preconditioning`; default EDM at ``sigma_data``).
     """
 
     def __init__(
@@ -210,8 +220,9 @@ class SelectiveConsistency(nn.Module):
         frames: Literal["invariant", "invariant_and_covariant"] = "invariant",
         noise: Literal["shared", "independent"] = "shared",
         pairing: Literal["matched", "derangement"] = "matched",
-        sigma_data: float = 0.5,
+        sigma_data: float | None = None,
         noise_schedule: edm.NoiseSchedule | None = None,
+        preconditioning: Preconditioning | None = None,
     ) -> None:
         super().__init__()
         if not (isinstance(lambda_cv, (int, float)) and math.isfinite(lambda_cv) and lambda_cv >= 0):
@@ -222,8 +233,15 @@ class SelectiveConsistency(nn.Module):
                                      ("pairing", pairing, PAIRING_OPTIONS)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        if sigma_data <= 0:
-            raise ValueError(f"sigma_data must be > 0, got {sigma_data!r}")
+        if preconditioning is None:
+            preconditioning = EDMPreconditioning(0.5 if sigma_data is None else sigma_data)
+        elif not isinstance(preconditioning, Preconditioning):
+            raise TypeError(f"preconditioning must be a scvc_lightning.preconditioning.Preconditioning, got "
+                            f"{type(preconditioning).__name__}")
+        elif sigma_data is not None and float(sigma_data) != preconditioning.sigma_data:
+            raise ValueError(f"sigma_data={sigma_data} but {preconditioning!r} has sigma_data "
+                             f"{preconditioning.sigma_data}; leave sigma_data unset (null) or make them equal")
+        sigma_data = preconditioning.sigma_data
         self.block_spec = BlockSpec.coerce(block_spec)
         self.lambda_cv = float(lambda_cv)
         self.ramp_fraction = float(ramp_fraction)
@@ -231,7 +249,8 @@ class SelectiveConsistency(nn.Module):
         self.noise = noise
         self.pairing = pairing
         self.sigma_data = float(sigma_data)
-        self.noise_schedule = noise_schedule if noise_schedule is not None else edm.LogNormalSchedule()
+        self.preconditioning = preconditioning
+        self.noise_schedule = noise_schedule if noise_schedule is not None else preconditioning.default_schedule()
         if not isinstance(self.noise_schedule, edm.NoiseSchedule):
             raise TypeError(f"noise_schedule must implement scvc_lightning.edm.NoiseSchedule (sample, cdf, "
                             f"sampling_range), got {type(self.noise_schedule).__name__}")
@@ -295,10 +314,10 @@ class SelectiveConsistency(nn.Module):
             denoised_0, target_0, denoised_p, target_p, sigma_0,
             supervised_mask=self.supervised_mask, consistency_mask=self.consistency_mask,
             lambda_cv=self.lambda_at(step, total_steps), sigma_data=self.sigma_data,
-            sigma_p=sigma_p, is_pair=is_pair, unsupervised=unsupervised,
+            sigma_p=sigma_p, is_pair=is_pair, unsupervised=unsupervised, preconditioning=self.preconditioning,
         )
 
     def extra_repr(self) -> str:
         return (f"lambda_cv={self.lambda_cv}, ramp_fraction={self.ramp_fraction}, frames={self.frames!r}, "
-                f"noise={self.noise!r}, pairing={self.pairing!r}, sigma_data={self.sigma_data}, "
+                f"noise={self.noise!r}, pairing={self.pairing!r}, preconditioning={self.preconditioning!r}, "
                 f"noise_schedule={self.noise_schedule!r}")

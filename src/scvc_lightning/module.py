@@ -26,6 +26,7 @@ from scvc_lightning.denoisers.base import Conditioning
 from scvc_lightning.denoisers.reference import ReferenceDenoiser
 from scvc_lightning.edm import HybridSchedule, NoiseSchedule
 from scvc_lightning.latents import LatentAssembler, SpaceToDepthCodec, VectorNormalizer
+from scvc_lightning.preconditioning import EDMPreconditioning
 from scvc_lightning.sampling import DEFAULT_SIGMA_CONDITIONING, denoise, sample
 from scvc_lightning.seeding import derive_seed
 
@@ -72,7 +73,10 @@ class SCVCModule(L.LightningModule):
         lambda_cv, ramp_fraction, frames, noise, pairing: the objective (see :class:`SelectiveConsistency`);
             ``lambda_cv: 0.0`` is the camera-augmented control.
         sigma_data: EDM's data standard deviation: the loss weight and the default denoiser's preconditioner (a
-            given denoiser with another ``sigma_data`` is refused).
+            given denoiser with another ``sigma_data`` is refused). None: the denoiser's own, else 0.5.
+            The parameterisation itself (EDM, or Cosmos-Predict2's rectified flow) is the denoiser's
+            ``preconditioning`` (:mod:`scvc_lightning.preconditioning`); the objective takes its loss weight, and
+            the sampler its default kind, from it.
         noise_schedule: the training noise levels (default :class:`~scvc_lightning.edm.HybridSchedule`, Cosmos
             Policy's; :class:`~scvc_lightning.edm.LogNormalSchedule` is EDM's). The sampler covers the same range.
         sigma_conditioning: the noise level the clean conditioning frames are given (Cosmos-Predict2: 1e-4).
@@ -89,7 +93,8 @@ class SCVCModule(L.LightningModule):
             data modules that build the two branches separately.
         num_sample_steps: steps of the deterministic sampler used by ``predict``, the policy and the validation
             action metric.
-        sampler: ``"heun"`` (EDM's Algorithm 1, two evaluations per step but the last) or ``"euler"`` (one).
+        sampler: ``"heun"`` (EDM's Algorithm 1, two evaluations per step but the last) or ``"euler"`` (one,
+            Cosmos-Predict2's); None: the parameterisation's default (EDM heun, rectified flow euler).
         val_action_batches: held-out batches on which each validation samples action chunks and logs
             ``val/action_mae`` (nominal view), ``val/action_mae_perturbed`` (the held-out camera of each pair) and
             their ratios to the training mean-action predictor (``..._vs_mean``); 0 turns it off, None uses all.
@@ -114,7 +119,7 @@ class SCVCModule(L.LightningModule):
         frames: Literal["invariant", "invariant_and_covariant"] = "invariant",
         noise: Literal["shared", "independent"] = "shared",
         pairing: Literal["matched", "derangement"] = "matched",
-        sigma_data: float = 0.5,
+        sigma_data: float | None = None,
         noise_schedule: NoiseSchedule | None = None,
         sigma_conditioning: float = DEFAULT_SIGMA_CONDITIONING,
         sample_sigma_min: float | None = None,
@@ -124,7 +129,7 @@ class SCVCModule(L.LightningModule):
         scheduler: LRSchedulerCallable | None = None,
         check_invariant_targets: bool = True,
         num_sample_steps: int = 8,
-        sampler: Literal["heun", "euler"] = "heun",
+        sampler: Literal["heun", "euler"] | None = None,
         val_action_batches: int | None = None,
         noise_seed: int = 0,
         single_view: bool = False,
@@ -143,14 +148,18 @@ class SCVCModule(L.LightningModule):
         if denoiser is None:
             denoiser = ReferenceDenoiser(num_frames=self.block_spec.num_frames, sigma_data=sigma_data)
         own = getattr(denoiser, "sigma_data", None)
-        if own is not None and float(own) != float(sigma_data):
+        if own is not None and sigma_data is not None and float(own) != float(sigma_data):
             raise ValueError(f"the denoiser preconditions with sigma_data={own} but model.sigma_data={sigma_data} "
                              "weights the loss; set both to the same value (model.denoiser.init_args.sigma_data)")
+        # a denoiser that does not name its parameterisation is taken to be EDM-preconditioned at its sigma_data
+        preconditioning = getattr(denoiser, "preconditioning", None) or EDMPreconditioning(
+            float(own if own is not None else (sigma_data if sigma_data is not None else 0.5)))
+        sigma_data = preconditioning.sigma_data
         self.denoiser = denoiser
         self.codec = codec if codec is not None else SpaceToDepthCodec(8)
         self.noise_schedule = noise_schedule if noise_schedule is not None else HybridSchedule()
         self.objective = SelectiveConsistency(self.block_spec, lambda_cv, ramp_fraction, frames, noise, pairing,
-                                              sigma_data, self.noise_schedule)
+                                              sigma_data, self.noise_schedule, preconditioning)
         self.sigma_conditioning = float(sigma_conditioning)
         low, high = self.noise_schedule.sampling_range(self.block_spec.num_frames)
         self.sample_sigma_min = float(sample_sigma_min) if sample_sigma_min is not None else low
@@ -163,6 +172,7 @@ class SCVCModule(L.LightningModule):
         self.scheduler_factory = scheduler
         self.check_targets = check_invariant_targets
         self.num_sample_steps = num_sample_steps
+        sampler = preconditioning.default_sampler if sampler is None else sampler
         if sampler not in ("heun", "euler"):
             raise ValueError(f"sampler must be 'heun' or 'euler', got {sampler!r}")
         self.sampler = sampler

@@ -23,9 +23,9 @@ import zlib
 import torch
 from torch import nn
 
-from scvc_lightning import edm
 from scvc_lightning.denoisers.base import Conditioning
 from scvc_lightning.latents import extract, inject
+from scvc_lightning.preconditioning import EDMPreconditioning, Preconditioning
 
 
 def hash_tokens(texts: list[str], vocab_size: int, max_tokens: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -63,13 +63,13 @@ class FrameTransformer(nn.Module):
 
     def __init__(self, num_frames: int, frame_channels: int, frame_height: int, frame_width: int, patch_size: int,
                  dim: int, depth: int, num_heads: int, text_vocab_size: int, max_text_tokens: int,
-                 text_embed_dim: int | None, max_vector_length: int, sigma_data: float,
-                 vector_sigma_data: float) -> None:
+                 text_embed_dim: int | None, max_vector_length: int, preconditioning: Preconditioning,
+                 vector_preconditioning: Preconditioning) -> None:
         super().__init__()
         if frame_height % patch_size or frame_width % patch_size:
             raise ValueError(f"frame {frame_height}x{frame_width} is not divisible by patch_size {patch_size}")
-        self.num_frames, self.patch_size, self.sigma_data = num_frames, patch_size, sigma_data
-        self.vector_sigma_data = vector_sigma_data
+        self.num_frames, self.patch_size = num_frames, patch_size
+        self.precond, self.vector_precond = preconditioning, vector_preconditioning
         self.frame_shape = (frame_channels, frame_height, frame_width)
         self.grid = (frame_height // patch_size, frame_width // patch_size)
         self.max_vector_length = max_vector_length
@@ -130,11 +130,11 @@ class FrameTransformer(nn.Module):
             raise ValueError(f"sigma must be per frame (B, T) = {(b, t)}, got {tuple(sigma.shape)} "
                              "(scvc_lightning.edm.frame_sigma builds it)")
         kinds, lengths = self._layout(cond)
-        sd, sdv, p, (gh, gw) = self.sigma_data, self.vector_sigma_data, self.patch_size, self.grid
+        pre, pre_v, p, (gh, gw) = self.precond, self.vector_precond, self.patch_size, self.grid
         device = x_sigma.device
         clean = cond.row_mask(b).to(device).long()  # (B, T)
         frame_bias = (self.frame_embed[None] + self.role_embed(cond.frame_roles.to(device))[None]
-                      + self.clean_embed(clean) + self.sigma_embed(edm.c_noise(sigma)))  # (B, T, dim)
+                      + self.clean_embed(clean) + self.sigma_embed(pre.c_noise(sigma)))  # (B, T, dim)
         tokens, spans, inputs = [], [], {}
         for f, kind in enumerate(kinds):
             s = sigma[:, f]  # (B,)
@@ -146,11 +146,11 @@ class FrameTransformer(nn.Module):
                 s_eff = s[:, None] / counts.sqrt()  # (B, L): the noise left on the average of the copies
                 mean = extract(x_sigma[:, f], length)  # (B, L)
                 inputs[f] = (mean, s_eff)
-                padded = nn.functional.pad(edm.c_in(s_eff, sdv) * mean, (0, self.max_vector_length - length))
+                padded = nn.functional.pad(pre_v.c_in(s_eff) * mean, (0, self.max_vector_length - length))
                 token = padded @ self.vector_in[f] + self.vector_in_bias[f]  # (B, dim)
                 tokens.append(token[:, None] + frame_bias[:, f, None])
             else:
-                x_in = edm.c_in(s, sd)[:, None, None, None] * x_sigma[:, f]
+                x_in = pre.c_in(s)[:, None, None, None] * x_sigma[:, f]
                 patches = x_in.reshape(b, c, gh, p, gw, p).permute(0, 2, 4, 1, 3, 5).reshape(b, gh * gw, c * p * p)
                 tokens.append(self.patch_in(patches) + self.patch_embed[None] + frame_bias[:, f, None])
             spans.append((f, tokens[-1].shape[1]))
@@ -168,12 +168,12 @@ class FrameTransformer(nn.Module):
                 mean, s_eff = inputs[f]
                 length = lengths[f]
                 raw = (hidden[:, 0] @ self.vector_out[f] + self.vector_out_bias[f])[:, :length]
-                vector = edm.c_skip(s_eff, sdv) * mean + edm.c_out(s_eff, sdv) * raw
+                vector = pre_v.c_skip(s_eff) * mean + pre_v.c_out(s_eff) * raw
                 denoised[:, f] = inject(vector, (c, h, w))
             else:
                 raw = self.patch_out(hidden).reshape(b, gh, gw, c, p, p).permute(0, 3, 1, 4, 2, 5).reshape(b, c, h, w)
-                denoised[:, f] = (edm.c_skip(s, sd)[:, None, None, None] * x_sigma[:, f]
-                                  + edm.c_out(s, sd)[:, None, None, None] * raw)
+                denoised[:, f] = (pre.c_skip(s)[:, None, None, None] * x_sigma[:, f]
+                                  + pre.c_out(s)[:, None, None, None] * raw)
         return denoised
 
 
@@ -188,11 +188,15 @@ class ReferenceDenoiser(nn.Module):
         num_frames, frame_channels, frame_height, frame_width: the latent sequence's T, C, H, W.
         patch_size: side of the square patch of an image frame's token.
         dim, depth, num_heads: transformer width, layers and heads.
-        sigma_data: EDM's data standard deviation (set by :class:`SCVCModule` from its own ``sigma_data``).
+        sigma_data: EDM's data standard deviation (set by :class:`SCVCModule` from its own ``sigma_data``); None:
+            0.5, or the ``preconditioning``'s own.
+        preconditioning: the parameterisation (:mod:`scvc_lightning.preconditioning`; default EDM at
+            ``sigma_data``, exactly the functions of :mod:`scvc_lightning.edm`).
         text_vocab_size, max_text_tokens: hashed-word instruction embedding.
         text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch), if used.
         max_vector_length: the longest vector a vector frame may hold (the 16 x 7 action chunk: 112).
-        vector_sigma_data: the data spread the vector frames are preconditioned for (None: ``sigma_data``). EDM's
+        vector_sigma_data: the data spread the vector frames are preconditioned for (None: ``sigma_data``; the
+            rectified-flow parameterisation has sigma_data 1 and takes none). EDM's
             skip weight ``c_skip`` is the optimal linear shrinkage of the noisy input for data of that spread; a
             strongly conditioned target (an action chunk given the observation) spreads much less than its
             marginal, and preconditioning for the marginal makes the network cancel a large skip term instead.
@@ -208,21 +212,29 @@ class ReferenceDenoiser(nn.Module):
         dim: int = 128,
         depth: int = 4,
         num_heads: int = 4,
-        sigma_data: float = 0.5,
+        sigma_data: float | None = None,
         text_vocab_size: int = 4096,
         max_text_tokens: int = 16,
         text_embed_dim: int | None = None,
         max_vector_length: int = 128,
         vector_sigma_data: float | None = None,
+        preconditioning: Preconditioning | None = None,
     ) -> None:
         super().__init__()
-        self.sigma_data = sigma_data
+        if preconditioning is None:
+            preconditioning = EDMPreconditioning(0.5 if sigma_data is None else sigma_data)
+        elif sigma_data is not None and float(sigma_data) != preconditioning.sigma_data:
+            raise ValueError(f"ReferenceDenoiser: sigma_data={sigma_data} but {preconditioning!r} has sigma_data "
+                             f"{preconditioning.sigma_data}; leave sigma_data unset (null)")
+        self.preconditioning = preconditioning
+        self.sigma_data = preconditioning.sigma_data
         self.frame_shape = (frame_channels, frame_height, frame_width)
         self.num_frames = num_frames
         self.network = FrameTransformer(num_frames, frame_channels, frame_height, frame_width, patch_size, dim, depth,
                                         num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
-                                        max_vector_length, sigma_data,
-                                        sigma_data if vector_sigma_data is None else vector_sigma_data)
+                                        max_vector_length, preconditioning,
+                                        preconditioning if vector_sigma_data is None
+                                        else preconditioning.with_sigma_data(vector_sigma_data))
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.network(x_sigma, sigma, cond)
