@@ -56,3 +56,11 @@ def test_bad_inputs_are_refused():
         two_view_targets(2, 0.5, SPEC)
     with pytest.raises(ValueError, match="setting"):
         consistency_mask_for("everything", SPEC)
+
+
+def test_tier1_holds_under_the_rectified_flow_weight():
+    """Predict2's weight (sigma^2 + 1) / sigma^2 multiplies both sums of a pair, so the minimisers follow the same law."""
+    cells = run_tier1(preconditioning="rectified_flow")
+    assert len(cells) == 3 * 2 * len(CONSISTENCY_SETTINGS)
+    for cell in cells:
+        assert cell.measured == pytest.approx(1.0 / (1.0 + 4.0 * cell.lambda_cv), rel=1e-9), cell

@@ -40,3 +40,14 @@ def test_noise_pairing_synthetic_json(capsys):
     assert [r["sigma"] for r in payload["results"]] == [0.1, 1.0]
     for r in payload["results"]:
         assert r["agrees"] and r["two_trace_cov"] > 0 and r["independent"] > r["shared"]
+
+
+@pytest.mark.parametrize("name", ["edm", "rectified_flow"])
+def test_tier1_under_each_parameterisation(name, capsys):
+    assert main(["shrinkage", "--tier", "1", "--preconditioning", name, "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["passed"] is True and payload["preconditioning"] == name and len(payload["cells"]) == 12
+    assert scvc_main(["verify", "shrinkage", "--tier", "1", "--preconditioning", name]) == 0
+    out = capsys.readouterr().out
+    assert f"loss weight w(sigma) of the {name} parameterisation" in out and out.rstrip().endswith("PASS")
+    assert main(["shrinkage", "--tier", "2", "--quick", "--preconditioning", "rectified_flow"]) == 2

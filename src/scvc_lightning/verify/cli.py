@@ -25,6 +25,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="tier 2 only: a few seconds of training per cell; checks direction and order of magnitude "
                         "(tolerance QUICK_TOLERANCE in verify/tier2.py)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--preconditioning", choices=("edm", "rectified_flow"), default="edm",
+                   help="tier 1 only: the parameterisation whose loss weight the objective uses (EDM, or "
+                        "Cosmos-Predict2's rectified flow); the law is the same under both")
     s.add_argument("--json", action="store_true", help='print {"cells": [...]} instead of a table')
 
     n = sub.add_parser("noise-pairing", help="Proposition 3: the independent-noise excess vs 2 tr Cov")
@@ -77,8 +80,12 @@ def _shrinkage(args: argparse.Namespace) -> int:
             return 2
         from scvc_lightning.verify.shrinkage import run_tier1
 
-        cells = run_tier1(seed=args.seed)
+        cells = run_tier1(seed=args.seed, preconditioning=args.preconditioning)
     else:
+        if args.preconditioning != "edm":
+            print("scvc verify shrinkage: --preconditioning applies to --tier 1 only (tier 2 trains its own "
+                  "unpreconditioned MLP)", file=sys.stderr)
+            return 2
         import dataclasses
 
         from scvc_lightning.verify.tier2 import QUICK_TOLERANCE, Tier2Config, run_tier2
@@ -90,8 +97,11 @@ def _shrinkage(args: argparse.Namespace) -> int:
             cells = [dataclasses.replace(c, setting=c.setting + "_quick") for c in cells]
     passed = all(c.passed for c in cells)
     if args.json:
-        print(json.dumps({"cells": [c.to_json() for c in cells], "passed": passed}, indent=2))
+        print(json.dumps({"cells": [c.to_json() for c in cells], "passed": passed,
+                          "preconditioning": args.preconditioning}, indent=2))
     else:
+        if args.tier == 1:
+            print(f"loss weight w(sigma) of the {args.preconditioning} parameterisation")
         print(format_table(cells))
         print("PASS" if passed else "FAIL: a cell misses its tolerance")
     return 0 if passed else 1

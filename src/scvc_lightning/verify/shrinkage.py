@@ -9,6 +9,10 @@ The objective is quadratic in the free predictions (the supervised frames of D0 
 frame-replaced by their targets), so one Newton step with the exact Hessian (autograd, float64) lands on the
 minimiser; a second step confirms it. Tier 2 (a trained own-view network) lives in
 :mod:`scvc_lightning.verify.tier2`.
+
+The check runs under either parameterisation (:mod:`scvc_lightning.preconditioning`): the loss weight w(sigma) of
+EDM or of Predict2's rectified flow multiplies a pair's supervised and consistency sums alike, so the minimiser
+and the law are the same; a weight applied to one sum only would move the ratio off the law.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import torch
 from scvc_lightning.blocks import BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, selective_consistency_loss
 from scvc_lightning.guard import guard_sums, pooled_ratio
+from scvc_lightning.preconditioning import Preconditioning, by_name
 from scvc_lightning.verify.laws import ShrinkageCell, pointwise_shrinkage
 from scvc_lightning.verify.threads import single_thread
 
@@ -85,6 +90,7 @@ def exact_minimiser(
     lambda_cv: float,
     sigma_data: float = 0.5,
     num_newton_steps: int = 2,
+    preconditioning: Preconditioning | None = None,
 ) -> Minimiser:
     """Minimise ``selective_consistency_loss(...).loss.sum()`` over the supervised frames of D0 and Dp exactly.
 
@@ -103,7 +109,7 @@ def exact_minimiser(
         dp[:, sup] = x[1]
         terms = selective_consistency_loss(
             d0, target_0, dp, target_p, sigma, supervised_mask=sup, consistency_mask=consistency_mask,
-            lambda_cv=lambda_cv, sigma_data=sigma_data,
+            lambda_cv=lambda_cv, sigma_data=sigma_data, preconditioning=preconditioning,
         )
         return terms.loss.sum()
 
@@ -131,17 +137,20 @@ def run_tier1(
     num_pairs: int = 8,
     seed: int = 0,
     block_spec: BlockSpec | str = "cosmos_scene_only",
+    preconditioning: Preconditioning | str = "edm",
 ) -> list[ShrinkageCell]:
-    """R(lambda)/R(0) of the exact minimisers on the covariant block against 1 / (1 + 4 lambda)."""
+    """R(lambda)/R(0) of the exact minimisers on the covariant block against 1 / (1 + 4 lambda), with the loss
+    weight of ``preconditioning`` (an instance or a name of :data:`~scvc_lightning.preconditioning.PARAMETERISATIONS`)."""
     spec = BlockSpec.coerce(block_spec)
+    pre = by_name(preconditioning) if isinstance(preconditioning, str) else preconditioning
     lambdas = tuple(lambdas) if 0.0 in lambdas else (0.0, *lambdas)
     with single_thread():
         return [cell for setting in settings for rho in rhos
-                for cell in _tier1_cells(spec, setting, rho, lambdas, num_pairs, seed)]
+                for cell in _tier1_cells(spec, setting, rho, lambdas, num_pairs, seed, pre)]
 
 
 def _tier1_cells(spec: BlockSpec, setting: str, rho: float, lambdas: Sequence[float], num_pairs: int,
-                 seed: int) -> list[ShrinkageCell]:
+                 seed: int, preconditioning: Preconditioning) -> list[ShrinkageCell]:
     supervised = spec.mask((FrameRole.INVARIANT, FrameRole.COVARIANT))
     covariant = spec.mask((FrameRole.COVARIANT,))
     consistency = consistency_mask_for(setting, spec)
@@ -149,7 +158,7 @@ def _tier1_cells(spec: BlockSpec, setting: str, rho: float, lambdas: Sequence[fl
     ratios = {}
     for lam in lambdas:
         m = exact_minimiser(target_0, target_p, sigma, supervised_mask=supervised, consistency_mask=consistency,
-                            lambda_cv=lam)
+                            lambda_cv=lam, sigma_data=preconditioning.sigma_data, preconditioning=preconditioning)
         ratios[lam] = float(pooled_ratio(*guard_sums(m.denoised_0, m.denoised_p, target_0, target_p, covariant)))
     return [ShrinkageCell(1, rho, lam, ratios[lam] / ratios[0.0], pointwise_shrinkage(lam), TIER1_TOLERANCE, setting)
             for lam in lambdas if lam != 0.0]
