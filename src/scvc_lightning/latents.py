@@ -140,11 +140,12 @@ class LatentAssembler:
     """Builds the latent sequence (N, T, C, H, W) of one view from a batch, following a :class:`BlockSpec`."""
 
     def __init__(self, block_spec: BlockSpec, codec: nn.Module, normalizer: VectorNormalizer,
-                 frame_shape: tuple[int, int, int]) -> None:
+                 frame_shape: tuple[int, int, int], use_stored: bool = True) -> None:
         self.block_spec = block_spec
         self.codec = codec
         self.normalizer = normalizer
         self.frame_shape = tuple(frame_shape)
+        self.use_stored = use_stored  # take an image's latents from the batch when it carries them (schema.LATENT_KEYS)
 
     def vector_lengths(self, batch: Mapping[str, Any]) -> dict[str, int]:
         out = {}
@@ -176,8 +177,8 @@ class LatentAssembler:
                 )
             x = batch[key]
             if kind == "image":  # (B, V, 3, H, W) uint8
-                images = x[rows, view]
-                latent = self.codec.encode(images)
+                stored = batch.get(schema.LATENT_KEYS.get(key, "")) if self.use_stored else None
+                latent = stored[rows, view].float() if stored is not None else self.codec.encode(x[rows, view])
                 if tuple(latent.shape[1:]) != self.frame_shape:
                     raise ValueError(
                         f"frame {f.name!r}: the codec gives latents {tuple(latent.shape[1:])} but the model expects "

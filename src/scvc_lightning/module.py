@@ -103,6 +103,9 @@ class SCVCModule(L.LightningModule):
             hyperparameter namespace.)
         single_view: train on the nominal view alone (every row single-view, no consistency term): the
             reference policy that the control and the method start from (paper Sec. V-C).
+        use_stored_latents: take image latents from the batch when the shards store them (``scvc render
+            --latents``; :mod:`scvc_lightning.data.latent_shards`), after checking at ``setup`` that they were made
+            by this module's codec; False always encodes the images with the codec.
         init_weights: a checkpoint (``scvc fit`` output) whose weights (its ``state_dict``: the EMA average when
             the run used EMA) and normalisation statistics initialise this module, as the paper's arms start from one
             base checkpoint. The checkpoint's statistics are kept (the weights were trained in those units), with a
@@ -133,6 +136,7 @@ class SCVCModule(L.LightningModule):
         val_action_batches: int | None = None,
         noise_seed: int = 0,
         single_view: bool = False,
+        use_stored_latents: bool = True,
         init_weights: str | None = None,
     ) -> None:
         super().__init__()
@@ -183,6 +187,7 @@ class SCVCModule(L.LightningModule):
         self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
         self._warned_ramp = False
         self.single_view = single_view
+        self.use_stored_latents = use_stored_latents
         self.action_metrics = nn.ModuleDict({name: MeanMetric() for name in ACTION_METRICS})
         self._init_weights_stats: dict | None = None
         if init_weights is not None:
@@ -208,6 +213,8 @@ class SCVCModule(L.LightningModule):
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         stats = datamodule.normalization_stats() if datamodule is not None and hasattr(
             datamodule, "normalization_stats") else None
+        if self.use_stored_latents and datamodule is not None and hasattr(datamodule, "stored_latents"):
+            self._check_stored_latents(datamodule.stored_latents())
         if self.normalizer is None:
             if stats is not None:
                 self.set_normalization(stats)
@@ -219,6 +226,20 @@ class SCVCModule(L.LightningModule):
                               f"statistics (the weights were trained in those units), which differ from these "
                               f"training shards' for {changed}", stacklevel=2)
             self._init_weights_stats = None
+
+    def _check_stored_latents(self, record: Mapping[str, Any] | None) -> None:
+        """Stored latents are used only if this module's codec made them (same weights fingerprint)."""
+        if record is None:
+            return
+        from scvc_lightning.data.latent_shards import codec_fingerprint
+
+        own = codec_fingerprint(self.codec)
+        if own != record["fingerprint"]:
+            raise ValueError(
+                f"the shards store latents made by {record['codec']} {record.get('init') or ''} (weights "
+                f"fingerprint {record['fingerprint'][:12]}), but this model's codec {type(self.codec).__name__} has "
+                f"fingerprint {own[:12]}; train with the codec that made them (model.codec), re-encode the shards "
+                "(scvc render --config ... --latents YOUR_FIT_CONFIG), or set model.use_stored_latents: false")
 
     def set_normalization(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         self.normalizer = VectorNormalizer(stats)
@@ -270,7 +291,17 @@ class SCVCModule(L.LightningModule):
                     f"images of {h}x{w} give latent frames {self.frame_shape} through the codec, but the denoiser "
                     f"expects {tuple(expected)}; set the denoiser's frame_channels/height/width to match"
                 )
-        return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape)
+            check = getattr(self.denoiser, "check_latents", None)  # a denoiser that knows what it can take
+            if check is not None:
+                layout = ", ".join(f"{f.index} {f.name}" for f in self.block_spec.frames)
+                try:
+                    check(self.block_spec.num_frames, self.frame_shape,
+                          layout=f"[{layout}] (images of {h}x{w} through {type(self.codec).__name__})")
+                except ValueError:
+                    self.frame_shape = None
+                    raise
+        return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape,
+                               use_stored=self.use_stored_latents)
 
     def frame_layout(self) -> tuple[tuple[str, ...], tuple[int, ...]]:
         """Per frame its kind ("blank", "image", "vector") and the length of the vector tiled into it (else 0)."""

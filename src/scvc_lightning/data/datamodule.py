@@ -48,6 +48,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from scvc_lightning.data import schema
+from scvc_lightning.data.latent_shards import latent_batch, stored_latents
 from scvc_lightning.data.samples import SampleError, decode_sample
 from scvc_lightning.data.shards import (REGENERATE_HINT, ShardError, ShardIndex, iter_raw_samples, load_index,
                                         merge_stats, verify_shards)
@@ -136,6 +137,7 @@ def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False
     if include_wrist:
         batch[schema.WRIST_CURRENT] = stack("wrist_current", wrist_current)
         batch[schema.WRIST_FUTURE] = stack("wrist_future", wrist_future)
+    batch.update({k: torch.from_numpy(v) for k, v in latent_batch(samples, include_wrist).items()})  # if stored
     return batch
 
 
@@ -603,6 +605,10 @@ class PairDataModule(L.LightningDataModule):
             raise ShardError("NaN/inf in training data (normalisation statistics would be non-finite):\n  "
                              + "\n  ".join(lines) + f"\nFix: {REGENERATE_HINT}, or remove the shard from the index")
         return merge_stats(entries)
+
+    def stored_latents(self) -> dict | None:
+        """Which codec made the latents stored in the shards (the index's ``latents`` record), or None."""
+        return stored_latents(Path(self.shards))
 
     def _rank_and_world(self) -> tuple[int, int]:
         trainer = self.trainer

@@ -156,6 +156,10 @@ def decode_sample(raw: Mapping[str, Any]) -> dict[str, Any]:
     if schema.WRIST_CURRENT_PNG in members:
         out["wrist_current"] = decode_png(members[schema.WRIST_CURRENT_PNG])
         out["wrist_future"] = decode_png(members[schema.WRIST_FUTURE_PNG])
+    for name in schema.IMAGE_MEMBER_NAMES:  # stored latents, when the shard has them (scvc render --latents)
+        member = f"{schema.LATENT_MEMBER_PREFIX}{name}.npy"
+        if member in members:
+            out[f"{schema.LATENT_MEMBER_PREFIX}{name}"] = decode_npy(members[member]).astype(np.float32)
     if out["actions"].ndim != 2:
         raise SampleError(f"sample {key}{where}: actions must be (K, A), got shape {out['actions'].shape}")
     return out

@@ -18,6 +18,10 @@ On disk (members of one WebDataset sample, ``<key>.<member>``)::
     value.npy              float32 (1,)                   Monte-Carlo return, rescaled to [-1, 1]
     meta.json              see META_FIELDS
     checksum.txt           hex sha256 over every other member (sorted by name, name and bytes)
+    latent_<image>.npy     float32 (C, h, w), optional: the latent frame of each image member above (e.g.
+                           latent_nominal_current.npy), all or none, written by ``scvc render --latents`` with
+                           the frame codec that ``index.json`` records per shard (``latents``: codec, weights
+                           fingerprint, frame shape); see :mod:`scvc_lightning.data.latent_shards`
 
 Arrays are ``.npy`` (read with ``allow_pickle=False``), images ``.png``, metadata ``.json``: nothing is ever
 unpickled.
@@ -72,6 +76,14 @@ TASK = "task"                      # list[str]
 LANGUAGE = "language"              # list[str]
 EPISODE = "episode"                # int64 (B,)
 TIMESTEP = "timestep"              # int64 (B,)
+
+# Stored latents (optional): member latent_<image>.npy per image member, and per image batch key its latents
+# float32 (B, V, C, h, w) under LATENT_KEYS[key], collated like the images (rollout rows: nominal in both slots).
+IMAGE_MEMBER_NAMES = ("nominal_current", "nominal_future", "perturbed_current", "perturbed_future", "wrist_current",
+                      "wrist_future")
+LATENT_MEMBER_PREFIX = "latent_"
+LATENT_KEYS = {IMAGE_CURRENT: "latent_image_current", IMAGE_FUTURE: "latent_image_future",
+               WRIST_CURRENT: "latent_wrist_current", WRIST_FUTURE: "latent_wrist_future"}
 
 VECTOR_KEYS = (PROPRIO, PROPRIO_FUTURE, ACTIONS, VALUE)
 MODEL_INPUT_KEYS = (IMAGE_CURRENT, IMAGE_FUTURE, WRIST_CURRENT, WRIST_FUTURE, PROPRIO, PROPRIO_FUTURE, ACTIONS,

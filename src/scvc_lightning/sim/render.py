@@ -1,6 +1,6 @@
 """``scvc render``: scripted episodes -> pair manifest -> WebDataset pair shards (+ ``index.json``).
 
-    scvc render --config configs/render.yaml [--shard-index I --num-shards N] [--workers W]
+    scvc render --config configs/render.yaml [--shard-index I --num-shards N] [--workers W] [--latents CONFIG]
 
 Work is cut into shards planned from the config alone, each holding whole episodes, so that any process can build
 any shard without the others:
@@ -630,6 +630,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--output-dir", default=None, help="override output_dir of the config")
     parser.add_argument("--work-dir", default=None, help="override work_dir (episodes, manifest parts)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--latents", default=None, metavar="CONFIG",
+                        help="also store each image's latent frame in the shards, encoded with the codec of CONFIG "
+                             "(a fit config's model.codec, e.g. configs/cosmos/tiny_wan.yaml, or a class_path / "
+                             "init_args YAML); already-rendered shards are only encoded (docs/cosmos.md)")
     return parser
 
 
@@ -640,7 +644,13 @@ def main(argv: list[str] | None = None) -> int:
         summary = render_dataset(config, shard_index=args.shard_index, num_shards=args.num_shards,
                                  workers=args.workers, max_shards=args.max_shards,
                                  show_progress=not args.no_progress)
-    except (RenderConfigError, RenderBackendError) as exc:
+        if args.latents:
+            from scvc_lightning.data.latent_shards import add_latents, build_codec
+
+            codec, spec = build_codec(args.latents)
+            summary["latents"] = {"config": args.latents, "codec": spec,
+                                  **add_latents(config.output_dir, codec, init=spec["init_args"])}
+    except (RenderConfigError, RenderBackendError, FileNotFoundError, ValueError, ImportError) as exc:
         print(f"scvc render: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=1, sort_keys=True))
