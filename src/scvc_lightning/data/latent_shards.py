@@ -57,13 +57,14 @@ def codec_record(codec: torch.nn.Module, frame_shape: Sequence[int], init: Mappi
 
 def build_codec(path: str | Path) -> tuple[torch.nn.Module, dict]:
     """The frame codec of a YAML file: a fit config (its ``model.codec``) or one ``class_path`` / ``init_args``."""
-    import yaml
+    from omegaconf import OmegaConf
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--latents {path}: no such file (give a fit config with model.codec, e.g. "
                                 "configs/cosmos/tiny_wan.yaml, or a YAML with class_path / init_args)")
-    raw = yaml.safe_load(path.read_text()) or {}
+    # resolved as LightningCLI's omegaconf mode resolves it (e.g. ${oc.env:COSMOS_PREDICT2})
+    raw = OmegaConf.to_container(OmegaConf.load(path), resolve=True) or {}
     spec = raw.get("model", {}).get("codec") if isinstance(raw.get("model"), Mapping) else None
     spec = spec if spec is not None else raw
     if not isinstance(spec, Mapping) or "class_path" not in spec:

@@ -641,13 +641,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         config = load_config(args.config, {"output_dir": args.output_dir, "work_dir": args.work_dir})
+        if args.latents:  # build the codec first: a bad codec config fails before any rendering
+            from scvc_lightning.data.latent_shards import add_latents, build_codec
+
+            codec, spec = build_codec(args.latents)
         summary = render_dataset(config, shard_index=args.shard_index, num_shards=args.num_shards,
                                  workers=args.workers, max_shards=args.max_shards,
                                  show_progress=not args.no_progress)
         if args.latents:
-            from scvc_lightning.data.latent_shards import add_latents, build_codec
-
-            codec, spec = build_codec(args.latents)
             summary["latents"] = {"config": args.latents, "codec": spec,
                                   **add_latents(config.output_dir, codec, init=spec["init_args"])}
     except (RenderConfigError, RenderBackendError, FileNotFoundError, ValueError, ImportError) as exc:
