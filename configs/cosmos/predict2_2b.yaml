@@ -19,6 +19,7 @@ model:
   denoiser:
     class_path: scvc_lightning.denoisers.CosmosPredict2Denoiser
     init_args:
+      frame_channels: null           # from the pretrained transformer (16, the Wan VAE's)
       pretrained: ${oc.env:COSMOS_PREDICT2}
       subfolder: transformer
       local_files_only: false
