@@ -19,6 +19,8 @@ Rows (each measured on the current machine in this run; a row that cannot run sa
   every episode runs to the step limit.
 - the paired task bootstrap: 10,000 resamples over 1,599 tasks.
 - on CUDA also: bf16-mixed step time and peak memory against float32.
+- the tiny Cosmos-Predict2 denoiser (configs/cosmos/tiny.yaml, the cosmos extra): method/control step time,
+  peak step memory, batched against sequential two-branch forward (:mod:`scvc_lightning.bench_cosmos`).
 
 The render, data and bootstrap rows reuse the scripts in the source tree's ``benchmarks/`` directory (found next
 to the package of an editable install or in the working directory).
@@ -542,6 +544,10 @@ def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str
     step_rows, method_step = bench_train_step(dev, batch_size, rounds)
     rows += step_rows
     rows += bench_branches(dev, batch_size, max(6, rounds // 2))
+    if "cosmos" not in skip:
+        from scvc_lightning.bench_cosmos import bench_cosmos
+
+        rows += bench_cosmos(dev, batch_size, rounds)
     if dev.type == "cuda":
         rows += bench_bf16(dev, batch_size, rounds)
     if "data" not in skip:
@@ -564,13 +570,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
-    parser.add_argument("--skip", default="", help="comma-separated rows to skip: data, render, eval, liberoplus")
+    parser.add_argument("--skip", default="",
+                        help="comma-separated rows to skip: data, render, eval, liberoplus, cosmos")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     args = parser.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"data", "render", "eval", "liberoplus"}
+    unknown = skip - {"data", "render", "eval", "liberoplus", "cosmos"}
     if unknown:
-        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval, liberoplus")
+        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval, liberoplus, cosmos")
     via_module = Path(sys.argv[0]).parent.name == "benchmarks"  # `python -m benchmarks` runs its __main__.py
     prefix = "python -m benchmarks " if via_module else "scvc bench "
     command = prefix + " ".join(sys.argv[1:] if argv is None else argv)

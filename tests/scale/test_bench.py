@@ -65,7 +65,7 @@ def test_table_rows_and_bad_skip(capsys) -> None:
     assert "| render | not measured: no OpenGL |" in text and "- cpu: 2 cores" in text and "Note: shared." in text
     with pytest.raises(SystemExit):
         bench.main(["--skip", "gpu"])
-    assert "--skip ['gpu']: choose from data, render, eval, liberoplus" in capsys.readouterr().err
+    assert "--skip ['gpu']: choose from data, render, eval, liberoplus, cosmos" in capsys.readouterr().err
 
 
 def test_three_arms_take_every_position_equally_often() -> None:
@@ -76,3 +76,19 @@ def test_three_arms_take_every_position_equally_often() -> None:
     assert rounds == ["abc", "bca", "cab", "cba", "acb", "bac"]
     for position in range(3):
         assert sorted(r[position] for r in rounds) == ["a", "a", "b", "b", "c", "c"]
+
+
+def test_cosmos_batched_and_sequential_branch_passes_compute_the_same_gradients() -> None:
+    """The Cosmos rows compare equal work: the batched and the sequential passes give equal gradients."""
+    pytest.importorskip("diffusers")
+    from scvc_lightning import bench_cosmos
+
+    module, _ = bench_cosmos.build_cosmos_module(2.0, torch.device("cpu"))
+    batch = bench.synthetic_batch(batch_size=2)
+    grads = []
+    for batched in (True, False):
+        bench_cosmos._branch_pass(module, batch, batched)()
+        grads.append({n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 10
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-4, atol=1e-6, msg=name)
