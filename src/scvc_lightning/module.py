@@ -26,6 +26,7 @@ from scvc_lightning.denoisers.base import Conditioning
 from scvc_lightning.denoisers.reference import ReferenceDenoiser
 from scvc_lightning.edm import HybridSchedule, NoiseSchedule
 from scvc_lightning.latents import LatentAssembler, SpaceToDepthCodec, VectorNormalizer
+from scvc_lightning.preconditioning import EDMPreconditioning
 from scvc_lightning.sampling import DEFAULT_SIGMA_CONDITIONING, denoise, sample
 from scvc_lightning.seeding import derive_seed
 
@@ -72,7 +73,10 @@ class SCVCModule(L.LightningModule):
         lambda_cv, ramp_fraction, frames, noise, pairing: the objective (see :class:`SelectiveConsistency`);
             ``lambda_cv: 0.0`` is the camera-augmented control.
         sigma_data: EDM's data standard deviation: the loss weight and the default denoiser's preconditioner (a
-            given denoiser with another ``sigma_data`` is refused).
+            given denoiser with another ``sigma_data`` is refused). None: the denoiser's own, else 0.5.
+            The parameterisation itself (EDM, or Cosmos-Predict2's rectified flow) is the denoiser's
+            ``preconditioning`` (:mod:`scvc_lightning.preconditioning`); the objective takes its loss weight, and
+            the sampler its default kind, from it.
         noise_schedule: the training noise levels (default :class:`~scvc_lightning.edm.HybridSchedule`, Cosmos
             Policy's; :class:`~scvc_lightning.edm.LogNormalSchedule` is EDM's). The sampler covers the same range.
         sigma_conditioning: the noise level the clean conditioning frames are given (Cosmos-Predict2: 1e-4).
@@ -89,9 +93,10 @@ class SCVCModule(L.LightningModule):
             data modules that build the two branches separately.
         num_sample_steps: steps of the deterministic sampler used by ``predict``, the policy and the validation
             action metric.
-        sampler: ``"euler"`` (one evaluation per step) or ``"heun"`` (EDM's Algorithm 1, a second evaluation per
-            step but the last). Euler is the default by measurement: on the shipped shards Heun's sampled chunks were
-            further from the demonstrations (val/action_mae 0.19 vs 0.13 at 1,000 steps) and failed more episodes.
+        sampler: ``"euler"`` (one evaluation per step, Cosmos-Predict2's) or ``"heun"`` (EDM's Algorithm 1, a
+            second evaluation per step but the last); None: the parameterisation's default, Euler for both. Euler
+            is EDM's default here by measurement: on the shipped shards Heun's sampled chunks were further from the
+            demonstrations (val/action_mae 0.19 vs 0.13 at 1,000 steps) and failed more episodes.
         val_action_batches: held-out batches on which each validation samples action chunks and logs
             ``val/action_mae`` (nominal view), ``val/action_mae_perturbed`` (the held-out camera of each pair) and
             their ratios to the training mean-action predictor (``..._vs_mean``); 0 turns it off, None uses all.
@@ -100,6 +105,9 @@ class SCVCModule(L.LightningModule):
             hyperparameter namespace.)
         single_view: train on the nominal view alone (every row single-view, no consistency term): the
             reference policy that the control and the method start from (paper Sec. V-C).
+        use_stored_latents: take image latents from the batch when the shards store them (``scvc render
+            --latents``; :mod:`scvc_lightning.data.latent_shards`), after checking at ``setup`` that they were made
+            by this module's codec; False always encodes the images with the codec.
         init_weights: a checkpoint (``scvc fit`` output) whose weights (its ``state_dict``: the EMA average when
             the run used EMA) and normalisation statistics initialise this module, as the paper's arms start from one
             base checkpoint. The checkpoint's statistics are kept (the weights were trained in those units), with a
@@ -116,7 +124,7 @@ class SCVCModule(L.LightningModule):
         frames: Literal["invariant", "invariant_and_covariant"] = "invariant",
         noise: Literal["shared", "independent"] = "shared",
         pairing: Literal["matched", "derangement"] = "matched",
-        sigma_data: float = 0.5,
+        sigma_data: float | None = None,
         noise_schedule: NoiseSchedule | None = None,
         sigma_conditioning: float = DEFAULT_SIGMA_CONDITIONING,
         sample_sigma_min: float | None = None,
@@ -126,10 +134,11 @@ class SCVCModule(L.LightningModule):
         scheduler: LRSchedulerCallable | None = None,
         check_invariant_targets: bool = True,
         num_sample_steps: int = 8,
-        sampler: Literal["heun", "euler"] = "euler",
+        sampler: Literal["heun", "euler"] | None = None,
         val_action_batches: int | None = None,
         noise_seed: int = 0,
         single_view: bool = False,
+        use_stored_latents: bool = True,
         init_weights: str | None = None,
     ) -> None:
         super().__init__()
@@ -145,14 +154,18 @@ class SCVCModule(L.LightningModule):
         if denoiser is None:
             denoiser = ReferenceDenoiser(num_frames=self.block_spec.num_frames, sigma_data=sigma_data)
         own = getattr(denoiser, "sigma_data", None)
-        if own is not None and float(own) != float(sigma_data):
+        if own is not None and sigma_data is not None and float(own) != float(sigma_data):
             raise ValueError(f"the denoiser preconditions with sigma_data={own} but model.sigma_data={sigma_data} "
                              "weights the loss; set both to the same value (model.denoiser.init_args.sigma_data)")
+        # a denoiser that does not name its parameterisation is taken to be EDM-preconditioned at its sigma_data
+        preconditioning = getattr(denoiser, "preconditioning", None) or EDMPreconditioning(
+            float(own if own is not None else (sigma_data if sigma_data is not None else 0.5)))
+        sigma_data = preconditioning.sigma_data
         self.denoiser = denoiser
         self.codec = codec if codec is not None else SpaceToDepthCodec(8)
         self.noise_schedule = noise_schedule if noise_schedule is not None else HybridSchedule()
         self.objective = SelectiveConsistency(self.block_spec, lambda_cv, ramp_fraction, frames, noise, pairing,
-                                              sigma_data, self.noise_schedule)
+                                              sigma_data, self.noise_schedule, preconditioning)
         self.sigma_conditioning = float(sigma_conditioning)
         low, high = self.noise_schedule.sampling_range(self.block_spec.num_frames)
         self.sample_sigma_min = float(sample_sigma_min) if sample_sigma_min is not None else low
@@ -165,6 +178,7 @@ class SCVCModule(L.LightningModule):
         self.scheduler_factory = scheduler
         self.check_targets = check_invariant_targets
         self.num_sample_steps = num_sample_steps
+        sampler = preconditioning.default_sampler if sampler is None else sampler
         if sampler not in ("heun", "euler"):
             raise ValueError(f"sampler must be 'heun' or 'euler', got {sampler!r}")
         self.sampler = sampler
@@ -175,6 +189,7 @@ class SCVCModule(L.LightningModule):
         self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
         self._warned_ramp = False
         self.single_view = single_view
+        self.use_stored_latents = use_stored_latents
         self.action_metrics = nn.ModuleDict({name: MeanMetric() for name in ACTION_METRICS})
         self._init_weights_stats: dict | None = None
         if init_weights is not None:
@@ -200,6 +215,8 @@ class SCVCModule(L.LightningModule):
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         stats = datamodule.normalization_stats() if datamodule is not None and hasattr(
             datamodule, "normalization_stats") else None
+        if self.use_stored_latents and datamodule is not None and hasattr(datamodule, "stored_latents"):
+            self._check_stored_latents(datamodule.stored_latents())
         if self.normalizer is None:
             if stats is not None:
                 self.set_normalization(stats)
@@ -211,6 +228,20 @@ class SCVCModule(L.LightningModule):
                               f"statistics (the weights were trained in those units), which differ from these "
                               f"training shards' for {changed}", stacklevel=2)
             self._init_weights_stats = None
+
+    def _check_stored_latents(self, record: Mapping[str, Any] | None) -> None:
+        """Stored latents are used only if this module's codec made them (same weights fingerprint)."""
+        if record is None:
+            return
+        from scvc_lightning.data.latent_shards import codec_fingerprint
+
+        own = codec_fingerprint(self.codec)
+        if own != record["fingerprint"]:
+            raise ValueError(
+                f"the shards store latents made by {record['codec']} {record.get('init') or ''} (weights "
+                f"fingerprint {record['fingerprint'][:12]}), but this model's codec {type(self.codec).__name__} has "
+                f"fingerprint {own[:12]}; train with the codec that made them (model.codec), re-encode the shards "
+                "(scvc render --config ... --latents YOUR_FIT_CONFIG), or set model.use_stored_latents: false")
 
     def set_normalization(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         self.normalizer = VectorNormalizer(stats)
@@ -262,7 +293,17 @@ class SCVCModule(L.LightningModule):
                     f"images of {h}x{w} give latent frames {self.frame_shape} through the codec, but the denoiser "
                     f"expects {tuple(expected)}; set the denoiser's frame_channels/height/width to match"
                 )
-        return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape)
+            check = getattr(self.denoiser, "check_latents", None)  # a denoiser that knows what it can take
+            if check is not None:
+                layout = ", ".join(f"{f.index} {f.name}" for f in self.block_spec.frames)
+                try:
+                    check(self.block_spec.num_frames, self.frame_shape,
+                          layout=f"[{layout}] (images of {h}x{w} through {type(self.codec).__name__})")
+                except ValueError:
+                    self.frame_shape = None
+                    raise
+        return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape,
+                               use_stored=self.use_stored_latents)
 
     def frame_layout(self) -> tuple[tuple[str, ...], tuple[int, ...]]:
         """Per frame its kind ("blank", "image", "vector") and the length of the vector tiled into it (else 0)."""
