@@ -95,7 +95,7 @@ def test_module_takes_the_parameterisation_from_its_denoiser():
     rf = SCVCModule(denoiser=ReferenceDenoiser(**small, preconditioning=RectifiedFlowPreconditioning()))
     assert rf.objective.preconditioning == RectifiedFlowPreconditioning() and rf.objective.sigma_data == 1.0
     assert rf.sampler == "euler"  # Predict2's sampler
-    assert SCVCModule(denoiser=ReferenceDenoiser(**small)).sampler == "heun"  # EDM's, as before
+    assert SCVCModule(denoiser=ReferenceDenoiser(**small)).sampler == "euler"  # EDM's here, by measurement
     assert SCVCModule(denoiser=ReferenceDenoiser(**small, preconditioning=RectifiedFlowPreconditioning()),
                       sampler="heun").sampler == "heun"
     with pytest.raises(ValueError, match="sigma_data=1.0 but model.sigma_data=0.5"):

@@ -5,6 +5,7 @@ import torch
 from scvc_lightning import edm
 from scvc_lightning.blocks import BlockSpec
 from scvc_lightning.denoisers import Conditioning, ReferenceDenoiser
+from scvc_lightning.denoisers.reference import DEFAULT_VECTOR_SIGMA_DATA
 from scvc_lightning.latents import extract, inject
 
 SPEC = BlockSpec.cosmos_scene_only()  # 0 blank, 1 proprio, 2 scene | 3 action, 4 future proprio, 5 future scene, 6 value
@@ -75,7 +76,7 @@ def test_vector_frames_are_read_as_their_mean_and_every_output_copy_agrees():
     # with zero-initialised output weights the vector prediction is c_skip(sigma / sqrt(copies)) times the mean
     mean = extract(x[:, 3], 112)
     counts = torch.bincount(torch.arange(12 * 64) % 112, minlength=112).float()
-    expected = edm.c_skip(0.7 / counts.sqrt(), 0.5) * mean
+    expected = edm.c_skip(0.7 / counts.sqrt(), DEFAULT_VECTOR_SIGMA_DATA) * mean
     torch.testing.assert_close(extract(out[:, 3], 112), expected)
 
 

@@ -177,6 +177,19 @@ class FrameTransformer(nn.Module):
         return denoised
 
 
+DEFAULT_VECTOR_SIGMA_DATA = 0.05  # EDM's vector frames: measured best of 0.5, 0.15, 0.05 (ReferenceDenoiser)
+
+
+def vector_preconditioning(preconditioning: Preconditioning, vector_sigma_data: float | None) -> Preconditioning:
+    """The parameterisation of the vector frames: ``vector_sigma_data`` if given, else under EDM the spread
+    :data:`DEFAULT_VECTOR_SIGMA_DATA`, under a parameterisation with a fixed spread (rectified flow) its own."""
+    if vector_sigma_data is not None:
+        return preconditioning.with_sigma_data(vector_sigma_data)
+    if isinstance(preconditioning, EDMPreconditioning):
+        return preconditioning.with_sigma_data(DEFAULT_VECTOR_SIGMA_DATA)
+    return preconditioning
+
+
 class ReferenceDenoiser(nn.Module):
     """EDM-preconditioned :class:`FrameTransformer`; a :class:`Denoiser` that trains on 2 CPU cores.
 
@@ -195,8 +208,8 @@ class ReferenceDenoiser(nn.Module):
         text_vocab_size, max_text_tokens: hashed-word instruction embedding.
         text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch), if used.
         max_vector_length: the longest vector a vector frame may hold (the 16 x 7 action chunk: 112).
-        vector_sigma_data: the data spread the vector frames are preconditioned for (None: ``sigma_data``; the
-            rectified-flow parameterisation has sigma_data 1 and takes none). EDM's
+        vector_sigma_data: the data spread the vector frames are preconditioned for (None: under EDM
+            :data:`DEFAULT_VECTOR_SIGMA_DATA`, under rectified flow, whose spread is 1 by construction, its own). EDM's
             skip weight ``c_skip`` is the optimal linear shrinkage of the noisy input for data of that spread; a
             strongly conditioned target (an action chunk given the observation) spreads much less than its
             marginal, and preconditioning for the marginal makes the network cancel a large skip term instead.
@@ -219,7 +232,7 @@ class ReferenceDenoiser(nn.Module):
         max_text_tokens: int = 16,
         text_embed_dim: int | None = None,
         max_vector_length: int = 128,
-        vector_sigma_data: float | None = 0.05,
+        vector_sigma_data: float | None = None,
         preconditioning: Preconditioning | None = None,
     ) -> None:
         super().__init__()
@@ -235,8 +248,7 @@ class ReferenceDenoiser(nn.Module):
         self.network = FrameTransformer(num_frames, frame_channels, frame_height, frame_width, patch_size, dim, depth,
                                         num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
                                         max_vector_length, preconditioning,
-                                        preconditioning if vector_sigma_data is None
-                                        else preconditioning.with_sigma_data(vector_sigma_data))
+                                        vector_preconditioning(preconditioning, vector_sigma_data))
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.network(x_sigma, sigma, cond)
