@@ -20,7 +20,7 @@ trainer:
         save_dir: runs
         name: ${model.frames}-${model.noise}-${model.pairing}-lambda${model.lambda_cv}
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: scvc_lightning.callbacks.WarmupEMA
       init_args:
         decay: 0.995
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint

@@ -367,7 +367,7 @@ def _fit(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
             "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
                         "init_args": {"save_dir": str(stage_dir), "name": "logs", "version": 0}}],
             "callbacks": [
-                {"class_path": "lightning.pytorch.callbacks.EMAWeightAveraging",
+                {"class_path": "scvc_lightning.callbacks.WarmupEMA",
                  "init_args": {"decay": settings["ema_decay"]}},
                 {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
                  "init_args": {"dirpath": str(ckpt_dir), "every_n_train_steps": settings["checkpoint_every"],

@@ -581,9 +581,9 @@ class SCVCModule(L.LightningModule):
     def load_for_inference(cls, path: str, map_location: str | torch.device = "cpu", **overrides) -> "SCVCModule":
         """Load a checkpoint written by ``scvc fit`` with ``weights_only=True``, in eval mode.
 
-        With ``EMAWeightAveraging`` in the run, the checkpoint's ``state_dict`` holds the EMA weights, so these are
-        what you get. The denoiser and codec are rebuilt from the config LightningCLI stored in the checkpoint;
-        ``overrides`` replace constructor arguments."""
+        With weight averaging in the run (``WarmupEMA``, ``EMAWeightAveraging``), the checkpoint's ``state_dict``
+        holds the EMA weights, so these are what you get. The denoiser and codec are rebuilt from the config
+        LightningCLI stored in the checkpoint; ``overrides`` replace constructor arguments."""
         overrides.setdefault("init_weights", None)  # the checkpoint already holds the trained weights
         module = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, **overrides)
         return module.eval()

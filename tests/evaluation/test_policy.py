@@ -201,8 +201,9 @@ def test_wrist_layout_conditions_on_the_wrist_image():
              [(schema.PROPRIO, 8), (schema.PROPRIO_FUTURE, 8), (schema.ACTIONS, 7), (schema.VALUE, 1)]}
     module.set_normalization(stats)
     module.frame_shape = (192, 8, 8)
-    with torch.no_grad():  # the zero-initialised output layer would make an untrained net ignore its conditioning
+    with torch.no_grad():  # the zero-initialised output layers would make an untrained net ignore its conditioning
         module.denoiser.network.patch_out.weight.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(0))
+        module.denoiser.network.vector_out.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(1))
     policy = SCVCPolicy(module.eval())
     assert policy.needs_wrist
     with pytest.raises(ValueError, match="conditions on the wrist camera"):

@@ -37,6 +37,8 @@ trainer:
 model:
   frames: {frames}
   lambda_cv: {lam}
+  noise_schedule:                  # EDM's levels: the 0.5-2 the guard and the ghosting figure probe get trained
+    class_path: scvc_lightning.edm.LogNormalSchedule
   optimizer:
     class_path: torch.optim.AdamW
     init_args: {{lr: 0.001}}
