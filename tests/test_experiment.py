@@ -168,3 +168,37 @@ def test_smoke_experiment_writes_a_complete_report_and_a_rerun_skips_every_stage
     changed = _variant(tmp_path, {"eval": {"settings": {"trials": 2}}})
     assert experiment.main(["run", str(changed), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]) == 2
     assert "stage 'eval_control'" in capsys.readouterr().err
+
+
+def test_adopting_shards_and_rendering_them_are_exclusive(tmp_path):
+    shards = REPO / "shards"
+    with pytest.raises(ExperimentError, match="either shards .* or settings"):
+        load_experiment(_variant(tmp_path, {"render": {"shards": str(shards)}}), str(OFFICIAL_TASKS))
+    (tmp_path / "empty").mkdir()
+    data = yaml.safe_load(_variant(tmp_path, {}).read_text())
+    data["render"] = {"shards": str(tmp_path / "empty"), "workers": 1}
+    (tmp_path / "adopt.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(ExperimentError, match=r"render.shards \(index.json\)"):
+        load_experiment(tmp_path / "adopt.yaml", str(OFFICIAL_TASKS))
+
+
+def test_adopted_shards_are_leak_checked_and_hashed():
+    shards = REPO / "shards"
+    settings = {"adopt": str(shards), "render": json.loads((shards / "render_config.json").read_text())}
+    outputs = experiment._adopt_shards(settings)(shards)
+    index = json.loads((shards / "index.json").read_text())
+    assert outputs["adopted"] and outputs["index_sha256"] == experiment.sha256_file(shards / "index.json")
+    assert outputs["summary"]["num_pairs"] == sum(s["num_samples"] for s in index["shards"])
+
+
+def test_an_adopted_reference_must_be_single_view(tmp_path):
+    for single_view in (True, False):
+        path = tmp_path / f"sv_{single_view}.ckpt"
+        torch.save({"hyper_parameters": {"single_view": single_view}, "global_step": 700}, path)
+        body = experiment._adopt_checkpoint({"adopt": str(path), "sha256": experiment.sha256_file(path)})
+        if single_view:
+            outputs = body(tmp_path)
+            assert outputs["global_step"] == 700 and outputs["ckpt"] == str(path) and outputs["adopted"]
+        else:
+            with pytest.raises(ExperimentError, match="not a single-view reference"):
+                body(tmp_path)

@@ -6,8 +6,11 @@ One command wires the existing tools, one stage each, in this order:
 
 ==============  ===========================================================================================
 ``render``      ``scvc render``: scripted episodes -> carved pair manifest (leak-guarded) -> shards; held-out
-                pairs come from held-out episodes (``DIR/render/shards``).
-``reference``   ``scvc fit`` with ``model.single_view: true``: the nominal-view REFERENCE policy.
+                pairs come from held-out episodes (``DIR/render/shards``). With ``render.shards`` the stage adopts
+                shards rendered earlier instead (their index hash recorded, the leak guard run again).
+``reference``   ``scvc fit`` with ``model.single_view: true``: the nominal-view REFERENCE policy. With
+                ``train.reference_init`` the stage adopts that checkpoint instead (e.g. the competent reference of
+                ``docs/results.md``, trained on the same shards), recording its hash.
 ``control``     ``scvc fit`` of ``lambda_cv = 0`` from the reference's weights on the identical manifest.
 ``method``      ``scvc fit`` of ``lambda_cv = 2`` from the same weights: seed, data, budget and noise schedule
                 as the control; the two arm configs are checked to differ in ``model.lambda_cv`` only.
@@ -95,7 +98,7 @@ class ExperimentConfig:
 
 _TOP_KEYS = {"seed", "official_tasks", "render", "train", "eval", "compare"}
 _TRAIN_DEFAULTS: dict[str, Any] = {"batch_size": 16, "limit_val_batches": None, "ema_decay": 0.995,
-                                   "num_workers": 0, "guard_max_batches": None}
+                                   "num_workers": 0, "guard_max_batches": None, "reference_init": None}
 _TRAIN_REQUIRED = ("reference", "control", "method", "reference_steps", "arm_steps", "val_every", "checkpoint_every")
 
 
@@ -169,10 +172,20 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
     seed = _need_int("seed", data.get("seed", 0), 0)
 
     render = dict(data["render"])
-    unknown = sorted(set(render) - {"base", "settings", "workers"})
+    unknown = sorted(set(render) - {"base", "settings", "workers", "shards"})
     if unknown:
-        raise ExperimentError(f"render: unknown key(s) {unknown}; use base, settings, workers")
-    render["base"] = _need_file("render.base", _resolve(root, render.get("base")))
+        raise ExperimentError(f"render: unknown key(s) {unknown}; use base, settings, workers, shards")
+    if render.get("shards") is not None:
+        if render.get("settings"):
+            raise ExperimentError("render: give either shards (adopt rendered shards) or settings (render them), "
+                                  "not both; the adopted shards' own render_config.json says how they were made")
+        render["shards"] = _resolve(root, render["shards"])
+        for name in ("index.json", "render_config.json"):
+            _need_file(f"render.shards ({name})", str(Path(render["shards"]) / name))
+        render["base"] = str(Path(render["shards"]) / "render_config.json")
+    else:
+        render["shards"] = None
+        render["base"] = _need_file("render.base", _resolve(root, render.get("base")))
     render["settings"] = dict(render.get("settings") or {})
     render["workers"] = _need_int("render.workers", render.get("workers", 1))
     cameras = dict(render["settings"].get("cameras") or {})
@@ -190,6 +203,8 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
         raise ExperimentError(f"train: missing key(s) {missing}")
     for name in ("reference", "control", "method"):
         train[name] = _need_file(f"train.{name}", _resolve(root, train[name]))
+    if train["reference_init"] is not None:
+        train["reference_init"] = _need_file("train.reference_init", _resolve(root, train["reference_init"]))
     for name in ("reference_steps", "arm_steps", "val_every", "checkpoint_every", "batch_size"):
         _need_int(f"train.{name}", train[name])
     _need_int("train.num_workers", train["num_workers"], 0)
@@ -305,12 +320,34 @@ def run_stage(out: Path, stage: str, settings: Mapping[str, Any], body: Callable
 
 
 def render_settings(config: ExperimentConfig) -> dict[str, Any]:
+    if config.render["shards"] is not None:  # adopted: the shards' own record of how they were rendered
+        shards = Path(config.render["shards"])
+        return {"render": json.loads((shards / "render_config.json").read_text()), "adopt": str(shards),
+                "index_sha256": sha256_file(shards / "index.json")}
     base = yaml.safe_load(Path(config.render["base"]).read_text()) or {}
     merged = deep_merge(base, config.render["settings"])
     merged["seed"] = config.seed
     merged.pop("output_dir", None)
     merged.pop("work_dir", None)
     return {"render": merged, "workers": config.render["workers"]}
+
+
+def _adopt_shards(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.data.shards import load_index
+        from scvc_lightning.protocol import CarveSpec
+        from scvc_lightning.protocol.leak import assert_no_leak, read_shard_rows
+
+        shards = Path(settings["adopt"])
+        carve = settings["render"].get("cameras", {}).get("carve")
+        spec = CarveSpec.default() if carve in (None, "default") else CarveSpec.from_yaml(carve)
+        assert_no_leak(spec, read_shard_rows(shards))  # raises naming the rows that fall in a held-out region
+        index = load_index(shards)
+        return {"shards": str(shards), "index_sha256": sha256_file(shards / "index.json"), "adopted": True,
+                "summary": {"num_pairs": sum(index.num_samples(split) for split in ("train", "heldout")),
+                            "kinds": "adopted (see the shards' manifest)"}}
+
+    return body
 
 
 def _render(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
@@ -404,6 +441,21 @@ def _fit(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
             raise ExperimentError(f"{stage_dir.name}: {last} is at step {step}, not max_steps={settings['max_steps']}")
         return {"ckpt": str(last), "ckpt_sha256": sha256_file(last),
                 "metrics": str(stage_dir / "logs" / "version_0" / "metrics.csv")}
+
+    return body
+
+
+def _adopt_checkpoint(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
+    def body(stage_dir: Path) -> dict[str, Any]:
+        import torch
+
+        checkpoint = torch.load(settings["adopt"], map_location="cpu", weights_only=True)
+        hparams = checkpoint.get("hyper_parameters") or {}
+        if not hparams.get("single_view", False):
+            raise ExperimentError(f"train.reference_init {settings['adopt']}: not a single-view reference "
+                                  "(model.single_view was false); the arms must start from the nominal-view policy")
+        return {"ckpt": settings["adopt"], "ckpt_sha256": settings["sha256"], "adopted": True,
+                "global_step": int(checkpoint.get("global_step", 0)), "metrics": None}
 
     return body
 
@@ -545,7 +597,9 @@ def report_markdown(config: ExperimentConfig, out: Path, command: str, dones: Ma
         f"episodes and {render['episodes']['num_rollout']} rollouts per task, {render['pairs']['per_episode']} pairs "
         f"per demo episode, {render['render']['image_size']} px; carve `{render['cameras']['carve']}` "
         f"(leak guard passed); {summary.get('num_pairs', 0)} rows rendered this run, kinds {summary.get('kinds')}",
-        f"- reference: `{t['reference']}` with model.single_view true, {t['reference_steps']} steps",
+        (f"- reference: adopted `{t['reference_init']}` (single-view, step "
+         f"{dones['reference']['outputs']['global_step']})" if t["reference_init"] is not None else
+         f"- reference: `{t['reference']}` with model.single_view true, {t['reference_steps']} steps"),
         f"- arms: control `{t['control']}` (lambda 0) and method `{t['method']}`, {t['arm_steps']} steps each "
         f"from the reference's final (EMA) weights, batch {t['batch_size']}, identical manifest, seed and noise "
         "schedule",
@@ -605,13 +659,18 @@ def run_experiment(config: ExperimentConfig, out: str | Path, command: str | Non
     dones: dict[str, dict[str, Any]] = {}
 
     settings = render_settings(config)
-    dones["render"] = run_stage(out, "render", settings, _render(settings), timings)
+    body = _adopt_shards(settings) if "adopt" in settings else _render(settings)
+    dones["render"] = run_stage(out, "render", settings, body, timings)
     shards, index_sha = dones["render"]["outputs"]["shards"], dones["render"]["outputs"]["index_sha256"]
     # validate the evaluation settings before any training (a bad bucket should not cost the training time)
     eval_settings(config, "<not trained yet>", "")
 
-    settings = fit_settings(config, "reference", shards, index_sha, None)
-    dones["reference"] = run_stage(out, "reference", settings, _fit(settings), timings)
+    if config.train["reference_init"] is not None:
+        settings = {"adopt": config.train["reference_init"], "sha256": sha256_file(config.train["reference_init"])}
+        dones["reference"] = run_stage(out, "reference", settings, _adopt_checkpoint(settings), timings)
+    else:
+        settings = fit_settings(config, "reference", shards, index_sha, None)
+        dones["reference"] = run_stage(out, "reference", settings, _fit(settings), timings)
     init = (dones["reference"]["outputs"]["ckpt"], dones["reference"]["outputs"]["ckpt_sha256"])
     for arm in ARMS:
         settings = fit_settings(config, arm, shards, index_sha, init)
