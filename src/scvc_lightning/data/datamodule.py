@@ -48,7 +48,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from scvc_lightning.data import schema
-from scvc_lightning.data.samples import SampleError, decode_sample
+from scvc_lightning.data.samples import SampleError, decode_sample, load_decoders
 from scvc_lightning.data.shards import (REGENERATE_HINT, ShardError, ShardIndex, iter_raw_samples, load_index,
                                         merge_stats, verify_shards)
 
@@ -79,8 +79,17 @@ class SkippedSamplesWarning(UserWarning):
 # Collation
 
 
-def _chw(image: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(image.transpose(2, 0, 1))  # (H, W, 3) -> (3, H, W)
+def _views(name: str, samples: Sequence[dict[str, Any]], views: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """uint8 (B, V, 3, H, W) from each sample's (view 0, view 1) images (H, W, 3), written in place once."""
+    shapes = {(len(pair), *(image.shape[2], image.shape[0], image.shape[1])) for pair in views for image in pair}
+    if len(shapes) > 1:
+        raise SampleError(f"samples {[s['key'] for s in samples]} disagree on the shape of {name}: "
+                          f"{sorted(shapes)}; shards rendered with different settings cannot share a batch")
+    out = np.empty((len(views), *shapes.pop()), dtype=np.uint8)
+    for row, pair in enumerate(views):
+        for view, image in enumerate(pair):
+            out[row, view] = image.transpose(2, 0, 1)  # (H, W, 3) -> (3, H, W)
+    return out
 
 
 def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False) -> dict[str, Any]:
@@ -90,6 +99,17 @@ def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False
     camera) in slot 1 and ``is_pair`` False. The wrist camera is fixed by a third-person move, so its one image
     fills both view slots.
     """
+    return as_tensors(collate_arrays(samples, include_wrist))
+
+
+def as_tensors(batch: dict[str, Any]) -> dict[str, Any]:
+    """The batch with every numpy array as a tensor over the same memory (``torch.from_numpy``, no copy)."""
+    return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+
+
+def collate_arrays(samples: Sequence[dict[str, Any]], include_wrist: bool = False) -> dict[str, Any]:
+    """:func:`collate_pairs` with numpy arrays where the batch has tensors: the form a batch leaves a DataLoader
+    worker in (see :class:`PairLoader`)."""
     if not samples:
         raise ValueError("collate_pairs needs at least one sample")
     current, future, wrist_current, wrist_future, cameras = [], [], [], [], []
@@ -102,40 +122,40 @@ def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False
                               f"{perturbed_cam}")
         cameras.append([nominal_cam, perturbed_cam])
         other = "perturbed" if pair else "nominal"
-        current.append(np.stack([_chw(s["nominal_current"]), _chw(s[f"{other}_current"])]))  # (V, 3, H, W)
-        future.append(np.stack([_chw(s["nominal_future"]), _chw(s[f"{other}_future"])]))
+        current.append((s["nominal_current"], s[f"{other}_current"]))
+        future.append((s["nominal_future"], s[f"{other}_future"]))
         if include_wrist:
             if "wrist_current" not in s:
                 raise SampleError(f"sample {s['key']}: include_wrist=True but the sample has no wrist images; "
                                   "render the shards with the wrist camera or set include_wrist=False")
-            wrist_current.append(np.stack([_chw(s["wrist_current"])] * 2))
-            wrist_future.append(np.stack([_chw(s["wrist_future"])] * 2))
+            wrist_current.append((s["wrist_current"],) * 2)
+            wrist_future.append((s["wrist_future"],) * 2)
 
-    def stack(name: str, arrays: list[np.ndarray]) -> torch.Tensor:
+    def stack(name: str, arrays: list[np.ndarray]) -> np.ndarray:
         shapes = {a.shape for a in arrays}
         if len(shapes) > 1:
             raise SampleError(f"samples {[s['key'] for s in samples]} disagree on the shape of {name}: "
                               f"{sorted(shapes)}; shards rendered with different settings cannot share a batch")
-        return torch.from_numpy(np.stack(arrays))
+        return np.stack(arrays)
 
     batch: dict[str, Any] = {
-        schema.IMAGE_CURRENT: stack("image_current", current),  # uint8 (B, V, 3, H, W)
-        schema.IMAGE_FUTURE: stack("image_future", future),
+        schema.IMAGE_CURRENT: _views("image_current", samples, current),  # uint8 (B, V, 3, H, W)
+        schema.IMAGE_FUTURE: _views("image_future", samples, future),
         schema.PROPRIO: stack("proprio", [s["proprio"] for s in samples]),  # (B, P)
         schema.PROPRIO_FUTURE: stack("proprio_future", [s["proprio_future"] for s in samples]),
         schema.ACTIONS: stack("actions", [s["actions"] for s in samples]),  # (B, K, A)
         schema.VALUE: stack("value", [s["value"] for s in samples]),  # (B, 1)
-        schema.IS_PAIR: torch.tensor([s["meta"]["kind"] == schema.KIND_DEMO for s in samples], dtype=torch.bool),
-        schema.CAMERA: torch.tensor(cameras, dtype=torch.float32),  # (B, V, 5)
+        schema.IS_PAIR: np.array([s["meta"]["kind"] == schema.KIND_DEMO for s in samples], dtype=np.bool_),
+        schema.CAMERA: np.array(cameras, dtype=np.float32),  # (B, V, 5)
         schema.KEY: [s["key"] for s in samples],
         schema.TASK: [s["meta"]["task"] for s in samples],
         schema.LANGUAGE: [s["meta"]["language"] for s in samples],
-        schema.EPISODE: torch.tensor([int(s["meta"]["episode"]) for s in samples], dtype=torch.int64),
-        schema.TIMESTEP: torch.tensor([int(s["meta"]["timestep"]) for s in samples], dtype=torch.int64),
+        schema.EPISODE: np.array([int(s["meta"]["episode"]) for s in samples], dtype=np.int64),
+        schema.TIMESTEP: np.array([int(s["meta"]["timestep"]) for s in samples], dtype=np.int64),
     }
     if include_wrist:
-        batch[schema.WRIST_CURRENT] = stack("wrist_current", wrist_current)
-        batch[schema.WRIST_FUTURE] = stack("wrist_future", wrist_future)
+        batch[schema.WRIST_CURRENT] = _views("wrist_current", samples, wrist_current)
+        batch[schema.WRIST_FUTURE] = _views("wrist_future", samples, wrist_future)
     return batch
 
 
@@ -205,6 +225,23 @@ def _nonfinite_samples(path: Path, key: str) -> list[str]:
     return found
 
 
+def _collate_for_transport(samples: Sequence[dict[str, Any]], include_wrist: bool) -> dict[str, Any]:
+    """A collated batch as it should leave this process: numpy arrays inside a DataLoader worker, tensors in the
+    main process. Tensors leave a worker through torch's shared memory, one new segment per tensor, which costs
+    about 10 ms per image tensor on the sandboxed 2-core machines (docs/benchmarks.md); numpy arrays are pickled
+    through the worker's pipe instead, and :class:`PairLoader` turns them into tensors without a copy."""
+    batch = collate_arrays(samples, include_wrist)
+    return batch if get_worker_info() is not None else as_tensors(batch)
+
+
+def _import_before_fork() -> None:
+    """Import what the workers read with (webdataset, the PNG decoder) in the main process, so that fork-started
+    workers inherit it rather than importing it again in every epoch (workers are not persistent)."""
+    import webdataset.filters  # noqa: F401
+
+    load_decoders()
+
+
 def _worker_slot() -> tuple[int, int]:
     info = get_worker_info()
     return (0, 1) if info is None else (info.id, info.num_workers)
@@ -262,6 +299,7 @@ class PairTrainStream(IterableDataset):
         self.batch_size, self.num_batches = batch_size, num_batches
         self.shuffle_buffer, self.seed, self.resample = shuffle_buffer, seed, resample
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
+        _import_before_fork()
         self.epoch = 0  # set by PairLoader before each epoch's workers start
         self.skip_batches = 0  # batches of this epoch already delivered before a resume; set by PairLoader
 
@@ -348,7 +386,7 @@ class PairTrainStream(IterableDataset):
             next(stream)
         for _ in range(num_batches - num_skip):
             samples = [next(stream) for _ in range(self.batch_size)]
-            batch = collate_pairs(samples, self.include_wrist)
+            batch = _collate_for_transport(samples, self.include_wrist)
             batch[SKIPPED_BATCH_KEY] = policy.take()
             yield batch
 
@@ -370,6 +408,7 @@ class PairHeldoutStream(IterableDataset):
         rank_items = [items[i % len(items)] for i in range(num_padded)][rank::world_size]
         self.batches = [rank_items[i:i + batch_size] for i in range(0, len(rank_items), batch_size)]
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
+        _import_before_fork()
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -395,7 +434,7 @@ class PairHeldoutStream(IterableDataset):
                 if not samples:
                     raise ShardError(f"every sample of held-out batch {items} is unreadable "
                                      f"(on_corrupt='skip'); {REGENERATE_HINT}")
-                batch = collate_pairs(samples, self.include_wrist)
+                batch = _collate_for_transport(samples, self.include_wrist)
                 batch[SKIPPED_BATCH_KEY] = policy.take()
                 yield batch
                 next_batch += 1
@@ -403,6 +442,12 @@ class PairHeldoutStream(IterableDataset):
 
 # ----------------------------------------------------------------------------------------------------------------
 # Loader and DataModule
+
+
+def _as_is(batch: dict[str, Any]) -> dict[str, Any]:
+    """The DataLoader's per-item ``collate_fn``: batches arrive collated, so nothing to do (module level: it must
+    pickle for spawn-started workers)."""
+    return batch
 
 
 class PairLoader(DataLoader):
@@ -422,8 +467,11 @@ class PairLoader(DataLoader):
     """
 
     def __init__(self, dataset: PairTrainStream | PairHeldoutStream, *, skipped: list[SkippedSample],
-                 epoch_fn: Callable[[], int] | None = None, **kwargs: Any) -> None:
-        super().__init__(dataset, batch_size=None, persistent_workers=False, **kwargs)
+                 epoch_fn: Callable[[], int] | None = None, pin_memory: bool = False, **kwargs: Any) -> None:
+        # Batches come collated (numpy arrays from a worker, see _collate_for_transport) and are made tensors
+        # (and pinned) here in _collect, so the DataLoader itself neither converts nor pins.
+        super().__init__(dataset, batch_size=None, persistent_workers=False, collate_fn=_as_is, **kwargs)
+        self.pin_batches = bool(pin_memory) and torch.cuda.is_available()
         self.skipped = skipped
         self.epoch_fn = epoch_fn
         self._num_iters = 0
@@ -497,6 +545,9 @@ class PairLoader(DataLoader):
         known = set(self.skipped)
         this_epoch: list[SkippedSample] = []
         for batch in batches:
+            batch = as_tensors(batch)
+            if self.pin_batches:
+                batch = {k: v.pin_memory() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             for record in batch.pop(SKIPPED_BATCH_KEY, []):
                 record = SkippedSample(*record)
                 if record not in known:

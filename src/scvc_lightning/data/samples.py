@@ -7,9 +7,11 @@ pass silently, is caught per sample.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
+import math
 from typing import Any, Mapping
 
 import numpy as np
@@ -32,7 +34,8 @@ def encode_png(image: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def decode_png(data: bytes) -> np.ndarray:
+def decode_png_reference(data: bytes) -> np.ndarray:
+    """Decode an RGB PNG with Pillow: the reference decoder (and the fallback of :func:`decode_png`)."""
     from PIL import Image
 
     with Image.open(io.BytesIO(data)) as im:
@@ -41,13 +44,82 @@ def decode_png(data: bytes) -> np.ndarray:
         return np.asarray(im, dtype=np.uint8).copy()
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@functools.lru_cache(maxsize=None)
+def _opencv() -> Any:
+    """OpenCV (a dependency of robosuite) when it is importable and reads PNGs straight to RGB, else None."""
+    try:
+        import cv2
+    except ImportError:
+        return None
+    return cv2 if hasattr(cv2, "IMREAD_COLOR_RGB") else None
+
+
+def load_decoders() -> None:
+    """Import the PNG decoder now: called in the main process before DataLoader workers fork, so that each
+    worker inherits the module instead of importing it again in every epoch."""
+    _opencv()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    """Decode an RGB PNG to uint8 (H, W, 3): bit for bit what :func:`decode_png_reference` returns, faster.
+
+    An 8-bit RGB PNG (IHDR colour type 2, what :func:`encode_png` writes) goes through OpenCV's libpng decoder,
+    which skips Pillow's per-image Python work; anything else (another mode or depth, a decoder error, no
+    OpenCV) goes to Pillow, which decodes or refuses it as before. PNG is lossless, so both give the same pixels
+    (``tests/data/test_fast_path.py`` compares them).
+    """
+    cv2 = _opencv()
+    if cv2 is not None and data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR" and data[24] == 8 and data[25] == 2:
+        try:
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error:
+            image = None
+        shape = (int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big"), 3)  # (H, W, 3)
+        if image is not None and image.dtype == np.uint8 and image.shape == shape:
+            return image
+    return decode_png_reference(data)
+
+
 def encode_npy(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
     return buf.getvalue()
 
 
+_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], bool]] = {}  # header bytes -> (dtype, shape, fortran)
+_NPY_V1 = b"\x93NUMPY\x01\x00"
+
+
 def decode_npy(data: bytes) -> np.ndarray:
+    """Decode ``.npy`` bytes without unpickling: the array ``np.load(..., allow_pickle=False)`` returns.
+
+    A version 1.0 header is parsed once per distinct header (the samples of a shard repeat the same few), which
+    saves numpy's ``ast.literal_eval`` per member; object dtypes, other versions, short data and anything else
+    go to ``np.load``, which decodes or refuses them as before.
+    """
+    if data[:8] == _NPY_V1 and len(data) >= 10:
+        end = 10 + int.from_bytes(data[8:10], "little")
+        header = data[:end]
+        parsed = _NPY_HEADERS.get(header)
+        if parsed is None:
+            stream = io.BytesIO(header)
+            try:
+                np.lib.format.read_magic(stream)
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
+            except ValueError:
+                pass
+            else:
+                if not dtype.hasobject and stream.tell() == end and len(_NPY_HEADERS) < 256:
+                    parsed = _NPY_HEADERS[header] = (dtype, tuple(shape), bool(fortran))
+        if parsed is not None:
+            dtype, shape, fortran = parsed
+            count = math.prod(shape)
+            if count and len(data) - end >= count * dtype.itemsize:
+                flat = np.frombuffer(data, dtype=dtype, count=count, offset=end)
+                return (flat.reshape(shape[::-1]).transpose() if fortran else flat.reshape(shape)).copy(order="K")
     return np.load(io.BytesIO(data), allow_pickle=False)
 
 
@@ -145,10 +217,10 @@ def decode_sample(raw: Mapping[str, Any]) -> dict[str, Any]:
         "meta": meta,
         "nominal_current": decode_png(members[schema.NOMINAL_CURRENT]),
         "nominal_future": decode_png(members[schema.NOMINAL_FUTURE]),
-        "proprio": decode_npy(members[schema.PROPRIO_NPY]).astype(np.float32),
-        "proprio_future": decode_npy(members[schema.PROPRIO_FUTURE_NPY]).astype(np.float32),
-        "actions": decode_npy(members[schema.ACTIONS_NPY]).astype(np.float32),
-        "value": decode_npy(members[schema.VALUE_NPY]).astype(np.float32).reshape(1),
+        "proprio": decode_npy(members[schema.PROPRIO_NPY]).astype(np.float32, copy=False),
+        "proprio_future": decode_npy(members[schema.PROPRIO_FUTURE_NPY]).astype(np.float32, copy=False),
+        "actions": decode_npy(members[schema.ACTIONS_NPY]).astype(np.float32, copy=False),
+        "value": decode_npy(members[schema.VALUE_NPY]).astype(np.float32, copy=False).reshape(1),
     }
     if is_demo:
         out["perturbed_current"] = decode_png(members[schema.PERTURBED_CURRENT])

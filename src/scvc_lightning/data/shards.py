@@ -19,13 +19,15 @@ import contextlib
 import fcntl
 import hashlib
 import io
+import itertools
 import json
 import os
+import re
 import tarfile
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Literal, Sequence
+from typing import Any, BinaryIO, Iterator, Literal, Sequence
 
 import numpy as np
 
@@ -321,34 +323,125 @@ def merge_stats(entries: Sequence[dict]) -> dict[str, dict[str, np.ndarray]]:
 # Verification
 
 
+def reference_tar_members(path: Path) -> Iterator[tuple[str, bytes]]:
+    """(name, data) of every regular-file member of a shard, read with webdataset's tar iterator (Python's
+    ``tarfile`` in stream mode): the reader the fast path of :func:`tar_members` must agree with, and the one it
+    hands over to for anything but plain ustar members."""
+    from webdataset.tariterators import tar_file_iterator
+
+    with open(path, "rb") as stream:
+        for item in tar_file_iterator(stream):
+            yield item["fname"], item["data"]
+
+
+class _NotPlain(Exception):
+    """Raised by the fast path at anything it leaves to ``tarfile`` to judge."""
+
+
+_BLOCK = 512
+_ZERO_BLOCK = bytes(_BLOCK)
+_COMPRESSED_MAGIC = (b"\x1f\x8b\x08", b"\x5d\x00\x00\x80", b"\xfd7zXZ")  # what tarfile's "r|*" sniffs
+_SKIP_META = re.compile(r"__[^/]*__($|/)")  # webdataset's skip_meta for names like __key__
+_PLAIN_FIELDS: set[bytes] = set()  # numeric header fields (mode ... mtime, devices) already seen to parse
+
+
+def _octal(field: bytes) -> int:
+    """A tar number field as tarfile's ``nti`` reads it (NUL-terminated ASCII octal); base-256 is not plain."""
+    if field[0] in (0o200, 0o377):
+        raise _NotPlain
+    try:
+        return int(field.split(b"\0", 1)[0].strip() or b"0", 8)
+    except ValueError:
+        raise _NotPlain from None
+
+
+def _plain_members(stream: BinaryIO) -> Iterator[tuple[str, bytes]]:
+    """The members of a tar made only of plain regular files (what :func:`write_shard_atomic` writes), parsed in
+    Python without ``tarfile``'s per-member objects; raises :class:`_NotPlain` at the first header that is not
+    such a member (other types, pax or GNU headers, bad checksum, truncation, a compressed or empty file), so
+    that ``tarfile`` decides what it means. Ends where ``tarfile`` ends silently: at a zero block or at the end
+    of the file after at least one member."""
+    offset = 0
+    while True:
+        header = stream.read(_BLOCK)
+        if offset and (not header or header == _ZERO_BLOCK):
+            return
+        if len(header) < _BLOCK or header == _ZERO_BLOCK or (offset == 0 and header.startswith(_COMPRESSED_MAGIC)) \
+                or (offset == 0 and header[0:3] == b"BZh" and header[4:10] == b"1AY&SY"):
+            raise _NotPlain
+        if header[156:157] not in (b"0", b"\0"):
+            raise _NotPlain
+        if _octal(header[148:156]) != 256 + sum(header[:148]) + sum(header[156:]):  # chksum field as spaces
+            raise _NotPlain
+        numeric = header[100:124] + header[136:148] + header[329:345]
+        if numeric not in _PLAIN_FIELDS:
+            for start in (100, 108, 116, 136, 329, 337):
+                _octal(header[start:start + 8 if start != 136 else start + 12])
+            _PLAIN_FIELDS.add(numeric)
+        size = _octal(header[124:136])
+        name = header[:100].split(b"\0", 1)[0].decode(tarfile.ENCODING, "surrogateescape")
+        prefix = header[345:500].split(b"\0", 1)[0]
+        if prefix:
+            name = prefix.decode(tarfile.ENCODING, "surrogateescape") + "/" + name
+        if name.endswith("/"):  # a v7 directory
+            raise _NotPlain
+        data = stream.read(size)
+        if len(data) < size:
+            raise _NotPlain
+        stream.read(-size % _BLOCK)
+        offset += _BLOCK + size + (-size % _BLOCK)
+        if not ("/" not in name and name.startswith("__") and name.endswith("__")) and not _SKIP_META.match(name):
+            yield name, data
+
+
+def tar_members(path: Path) -> Iterator[tuple[str, bytes]]:
+    """(name, data) of every regular-file member of a shard, exactly as :func:`reference_tar_members` gives them.
+
+    Plain ustar members (all that :func:`write_shard_atomic` writes) are parsed directly, about five times faster
+    than ``tarfile``'s stream reader; at anything else (a damaged or truncated shard, other member types, pax or
+    GNU headers, compression) the rest of the shard is read by the reference reader, which then yields, ends or
+    raises just as it always did (``tarfile.ReadError`` for a truncated shard, a silent end at a corrupted header).
+    """
+    num_done = 0
+    with open(path, "rb", buffering=1 << 20) as stream:
+        try:
+            for member in _plain_members(stream):
+                yield member
+                num_done += 1
+            return
+        except _NotPlain:
+            pass
+    yield from itertools.islice(reference_tar_members(path), num_done, None)
+
+
 def iter_raw_samples(path: Path) -> Iterator[dict[str, Any]]:
-    """Raw WebDataset samples (``__key__``, ``__url__``, member bytes) of one shard, read with webdataset's tar
-    iterator and grouped strictly: a member without a ``<key>.<member>`` name, a repeated member or a key whose
+    """Raw WebDataset samples (``__key__``, ``__url__``, member bytes) of one shard, read with :func:`tar_members`
+    and grouped strictly: a member without a ``<key>.<member>`` name, a repeated member or a key whose
     members are not contiguous raises :class:`SampleError` (webdataset's ``group_by_keys`` would drop or merge).
 
     Truncation raises ``tarfile.ReadError``; a corrupted header in mid-shard simply ends the iteration early,
     which only a comparison with the index's ``num_samples`` reveals.
     """
-    from webdataset.tariterators import base_plus_ext, tar_file_iterator
+    from webdataset.tariterators import base_plus_ext
 
     current: dict[str, Any] | None = None
     done: set[str] = set()
-    with open(path, "rb") as stream:
-        for item in tar_file_iterator(stream):
-            key, member = base_plus_ext(item["fname"])
-            if key is None:
-                raise SampleError(f"shard {path}: tar member {item['fname']!r} has no '<key>.<member>' name")
-            if current is not None and key != current["__key__"]:
-                done.add(current["__key__"])
-                yield current
-                current = None
-            if current is None:
-                if key in done:
-                    raise SampleError(f"sample {key} (shard {path}): its members are not contiguous in the tar")
-                current = {"__key__": key, "__url__": str(path)}
-            if member in current:
-                raise SampleError(f"sample {key} (shard {path}): member {member!r} appears twice")
-            current[member] = item["data"]
+    url = str(path)
+    for fname, data in tar_members(path):
+        key, member = base_plus_ext(fname)
+        if key is None:
+            raise SampleError(f"shard {path}: tar member {fname!r} has no '<key>.<member>' name")
+        if current is not None and key != current["__key__"]:
+            done.add(current["__key__"])
+            yield current
+            current = None
+        if current is None:
+            if key in done:
+                raise SampleError(f"sample {key} (shard {path}): its members are not contiguous in the tar")
+            current = {"__key__": key, "__url__": url}
+        if member in current:
+            raise SampleError(f"sample {key} (shard {path}): member {member!r} appears twice")
+        current[member] = data
     if current is not None:
         yield current
 
