@@ -236,7 +236,7 @@ def _collate_for_transport(samples: Sequence[dict[str, Any]], include_wrist: boo
 
 def _import_before_fork() -> None:
     """Import what the workers read with (webdataset, the PNG decoder) in the main process, so that fork-started
-    workers inherit it rather than importing it again in every epoch (workers are not persistent)."""
+    workers inherit it instead of importing it again (spawned workers import it themselves)."""
     import webdataset.filters  # noqa: F401
 
     load_decoders()
@@ -264,7 +264,38 @@ def _split_quota(total: int, weights: Sequence[int]) -> list[int]:
 # Datasets
 
 
-class PairTrainStream(IterableDataset):
+class _EpochState:
+    """``epoch`` and ``skip_batches`` of a stream, kept in a two-element tensor that :class:`PairLoader` moves to
+    shared memory: its DataLoader workers are persistent, so the copy of the stream in each worker reads the
+    epoch the main process set before the iteration began."""
+
+    _state: torch.Tensor
+
+    def _init_state(self) -> None:
+        self._state = torch.zeros(2, dtype=torch.int64)  # (epoch, skip_batches)
+
+    def share_state(self) -> None:
+        """Move the state to shared memory (before the workers start; fork and spawn alike see it then)."""
+        self._state.share_memory_()
+
+    @property
+    def epoch(self) -> int:
+        return int(self._state[0])
+
+    @epoch.setter
+    def epoch(self, value: int) -> None:
+        self._state[0] = int(value)
+
+    @property
+    def skip_batches(self) -> int:
+        return int(self._state[1])
+
+    @skip_batches.setter
+    def skip_batches(self, value: int) -> None:
+        self._state[1] = int(value)
+
+
+class PairTrainStream(_EpochState, IterableDataset):
     """Training batches of one rank: exactly ``num_batches`` collated batches per epoch (see the module doc).
 
     Args:
@@ -300,8 +331,7 @@ class PairTrainStream(IterableDataset):
         self.shuffle_buffer, self.seed, self.resample = shuffle_buffer, seed, resample
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
         _import_before_fork()
-        self.epoch = 0  # set by PairLoader before each epoch's workers start
-        self.skip_batches = 0  # batches of this epoch already delivered before a resume; set by PairLoader
+        self._init_state()  # epoch, and batches of it already delivered before a resume: both set by PairLoader
 
     def __len__(self) -> int:
         return self.num_batches
@@ -391,7 +421,7 @@ class PairTrainStream(IterableDataset):
             yield batch
 
 
-class PairHeldoutStream(IterableDataset):
+class PairHeldoutStream(_EpochState, IterableDataset):
     """Held-out batches of one rank: every held-out sample once per pass, in index order (see the module doc)."""
 
     def __init__(self, index: ShardIndex, *, rank: int, world_size: int, batch_size: int,
@@ -409,7 +439,7 @@ class PairHeldoutStream(IterableDataset):
         self.batches = [rank_items[i:i + batch_size] for i in range(0, len(rank_items), batch_size)]
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
         _import_before_fork()
-        self.epoch = 0
+        self._init_state()
 
     def __len__(self) -> int:
         return len(self.batches)
@@ -469,8 +499,13 @@ class PairLoader(DataLoader):
     def __init__(self, dataset: PairTrainStream | PairHeldoutStream, *, skipped: list[SkippedSample],
                  epoch_fn: Callable[[], int] | None = None, pin_memory: bool = False, **kwargs: Any) -> None:
         # Batches come collated (numpy arrays from a worker, see _collate_for_transport) and are made tensors
-        # (and pinned) here in _collect, so the DataLoader itself neither converts nor pins.
-        super().__init__(dataset, batch_size=None, persistent_workers=False, collate_fn=_as_is, **kwargs)
+        # (and pinned) here in _collect, so the DataLoader itself neither converts nor pins. Workers persist
+        # across epochs (starting them costs more than an epoch of the shipped shards takes to read); each
+        # iteration's epoch reaches them through the stream's shared state.
+        persistent = kwargs.get("num_workers", 0) > 0
+        if persistent:
+            dataset.share_state()
+        super().__init__(dataset, batch_size=None, persistent_workers=persistent, collate_fn=_as_is, **kwargs)
         self.pin_batches = bool(pin_memory) and torch.cuda.is_available()
         self.skipped = skipped
         self.epoch_fn = epoch_fn
@@ -532,7 +567,7 @@ class PairLoader(DataLoader):
         return outer, 0
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        # Workers are not persistent, so each epoch's workers receive the dataset with this epoch in it.
+        # Set before the DataLoader (re)starts its workers' iteration: they read it from the shared state.
         epoch, skip = self._next_epoch()
         self._num_iters += 1
         self.dataset.epoch = epoch
