@@ -144,6 +144,52 @@ def test_wrist_camera_renders_and_ignores_agentview_moves(lift_env):
     assert wrist_nominal.std() > 5  # not a blank frame
 
 
+def _robosuite_default_render_context(env) -> None:
+    """The reference construction: robosuite's own offscreen context (its defaults, as it builds it at reset),
+    then rebuilt with our framebuffer size and sample count (what make_env did before building it once)."""
+    import mujoco
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    context = MjRenderContextOffscreen(env.sim, device_id=env.raw.render_gpu_device_id)
+    context.vopt.geomgroup[0] = 1 if env.raw.render_collision_mesh else 0
+    context.vopt.geomgroup[1] = 1 if env.raw.render_visual_mesh else 0
+    model = env.sim.model
+    model.vis.quality.offsamples = 0
+    model.vis.global_.offwidth = model.vis.global_.offheight = env.settings.image_size
+    context.con.free()
+    context._set_mujoco_context_and_buffers()
+    context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    env.render_enabled = True
+
+
+@pytest.mark.slow
+def test_render_context_built_once_renders_like_robosuites_default(lift_env):
+    """make_env builds one render context at our settings; the images equal those of robosuite's default context
+    rebuilt at those settings, bit for bit, and stay right when several envs (several tasks) share a process."""
+    from scvc_lightning.sim.env import WRIST, make_env, render, set_agentview
+
+    reference = make_env("Lift", image_size=64, render=False, seed=0)
+    _robosuite_default_render_context(reference)
+    other_task = make_env("Stack", image_size=64, seed=0)  # built last: its GL context is the current one
+    actions = np.random.default_rng(4).uniform(-1, 1, size=(30, 7))
+    frames = []
+    for env in (lift_env, reference, lift_env):
+        env.reset(3)
+        set_agentview(env, CameraParams(azimuth=25.0, elevation=10.0))
+        images = []
+        for t, action in enumerate(actions):
+            env.step(action)
+            if t % 10 == 0:
+                env.sim.forward()
+                images += [render(env), render(env, WRIST), render(other_task)]
+        frames.append(np.stack(images))
+    np.testing.assert_array_equal(frames[0], frames[1])
+    np.testing.assert_array_equal(frames[0], frames[2])
+    assert not np.array_equal(frames[0][0], frames[0][2])  # the Stack scene is another image
+    reference.close()
+    other_task.close()
+
+
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is not None,
                     reason="libOSMesa is installed here, so MUJOCO_GL=osmesa is not a broken backend")
 def test_broken_gl_backend_gives_one_clear_error(tmp_path):

@@ -153,7 +153,7 @@ def make_env(
             robots="Panda",
             controller_configs=controller,
             has_renderer=False,
-            has_offscreen_renderer=render,
+            has_offscreen_renderer=False,  # the render context is built once, at our settings, below
             use_camera_obs=False,
             use_object_obs=True,
             reward_shaping=False,
@@ -182,17 +182,25 @@ def make_env(
 
 
 def _apply_render_settings(env: SimEnv) -> None:
-    import mujoco
+    """Build the offscreen render context at our settings, as robosuite would build its own at reset.
 
-    model = env.sim.model
-    context = env.sim._render_context_offscreen
-    # MSAA sample count and the framebuffer size are baked into the MjrContext, so rebuild it after changing them;
-    # a framebuffer the size of the image avoids clearing robosuite's default 640x480 buffer every frame.
+    The MSAA sample count and the framebuffer size are baked into the MjrContext, so they are set in the model
+    first; a framebuffer the size of the image avoids clearing robosuite's default 640x480 buffer every frame.
+    Building the context once (instead of robosuite's default and then a rebuilt one) saves about a second per env
+    on CPU (Mesa llvmpipe), where uploading the model's meshes and textures is most of the construction time.
+    """
+    import mujoco
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    raw, model = env.raw, env.sim.model
     model.vis.quality.offsamples = 4 if env.settings.msaa else 0
     model.vis.global_.offwidth = env.settings.image_size
     model.vis.global_.offheight = env.settings.image_size
-    context.con.free()
-    context._set_mujoco_context_and_buffers()
+    context = MjRenderContextOffscreen(env.sim, device_id=raw.render_gpu_device_id)  # registers with env.sim
+    # what robosuite's _reset_internal sets on its context (and sets again at every reset, now that it has one)
+    raw.has_offscreen_renderer = True
+    context.vopt.geomgroup[0] = 1 if raw.render_collision_mesh else 0
+    context.vopt.geomgroup[1] = 1 if raw.render_visual_mesh else 0
     context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1 if env.settings.reflections else 0
 
 
@@ -239,6 +247,9 @@ def render(env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
     if not env.render_enabled:
         raise RuntimeError(f"{env.task}: this env was built with render=False; build it with make_env(..., render=True)")
     size = env.settings.image_size
+    # robosuite renders with whichever GL context is current; with several envs in one process (evaluation lanes,
+    # several tasks per worker) that is the last one built, and another env's context draws the wrong scene.
+    env.sim._render_context_offscreen.gl_ctx.make_current()
     image = env.sim.render(width=size, height=size, camera_name=camera)
     return np.ascontiguousarray(image[::-1])
 
