@@ -16,4 +16,5 @@ weights: ema                  # ema | current
 mask: null                    # masking audit (Sec. VI-B): scene | wrist
 fill: black                   # black | gray | noise
 workers: 1
+batch_size: 8                 # episodes per worker in lock-step, one batched sampler call per replanning step
 videos: 0

@@ -7,7 +7,7 @@ replaced by their clean latents ("frame replace"), so only the generated frames 
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 
@@ -19,6 +19,21 @@ def replace_frames(x: torch.Tensor, clean: torch.Tensor, mask: torch.Tensor) -> 
     """x with the frames selected by ``mask`` (T,) taken from ``clean``; both (B, T, C, H, W)."""
     m = mask.to(x.device).reshape(1, -1, *([1] * (x.dim() - 2)))
     return torch.where(m, clean, x)
+
+
+def initial_noise(like: torch.Tensor, generator: torch.Generator | Sequence[torch.Generator] | None) -> torch.Tensor:
+    """Unit Gaussian noise shaped like ``like`` (B, T, C, H, W), on ``like``'s device.
+
+    ``generator`` is one generator for the whole batch, or one per row: row ``i`` is then what ``generator[i]``
+    alone draws for a batch of one, so episodes sampled together get the noise they get when sampled one by one.
+    """
+    if generator is None or isinstance(generator, torch.Generator):
+        device = like.device if generator is None else generator.device
+        return torch.randn(like.shape, generator=generator, device=device).to(like.device)
+    if len(generator) != like.shape[0]:
+        raise ValueError(f"{len(generator)} generators for a batch of {like.shape[0]} rows; give one per row")
+    return torch.cat([torch.randn((1, *like.shape[1:]), generator=g, device=g.device).to(like.device)
+                      for g in generator])
 
 
 def denoise(denoiser, x_sigma: torch.Tensor, sigma: torch.Tensor, clean: torch.Tensor, cond: Conditioning) -> torch.Tensor:
@@ -37,16 +52,17 @@ def sample(
     sigma_max: float = 80.0,
     rho: float = 7.0,
     heun: bool = True,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
     callback: Callable[[dict], None] | None = None,
 ) -> torch.Tensor:
     """Sample the non-conditioning frames given the clean conditioning frames of ``clean`` (B, T, C, H, W).
 
-    The only randomness is the initial noise, drawn from ``generator``: same generator state, same output.
+    The only randomness is the initial noise, drawn from ``generator`` (one, or one per row; see
+    :func:`initial_noise`): same generator state, same output.
     ``callback`` receives ``{"i", "sigma", "x", "denoised"}`` after each step (k-diffusion's convention).
     """
     sigmas = edm.karras_sigmas(num_steps, sigma_min, sigma_max, rho, device=clean.device)
-    noise = torch.randn(clean.shape, generator=generator, device=clean.device if generator is None else generator.device)
+    noise = initial_noise(clean, generator)
     x = replace_frames(noise.to(clean.device, clean.dtype) * sigmas[0], clean, cond.conditioning_mask)
     batch = clean.shape[0]
     denoised = x

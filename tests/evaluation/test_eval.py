@@ -216,8 +216,9 @@ def test_resume_after_a_kill_loses_and_repeats_nothing(ckpt, reference, tmp_path
     out = tmp_path / "killed"
     results = out / "episodes.jsonl"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.Popen([sys.executable, "-m", "scvc_lightning.cli", *eval_args(ckpt, out)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # two lock-step batches of two cells, so that the kill lands between the first batch's records and the last
+    proc = subprocess.Popen([sys.executable, "-m", "scvc_lightning.cli", *eval_args(ckpt, out, "--batch-size", "2")],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         if results.is_file() and results.read_bytes().count(b"\n") >= 1:

@@ -14,7 +14,11 @@ per-task-and-bucket and per-cell success rates with Wilson 95% intervals are pri
 ``OUT/summary.md`` and ``OUT/summary.json``; ``scvc compare`` pairs two such directories.
 
 ``--workers W`` spawns W processes, each with its own policy copy and env; results do not depend on W, because
-every episode is a function of its cell and seed alone.
+every episode is a function of its cell and seed alone. ``--batch-size B`` runs up to B cells of one task per worker
+in lock-step, each in its own env, with one batched sampler call per replanning step
+(:func:`~scvc_lightning.evaluation.rollout.run_episodes`); results do not depend on B either (the sampler's float
+rounding aside). Records are appended as episodes finish; with several workers a batch's records arrive when the
+whole batch is done, so a killed run loses at most the batches in flight.
 """
 
 from __future__ import annotations
@@ -40,7 +44,8 @@ from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
 from scvc_lightning.evaluation.policy import CheckpointError
 from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_record, read_records, summarise
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, EvalPlanError, Evaluator, WorkerSettings,
-                                               bucket_cameras, init_worker, plan_cells, run_in_worker, video_cells)
+                                               batch_cells, bucket_cameras, init_worker, plan_cells,
+                                               run_batch_in_worker, run_in_worker, video_cells)
 
 FINGERPRINT_FILENAME = "eval_config.json"
 SUMMARY_MD = "summary.md"
@@ -76,6 +81,9 @@ class EvalConfig:
     mask / fill: the masking audit (Sec. VI-B): blank ``scene`` or ``wrist`` with ``black``, ``gray``, ``noise``.
     msaa / reflections: render settings; keep the training renders' (both off by default, ``scvc render``).
     workers: evaluation processes; threads_per_worker: torch threads in each.
+    batch_size: episodes each worker runs in lock-step, one env each, with one batched sampler call per replanning
+        step; 1 runs them one at a time. Default 8: on 2 CPU cores the sampler's cost per episode stops falling
+        beyond about 8 rows (``scvc bench``); on a GPU larger batches pay (memory: one env per lane).
     videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
     """
 
@@ -97,10 +105,11 @@ class EvalConfig:
     reflections: bool = False
     workers: int = 1
     threads_per_worker: int = 1
+    batch_size: int = 8
     videos: int = 0
 
     # settings that do not change any episode's result: excluded from the resume fingerprint
-    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos")
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "batch_size", "videos")
 
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, what: str) -> None:
@@ -123,6 +132,7 @@ class EvalConfig:
         need(self.fill in FILLS, "fill", f"use one of {FILLS}")
         need(self.workers >= 1, "workers", "use >= 1")
         need(self.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
+        need(isinstance(self.batch_size, int) and self.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
         need(self.videos >= 0, "videos", "use >= 0")
 
     @classmethod
@@ -289,18 +299,31 @@ def _run_cells(config: EvalConfig, settings: WorkerSettings, todo: list[EvalCell
         bar.update(1)
         bar.set_postfix_str(f"success {done_successes}/{done_count}")
 
+    batches = batch_cells(todo, config.batch_size)
     try:
-        if config.workers == 1 or len(todo) <= 1:
+        if config.workers == 1 or len(batches) <= 1:
             with _torch_threads(config.threads_per_worker):
                 evaluator = Evaluator(settings)
-                for cell in todo:
-                    record, _ = evaluator.run(cell, cell.key in videos)
-                    record_result(record.to_dict())
+                if config.batch_size == 1:
+                    for cell in todo:
+                        record, _ = evaluator.run(cell, cell.key in videos)
+                        record_result(record.to_dict())
+                else:
+                    for batch in batches:
+                        evaluator.run_batch(batch, [c.key in videos for c in batch],
+                                            on_done=lambda record, _: record_result(record.to_dict()))
         else:
             context = mp.get_context("spawn")
-            with context.Pool(min(config.workers, len(todo)), initializer=init_worker, initargs=(settings,)) as pool:
-                for record_dict, _ in pool.imap_unordered(run_in_worker, [(c, c.key in videos) for c in todo]):
-                    record_result(record_dict)
+            with context.Pool(min(config.workers, len(batches)), initializer=init_worker,
+                              initargs=(settings,)) as pool:
+                if config.batch_size == 1:
+                    for record_dict, _ in pool.imap_unordered(run_in_worker, [(c, c.key in videos) for c in todo]):
+                        record_result(record_dict)
+                else:
+                    jobs = [(batch, [c.key in videos for c in batch]) for batch in batches]
+                    for done in pool.imap_unordered(run_batch_in_worker, jobs):
+                        for record_dict, _ in done:
+                            record_result(record_dict)
     finally:
         bar.close()
 
@@ -350,6 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ckpt", required=True, help="checkpoint written by `scvc fit`")
     parser.add_argument("--out", required=True, help="run directory (episodes.jsonl, summaries, videos)")
     parser.add_argument("--workers", type=int, help="evaluation processes (overrides the config)")
+    parser.add_argument("--batch-size", type=int, help="episodes per worker in lock-step (overrides the config)")
     parser.add_argument("--official-tasks", help="LIBERO-Plus task_classification.json (overrides the config)")
     parser.add_argument("--tasks", nargs="+", help="override tasks")
     parser.add_argument("--buckets", nargs="+", help="override buckets")
@@ -368,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     data = EvalConfig.from_yaml(args.config).to_dict()
-    simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
+    simple = {"workers": args.workers, "batch_size": args.batch_size, "official_tasks": args.official_tasks, "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
               "fill": args.fill, "videos": args.videos}

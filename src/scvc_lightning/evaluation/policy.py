@@ -28,7 +28,7 @@ import warnings
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch
@@ -200,6 +200,40 @@ class SCVCPolicy:
         self.num_plans += 1
         return plan
 
+    # ---- several episodes at once ------------------------------------------------------------------------------------
+    def lane(self, seed: int) -> "PolicyLane":
+        """The per-episode state of one episode planned in batches with others (see :class:`PolicyLane`)."""
+        return PolicyLane(self, seed)
+
+    def plan_batch(self, observations: Sequence[Observation], generators: Sequence[torch.Generator]) -> list[Plan]:
+        """One batched sampler call for several episodes: row ``i`` is planned from ``observations[i]`` with the
+        sampler noise drawn from ``generators[i]``, as :meth:`plan` would draw it for that episode alone.
+
+        Row ``i``'s plan equals ``plan(observations[i])`` with that generator up to float rounding: the denoiser's
+        matrix products run with other batch shapes (about 1e-7 on actions in [-1, 1] on CPU; tested in
+        ``tests/evaluation/test_batched_eval.py``). No queue is touched; :class:`PolicyLane` keeps each episode's.
+        """
+        if len(observations) != len(generators) or not observations:
+            raise ValueError(f"plan_batch needs one generator per observation, got {len(observations)} observations "
+                             f"and {len(generators)} generators")
+        rows = [self.build_batch(obs) for obs in observations]
+        batch = {k: (torch.cat([r[k] for r in rows]) if isinstance(v, torch.Tensor) else [x for r in rows for x in r[k]])
+                 for k, v in rows[0].items()}  # the rows of build_batch stacked: (B, ...) tensors, lists of B
+        was_training = self.module.training
+        self.module.eval()
+        try:
+            latents = self.module.predict_latents(batch, view=0, generator=list(generators),
+                                                  num_steps=self.num_sample_steps)  # (B, T, C, h, w)
+            out = self.module.decode_outputs(batch, latents)
+        finally:
+            self.module.train(was_training)
+        actions = out[schema.ACTIONS].detach().cpu().numpy().astype(np.float32)  # (B, K, A)
+        future = out.get("future_scene")
+        future = None if future is None else future.permute(0, 2, 3, 1).cpu().numpy()  # (B, H, W, 3)
+        value = out.get(schema.VALUE)
+        return [Plan(actions=actions[i], future_scene=None if future is None else future[i],
+                     value=None if value is None else float(value[i, 0])) for i in range(len(rows))]
+
     # ---- batch building ---------------------------------------------------------------------------------------------
     def _image(self, image: np.ndarray, name: str) -> torch.Tensor:
         image = np.asarray(image)
@@ -240,3 +274,38 @@ class SCVCPolicy:
         if self.has_future_wrist:
             batch[schema.WRIST_FUTURE] = torch.zeros(1, 2, 3, h, w, dtype=torch.uint8, device=device)
         return batch
+
+
+class PolicyLane:
+    """One episode's policy state when several episodes are planned together with :meth:`SCVCPolicy.plan_batch`.
+
+    The same contract as :class:`SCVCPolicy` for one episode (its own open-loop queue, sampler generator seeded
+    with the episode seed, ``last_plan``, ``num_plans``), with the planning done by the caller: while
+    ``needs_observation``, the caller plans this lane's observation with its ``generator`` in a batch and hands the
+    result to :meth:`take`; then ``next_action()`` once per environment step.
+    """
+
+    def __init__(self, policy: SCVCPolicy, seed: int) -> None:
+        self.policy = policy
+        self.generator = torch.Generator(device=policy.module.device)
+        self.generator.manual_seed(int(seed))
+        self._queue: deque[np.ndarray] = deque()
+        self.last_plan: Plan | None = None
+        self.num_plans = 0
+
+    @property
+    def needs_observation(self) -> bool:
+        return not self._queue
+
+    def take(self, plan: Plan) -> None:
+        """Queue the first ``num_execute_steps`` actions of ``plan`` (as :meth:`SCVCPolicy.plan` does)."""
+        self._queue.clear()
+        self._queue.extend(np.asarray(a, dtype=np.float64) for a in plan.actions[: self.policy.num_execute_steps])
+        self.last_plan = plan
+        self.num_plans += 1
+
+    def next_action(self) -> np.ndarray:
+        """The next queued action, float64 (A,)."""
+        if not self._queue:
+            raise RuntimeError("this lane's action queue is empty: plan its observation and call take(plan) first")
+        return self._queue.popleft()

@@ -13,13 +13,18 @@ reset the policy and the mask with the seed; then per control step: when the pol
 chunk; step the env with the next queued action. The episode ends at the first step after which the task's
 success predicate holds (success) or after ``max_steps`` steps (failure); ``steps`` counts env steps taken.
 Everything random is seeded from the episode seed, so an episode is a function of (checkpoint, cell).
+
+Lock-step batches (:func:`run_episodes`, what a worker runs with ``batch_size > 1``): the episodes of a batch each
+follow the contract above in their own env, and at every control step the ones that need a plan are planned in
+one batched sampler call, as vectorised environments do in LeRobot's evaluation; an episode leaves the batch when
+it ends. Per-row noise generators make each episode's chunks those of the one-at-a-time run up to float rounding.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -27,7 +32,7 @@ import torch
 from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import NOMINAL, CameraParams
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
-from scvc_lightning.evaluation.policy import Observation, SCVCPolicy
+from scvc_lightning.evaluation.policy import Observation, PolicyLane, SCVCPolicy
 from scvc_lightning.evaluation.records import EpisodeRecord, make_task_id
 
 NOMINAL_BUCKET = "nominal"
@@ -163,6 +168,7 @@ class EpisodeResult:
     steps: int
     num_plans: int
     frames: list[np.ndarray] = field(default_factory=list)  # uint8 (H, 2W, 3) video frames, when recorded
+    actions: list[np.ndarray] = field(default_factory=list)  # float64 (A,) per step: the actions taken
 
 
 def _video_frame(seen: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
@@ -185,6 +191,7 @@ def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int
     mask = mask or ObservationMask(MaskSpec())
     mask.reset(seed)
     frames: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
     plans_before = policy.num_plans
     success, steps = False, 0
     while steps < max_steps:
@@ -194,13 +201,95 @@ def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int
                 policy.plan(seen)
             if record_video:
                 frames.append(_video_frame(seen.scene, policy.last_plan.future_scene))
-        _, success = env.step(policy.next_action())
+        actions.append(policy.next_action())
+        _, success = env.step(actions[-1])
         steps += 1
         if success:
             break
     if record_video:
         frames.append(_video_frame(mask(observe(env, policy.needs_wrist)).scene, policy.last_plan.future_scene))
-    return EpisodeResult(success=success, steps=steps, num_plans=policy.num_plans - plans_before, frames=frames)
+    return EpisodeResult(success=success, steps=steps, num_plans=policy.num_plans - plans_before, frames=frames,
+                         actions=actions)
+
+
+@dataclass
+class EpisodeSpec:
+    """One episode of a lock-step batch: where it runs and what it records (the arguments of :func:`run_episode`)."""
+
+    env: Any
+    camera: CameraParams
+    seed: int
+    max_steps: int
+    mask: ObservationMask
+    record_video: bool = False
+
+
+@dataclass
+class _Running:
+    spec: EpisodeSpec
+    lane: PolicyLane
+    index: int
+    steps: int = 0
+    success: bool = False
+    frames: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+
+
+def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
+                 on_done: Callable[[int, EpisodeResult], None] | None = None) -> list[EpisodeResult]:
+    """Several closed-loop episodes in lock-step, each exactly as :func:`run_episode` runs it alone.
+
+    Every episode has its own env (one per spec, none shared), mask and policy lane (queue and sampler noise
+    seeded with its episode seed). At each control step the episodes whose queues are empty are observed and
+    planned in ONE batched sampler call (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env
+    step. An episode leaves the batch at its first success or after its ``max_steps``, and ``on_done(i, result)``
+    is called right then (so per-episode records are written as episodes finish). Per episode the order of
+    observe, plan, video frame and step is that of :func:`run_episode`, so the results equal the one-at-a-time
+    results except for float rounding in the batched sampler (docs in :meth:`SCVCPolicy.plan_batch`).
+    Returns the results in the order of ``specs``.
+    """
+    from scvc_lightning.sim.env import set_agentview
+
+    if len({id(s.env) for s in specs}) != len(specs):
+        raise ValueError("run_episodes needs one env per episode; the same env appears twice in specs")
+    results: list[EpisodeResult | None] = [None] * len(specs)
+    running = []
+    for index, spec in enumerate(specs):
+        if spec.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {spec.max_steps}")
+        spec.env.reset(spec.seed)
+        set_agentview(spec.env, spec.camera)
+        spec.mask.reset(spec.seed)
+        running.append(_Running(spec, policy.lane(spec.seed), index))
+    while running:
+        seen: dict[int, Any] = {}
+        for r in running:
+            if r.lane.needs_observation or r.spec.record_video:
+                seen[r.index] = r.spec.mask(observe(r.spec.env, policy.needs_wrist))
+        planning = [r for r in running if r.lane.needs_observation]
+        if planning:
+            plans = policy.plan_batch([seen[r.index] for r in planning], [r.lane.generator for r in planning])
+            for r, plan in zip(planning, plans):
+                r.lane.take(plan)
+        still_running = []
+        for r in running:
+            if r.spec.record_video:
+                r.frames.append(_video_frame(seen[r.index].scene, r.lane.last_plan.future_scene))
+            r.actions.append(r.lane.next_action())
+            _, r.success = r.spec.env.step(r.actions[-1])
+            r.steps += 1
+            if not (r.success or r.steps >= r.spec.max_steps):
+                still_running.append(r)
+                continue
+            if r.spec.record_video:
+                last = r.spec.mask(observe(r.spec.env, policy.needs_wrist)).scene
+                r.frames.append(_video_frame(last, r.lane.last_plan.future_scene))
+            results[r.index] = EpisodeResult(success=r.success, steps=r.steps, num_plans=r.lane.num_plans,
+                                             frames=r.frames, actions=r.actions)
+            if on_done is not None:
+                on_done(r.index, results[r.index])
+        running = still_running
+    return results  # type: ignore[return-value]
 
 
 def write_video(stem: Path, frames: Sequence[np.ndarray], fps: int = 20) -> list[Path]:
@@ -241,14 +330,14 @@ class WorkerSettings:
     num_threads: int = 1
 
 
-_ENVS: dict[tuple, Any] = {}  # one env per (task, render settings) and process: construction costs seconds
+_ENVS: dict[tuple, Any] = {}  # one env per (task, render settings, lane) and process: construction costs seconds
 
 
-def env_for(task: str, image_size: int, msaa: bool = False, reflections: bool = False) -> Any:
-    """A cached rendering env of ``task`` in this process."""
+def env_for(task: str, image_size: int, msaa: bool = False, reflections: bool = False, lane: int = 0) -> Any:
+    """A cached rendering env of ``task`` in this process; ``lane`` numbers the envs of episodes run together."""
     from scvc_lightning.sim.env import make_env
 
-    key = (task, image_size, msaa, reflections)
+    key = (task, image_size, msaa, reflections, lane)
     if key not in _ENVS:
         _ENVS[key] = make_env(task, image_size=image_size, render=True, msaa=msaa, reflections=reflections)
     return _ENVS[key]
@@ -271,14 +360,46 @@ class Evaluator:
             raise EvalPlanError(f"the checkpoint's images are {height}x{width}; the simulator renders square images")
         self.mask = ObservationMask(settings.mask)
 
-    def run(self, cell: EvalCell, record_video: bool = False) -> tuple[EpisodeRecord, list[str]]:
-        """Run one cell; returns its record and the paths of any video written."""
+    def _max_steps(self, cell: EvalCell) -> int:
         if cell.env_task not in self.settings.max_steps:
             raise EvalPlanError(f"no step limit for task {cell.env_task!r}: add it to max_steps")
+        return self.settings.max_steps[cell.env_task]
+
+    def run(self, cell: EvalCell, record_video: bool = False) -> tuple[EpisodeRecord, list[str]]:
+        """Run one cell; returns its record and the paths of any video written."""
+        max_steps = self._max_steps(cell)
         env = env_for(cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
-        result = run_episode(env, self.policy, camera=cell.camera, seed=cell.seed,
-                             max_steps=self.settings.max_steps[cell.env_task], mask=self.mask,
-                             record_video=record_video)
+        result = run_episode(env, self.policy, camera=cell.camera, seed=cell.seed, max_steps=max_steps,
+                             mask=self.mask, record_video=record_video)
+        return self._finish(cell, result, record_video)
+
+    def run_batch(self, cells: Sequence[EvalCell], record_video: Sequence[bool],
+                  on_done: Callable[[EpisodeRecord, list[str]], None] | None = None
+                  ) -> list[tuple[EpisodeRecord, list[str]]]:
+        """Run ``cells`` in lock-step (:func:`run_episodes`), one env per cell: lane ``i`` of a task keeps its env
+        across batches. ``on_done(record, videos)`` is called as each episode finishes; returns them in order."""
+        if len(record_video) != len(cells):
+            raise ValueError(f"run_batch: {len(cells)} cells but {len(record_video)} record_video flags")
+        lanes: dict[str, int] = {}
+        specs = []
+        for cell, video in zip(cells, record_video):
+            lane = lanes[cell.env_task] = lanes.get(cell.env_task, -1) + 1
+            env = env_for(cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections,
+                          lane=lane)
+            specs.append(EpisodeSpec(env=env, camera=cell.camera, seed=cell.seed, max_steps=self._max_steps(cell),
+                                     mask=ObservationMask(self.settings.mask), record_video=video))
+        done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(cells)
+
+        def finish(index: int, result: EpisodeResult) -> None:
+            done[index] = self._finish(cells[index], result, record_video[index])
+            if on_done is not None:
+                on_done(*done[index])
+
+        run_episodes(self.policy, specs, on_done=finish)
+        return done  # type: ignore[return-value]
+
+    def _finish(self, cell: EvalCell, result: EpisodeResult, record_video: bool) -> tuple[EpisodeRecord, list[str]]:
+        """The episode's record, and its video written when asked."""
         videos: list[str] = []
         if record_video and self.settings.video_dir is not None:
             stem = Path(self.settings.video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
@@ -306,3 +427,23 @@ def run_in_worker(task: tuple[EvalCell, bool]) -> tuple[dict, list[str]]:
         raise RuntimeError("run_in_worker called in a process without init_worker")
     record, videos = _WORKER.run(cell, record_video)
     return record.to_dict(), videos
+
+
+def run_batch_in_worker(task: tuple[list[EvalCell], list[bool]]) -> list[tuple[dict, list[str]]]:
+    cells, record_video = task
+    if _WORKER is None:
+        raise RuntimeError("run_batch_in_worker called in a process without init_worker")
+    return [(record.to_dict(), videos) for record, videos in _WORKER.run_batch(cells, record_video)]
+
+
+def batch_cells(cells: Sequence[EvalCell], batch_size: int) -> list[list[EvalCell]]:
+    """Consecutive cells in groups of at most ``batch_size`` that share a task (their envs are one task's lanes)."""
+    if batch_size < 1:
+        raise EvalPlanError(f"batch_size must be >= 1, got {batch_size}")
+    batches: list[list[EvalCell]] = []
+    for cell in cells:
+        if batches and len(batches[-1]) < batch_size and batches[-1][-1].env_task == cell.env_task:
+            batches[-1].append(cell)
+        else:
+            batches.append([cell])
+    return batches

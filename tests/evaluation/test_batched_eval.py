@@ -1,0 +1,150 @@
+"""Batched (lock-step) evaluation against the one-at-a-time path: plans, closed-loop episodes, `scvc eval` records.
+
+The reference is the unbatched path (``SCVCPolicy.plan`` and ``run_episode``, as before batching existed). What must
+hold per (task, camera, trial) cell: the same success, steps and number of plans, and the same actions up to the
+batched sampler's float rounding. Tolerance for actions: 1e-6 of the chunk's largest magnitude (at least 1e-6
+absolute), i.e. about eight float32 ulps. The denoiser's matrix products are blocked differently for other batch
+shapes, which moves the sampled latents by an ulp or so (measured: 1.2e-7 on actions of magnitude 0.24 with the
+config-size model, 1.1e-5 on the untrained tiny model's actions of magnitude 38); closed loop, such a difference
+reaches the next observation only through the proprio vector (float32, where it mostly rounds away) and the
+rendered image (uint8, where it would have to flip a pixel), so later chunks stay as close.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_eval import CONFIG, TASK_JSON, eval_args, record_set
+from test_policy import IMAGE_SIZE, build_tiny_checkpoint, observation
+
+from scvc_lightning.cameras import NOMINAL, CameraParams
+from scvc_lightning.cli import main
+from scvc_lightning.evaluation.cli import EvalConfig, EvalConfigError
+from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
+from scvc_lightning.evaluation.policy import SCVCPolicy
+from scvc_lightning.evaluation.records import read_records
+from scvc_lightning.evaluation.rollout import EvalCell, EvalPlanError, batch_cells, episode_seed
+
+
+
+def assert_actions_close(actual: np.ndarray, expected: np.ndarray) -> None:
+    atol = 1e-6 * max(1.0, float(np.abs(expected).max()))
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=atol)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    return build_tiny_checkpoint(tmp_path_factory.mktemp("batched_ckpt"))
+
+
+def test_plan_batch_rows_equal_one_at_a_time_plans(ckpt):
+    policy = SCVCPolicy.from_checkpoint(ckpt)
+    seeds = [3, 11, 3, 42, 7]  # a repeated seed with another observation: rows must not share noise state
+    observations = [observation(i) for i in range(len(seeds))]
+    alone = []
+    for seed, obs in zip(seeds, observations):
+        policy.reset(seed)
+        alone.append(policy.plan(obs))
+    generators = [torch.Generator().manual_seed(s) for s in seeds]
+    together = policy.plan_batch(observations, generators)
+    for a, b in zip(alone, together):
+        assert_actions_close(b.actions, a.actions)
+        assert b.actions.shape == a.actions.shape and b.actions.dtype == np.float32
+        assert np.abs(b.future_scene.astype(int) - a.future_scene.astype(int)).max() <= 1  # uint8 rounding
+        assert b.value == pytest.approx(a.value, rel=1e-5, abs=1e-6)
+    assert not np.allclose(together[0].actions, together[2].actions, atol=1e-3)  # same seed, other observation
+    # each generator advanced as far as one plan alone advances it
+    policy.reset(seeds[0])
+    policy.plan(observations[0])
+    assert torch.equal(torch.randn(3, generator=generators[0]), torch.randn(3, generator=policy._generator))
+    # reordering the rows reorders the plans (nothing leaks between rows)
+    reversed_plans = policy.plan_batch(observations[::-1], [torch.Generator().manual_seed(s) for s in seeds[::-1]])
+    for a, b in zip(together[::-1], reversed_plans):
+        assert_actions_close(b.actions, a.actions)
+    with pytest.raises(ValueError, match="one generator per observation"):
+        policy.plan_batch(observations, generators[:2])
+
+
+@pytest.mark.sim
+def test_lock_step_episodes_equal_one_at_a_time_episodes(ckpt):
+    """Four episodes with different step limits (so they leave the batch at different steps), one recording a
+    video, then two with a seeded noise mask: per episode the same steps, plans, actions and frames."""
+    from scvc_lightning.evaluation.rollout import EpisodeSpec, env_for, run_episode, run_episodes
+
+    policy = SCVCPolicy.from_checkpoint(ckpt)
+    cases = [(NOMINAL, 5, 18, False), (CameraParams(azimuth=63.0), 5, 40, True), (NOMINAL, 9, 33, False),
+             (CameraParams(azimuth=-25.0, elevation=10.0), 12, 17, False)]
+    for mask_spec, chosen in ((MaskSpec(), cases), (MaskSpec("scene", "noise"), cases[:2])):
+        reference = [run_episode(env_for("Lift", IMAGE_SIZE), policy, camera=camera, seed=seed, max_steps=limit,
+                                 mask=ObservationMask(mask_spec), record_video=video)
+                     for camera, seed, limit, video in chosen]
+        finished: list[int] = []
+        specs = [EpisodeSpec(env=env_for("Lift", IMAGE_SIZE, lane=i), camera=camera, seed=seed, max_steps=limit,
+                             mask=ObservationMask(mask_spec), record_video=video)
+                 for i, (camera, seed, limit, video) in enumerate(chosen)]
+        batched = run_episodes(policy, specs, on_done=lambda i, _: finished.append(i))
+        # episodes left the batch as they ended: shortest step limit first
+        assert finished == sorted(range(len(chosen)), key=lambda i: chosen[i][2])
+        for (camera, seed, limit, video), a, b in zip(chosen, reference, batched):
+            assert (b.success, b.steps, b.num_plans) == (a.success, a.steps, a.num_plans) == (False, limit,
+                                                                                              -(-limit // 16))
+            assert_actions_close(np.stack(b.actions), np.stack(a.actions))
+            assert len(b.frames) == len(a.frames) == (limit + 1 if video else 0)
+            for fa, fb in zip(a.frames, b.frames):
+                half = fa.shape[1] // 2
+                assert np.array_equal(fa[:, :half], fb[:, :half])  # what the policy saw
+                assert np.abs(fa[:, half:].astype(int) - fb[:, half:].astype(int)).max() <= 1  # what it predicted
+    with pytest.raises(ValueError, match="one env per episode"):
+        run_episodes(policy, [specs[0], specs[0]])
+
+
+def test_batches_group_consecutive_cells_of_one_task():
+    cells = [EvalCell(task, NOMINAL, "nominal", trial, episode_seed(0, task, trial))
+             for task, trial in [("Lift", 0), ("Lift", 1), ("Lift", 2), ("Stack", 0), ("Stack", 1), ("Lift", 3)]]
+    batches = batch_cells(cells, 2)
+    assert [[(c.env_task, c.trial) for c in b] for b in batches] == [
+        [("Lift", 0), ("Lift", 1)], [("Lift", 2)], [("Stack", 0), ("Stack", 1)], [("Lift", 3)]]
+    assert [len(b) for b in batch_cells(cells, 8)] == [3, 2, 1] and len(batch_cells(cells, 1)) == 6
+    with pytest.raises(EvalPlanError, match="batch_size must be >= 1"):
+        batch_cells(cells, 0)
+    with pytest.raises(EvalConfigError, match="batch_size=0"):
+        EvalConfig(batch_size=0)
+    assert EvalConfig.from_yaml(CONFIG).batch_size == 8
+    assert "batch_size" in EvalConfig.NON_RESULT_KEYS  # a rerun with another batch size resumes the same run
+
+
+@pytest.mark.sim
+def test_eval_records_do_not_depend_on_the_batch_size(ckpt, tmp_path):
+    one = tmp_path / "one"
+    assert main(eval_args(ckpt, one, "--batch-size", "1", "--videos", "1")) == 0
+    three = tmp_path / "three"  # four cells: a batch of three, then one
+    assert main(eval_args(ckpt, three, "--batch-size", "3", "--videos", "1")) == 0
+    assert (three / "episodes.jsonl").read_bytes() == (one / "episodes.jsonl").read_bytes()  # same order, too
+    video = "Lift_view_0_0_100_0_0_trial000.png"
+    assert sorted(p.name for p in (three / "videos").iterdir()) == sorted(p.name for p in (one / "videos").iterdir())
+    assert (three / "videos" / video).is_file()
+    # resuming a run with another batch size completes it without repeating a cell
+    partial = tmp_path / "partial"
+    assert main(eval_args(ckpt, partial, "--batch-size", "2")) == 0
+    lines = (partial / "episodes.jsonl").read_text().splitlines()
+    (partial / "episodes.jsonl").write_text("\n".join(lines[:1]) + "\n")
+    assert main(eval_args(ckpt, partial, "--batch-size", "4")) == 0
+    assert record_set(partial) == record_set(one)
+    summary = json.loads((three / "summary.json").read_text())
+    assert summary["settings"]["batch_size"] == 3 and summary["num_episodes"] == 4
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_batched_workers_give_the_same_records(ckpt, tmp_path):
+    one = tmp_path / "one"
+    assert main(eval_args(ckpt, one, "--batch-size", "1")) == 0
+    pooled = tmp_path / "pooled"
+    assert main(eval_args(ckpt, pooled, "--batch-size", "2", "--workers", "2")) == 0
+    assert record_set(pooled) == record_set(one)
+    assert len(read_records(pooled / "episodes.jsonl")) == 4
+    assert TASK_JSON.is_file()
