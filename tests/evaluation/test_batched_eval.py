@@ -84,8 +84,9 @@ def test_lock_step_episodes_equal_one_at_a_time_episodes(ckpt):
                      for camera, seed, limit, video in chosen]
         finished: list[int] = []
         specs = [EpisodeSpec(env=env_for("Lift", IMAGE_SIZE, lane=i), camera=camera, seed=seed, max_steps=limit,
-                             mask=ObservationMask(mask_spec), record_video=video)
+                             mask=ObservationMask(mask_spec), record_video=video, renderer=env_for("Lift", IMAGE_SIZE))
                  for i, (camera, seed, limit, video) in enumerate(chosen)]
+        assert not any(s.env.render_enabled for s in specs)  # the lanes borrow the rendering env's context
         batched = run_episodes(policy, specs, on_done=lambda i, _: finished.append(i))
         # episodes left the batch as they ended: shortest step limit first
         assert finished == sorted(range(len(chosen)), key=lambda i: chosen[i][2])

@@ -190,6 +190,35 @@ def test_render_context_built_once_renders_like_robosuites_default(lift_env):
     other_task.close()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["Lift", "Stack", "PickPlaceCan"])
+def test_a_renderer_draws_a_blind_env_as_it_would_draw_itself(task):
+    """render_with(renderer, env) equals env's own render bit for bit, for its state and its camera."""
+    from scvc_lightning.sim.env import WRIST, make_env, render, render_with, set_agentview
+
+    renderer, seeing, blind = (make_env(task, image_size=32, render=r, seed=0) for r in (True, True, False))
+    actions = np.random.default_rng(5).uniform(-1, 1, size=(12, 7))
+    for env in (seeing, blind):
+        env.reset(8)
+        set_agentview(env, CameraParams(azimuth=-40.0, scale=120.0))
+        for action in actions:
+            env.step(action)
+        env.sim.forward()
+    renderer.reset(1)  # another state and the nominal camera: none of it may show
+    for camera in ("agentview", WRIST):
+        own = render(seeing, camera)
+        np.testing.assert_array_equal(render_with(renderer, blind, camera), own)
+        np.testing.assert_array_equal(render_with(renderer, seeing, camera), own)
+    assert not np.array_equal(render(renderer), render(seeing))  # the renderer's own view is untouched
+    with pytest.raises(RuntimeError, match="built with render=False"):
+        render(blind)
+    other = make_env("Lift" if task != "Lift" else "Stack", image_size=32, render=False)
+    with pytest.raises(ValueError, match="draws envs of its own task and render settings only"):
+        render_with(renderer, other)
+    for env in (renderer, seeing, blind, other):
+        env.close()
+
+
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is not None,
                     reason="libOSMesa is installed here, so MUJOCO_GL=osmesa is not a broken backend")
 def test_broken_gl_backend_gives_one_clear_error(tmp_path):

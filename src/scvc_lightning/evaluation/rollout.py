@@ -153,13 +153,20 @@ def video_cells(cells: Sequence[EvalCell], num_videos: int) -> set[tuple[str, in
 # One episode
 
 
-def observe(env: Any, with_wrist: bool) -> Observation:
-    """The policy's view of the env now: forward first, so the render shows the current state exactly."""
-    from scvc_lightning.sim.env import AGENTVIEW, WRIST, proprio, render
+def observe(env: Any, with_wrist: bool, renderer: Any | None = None) -> Observation:
+    """The policy's view of the env now: forward first, so the render shows the current state exactly.
+
+    ``renderer``: another env of the task whose render context draws this one (``sim.env.render_with``), for envs
+    built without one; None renders with the env's own."""
+    from scvc_lightning.sim.env import AGENTVIEW, WRIST, proprio, render, render_with
 
     env.sim.forward()
-    return Observation(scene=render(env, AGENTVIEW), proprio=proprio(env), language=env.language,
-                       wrist=render(env, WRIST) if with_wrist else None)
+
+    def draw(camera: str) -> np.ndarray:
+        return render(env, camera) if renderer is None else render_with(renderer, env, camera)
+
+    return Observation(scene=draw(AGENTVIEW), proprio=proprio(env), language=env.language,
+                       wrist=draw(WRIST) if with_wrist else None)
 
 
 @dataclass
@@ -222,6 +229,7 @@ class EpisodeSpec:
     max_steps: int
     mask: ObservationMask
     record_video: bool = False
+    renderer: Any | None = None  # an env of the same task that renders this one (None: the env renders itself)
 
 
 @dataclass
@@ -239,8 +247,8 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
                  on_done: Callable[[int, EpisodeResult], None] | None = None) -> list[EpisodeResult]:
     """Several closed-loop episodes in lock-step, each exactly as :func:`run_episode` runs it alone.
 
-    Every episode has its own env (one per spec, none shared), mask and policy lane (queue and sampler noise
-    seeded with its episode seed). At each control step the episodes whose queues are empty are observed and
+    Every episode has its own env (one per spec, none shared; it may borrow a renderer's context, see
+    :func:`observe`), mask and policy lane (queue and sampler noise seeded with its episode seed). At each control step the episodes whose queues are empty are observed and
     planned in ONE batched sampler call (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env
     step. An episode leaves the batch at its first success or after its ``max_steps``, and ``on_done(i, result)``
     is called right then (so per-episode records are written as episodes finish). Per episode the order of
@@ -265,7 +273,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
         seen: dict[int, Any] = {}
         for r in running:
             if r.lane.needs_observation or r.spec.record_video:
-                seen[r.index] = r.spec.mask(observe(r.spec.env, policy.needs_wrist))
+                seen[r.index] = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer))
         planning = [r for r in running if r.lane.needs_observation]
         if planning:
             plans = policy.plan_batch([seen[r.index] for r in planning], [r.lane.generator for r in planning])
@@ -282,7 +290,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
                 still_running.append(r)
                 continue
             if r.spec.record_video:
-                last = r.spec.mask(observe(r.spec.env, policy.needs_wrist)).scene
+                last = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer)).scene
                 r.frames.append(_video_frame(last, r.lane.last_plan.future_scene))
             results[r.index] = EpisodeResult(success=r.success, steps=r.steps, num_plans=r.lane.num_plans,
                                              frames=r.frames, actions=r.actions)
@@ -330,16 +338,17 @@ class WorkerSettings:
     num_threads: int = 1
 
 
-_ENVS: dict[tuple, Any] = {}  # one env per (task, render settings, lane) and process: construction costs seconds
+_ENVS: dict[tuple, Any] = {}  # envs per (task, render settings, lane) and process: construction costs seconds
 
 
-def env_for(task: str, image_size: int, msaa: bool = False, reflections: bool = False, lane: int = 0) -> Any:
-    """A cached rendering env of ``task`` in this process; ``lane`` numbers the envs of episodes run together."""
+def env_for(task: str, image_size: int, msaa: bool = False, reflections: bool = False, lane: int | None = None) -> Any:
+    """A cached env of ``task`` in this process: the rendering env (``lane=None``), or the env of lane ``lane`` of
+    lock-step batches, built without a render context (the rendering env draws it: :func:`observe`)."""
     from scvc_lightning.sim.env import make_env
 
     key = (task, image_size, msaa, reflections, lane)
     if key not in _ENVS:
-        _ENVS[key] = make_env(task, image_size=image_size, render=True, msaa=msaa, reflections=reflections)
+        _ENVS[key] = make_env(task, image_size=image_size, render=lane is None, msaa=msaa, reflections=reflections)
     return _ENVS[key]
 
 
@@ -377,17 +386,18 @@ class Evaluator:
                   on_done: Callable[[EpisodeRecord, list[str]], None] | None = None
                   ) -> list[tuple[EpisodeRecord, list[str]]]:
         """Run ``cells`` in lock-step (:func:`run_episodes`), one env per cell: lane ``i`` of a task keeps its env
-        across batches. ``on_done(record, videos)`` is called as each episode finishes; returns them in order."""
+        across batches, and the task's rendering env draws them all. ``on_done(record, videos)`` is called as each
+        episode finishes; returns them in order."""
         if len(record_video) != len(cells):
             raise ValueError(f"run_batch: {len(cells)} cells but {len(record_video)} record_video flags")
         lanes: dict[str, int] = {}
         specs = []
         for cell, video in zip(cells, record_video):
             lane = lanes[cell.env_task] = lanes.get(cell.env_task, -1) + 1
-            env = env_for(cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections,
-                          lane=lane)
-            specs.append(EpisodeSpec(env=env, camera=cell.camera, seed=cell.seed, max_steps=self._max_steps(cell),
-                                     mask=ObservationMask(self.settings.mask), record_video=video))
+            look = (cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
+            specs.append(EpisodeSpec(env=env_for(*look, lane=lane), camera=cell.camera, seed=cell.seed,
+                                     max_steps=self._max_steps(cell), mask=ObservationMask(self.settings.mask),
+                                     record_video=video, renderer=env_for(*look)))
         done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(cells)
 
         def finish(index: int, result: EpisodeResult) -> None:

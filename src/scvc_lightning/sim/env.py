@@ -254,6 +254,28 @@ def render(env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
     return np.ascontiguousarray(image[::-1])
 
 
+def render_with(renderer: SimEnv, env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
+    """``render(env, camera)`` drawn by ``renderer``'s render context, so that ``env`` needs none (``render=False``).
+
+    ``renderer`` is an env of the same task at the same render settings: its context holds the same meshes and
+    textures, and the scene is built from ``env``'s own model and data (its state, its agentview pose), so the image
+    is bit for bit the one ``env`` would render with a context of its own (``tests/sim/test_env.py``). A render
+    context costs about 0.6 s and 200 MiB on CPU (Mesa llvmpipe), so the envs of evaluation lanes share one.
+    """
+    if renderer.task != env.task or renderer.settings != env.settings:
+        raise ValueError(f"render_with: the renderer is {renderer.task} at {renderer.settings}, the env {env.task} at "
+                         f"{env.settings}; a renderer draws envs of its own task and render settings only")
+    if not renderer.render_enabled:
+        raise RuntimeError(f"{renderer.task}: the renderer was built with render=False; build it with render=True")
+    context = renderer.sim._render_context_offscreen
+    own = context.model, context.data
+    context.model, context.data = env.sim.model, env.sim.data  # what robosuite's context builds its scene from
+    try:
+        return render(renderer, camera)
+    finally:
+        context.model, context.data = own
+
+
 def quat_xyzw_to_axis_angle(quat: np.ndarray) -> np.ndarray:
     """Axis-angle (3,) of an (x, y, z, w) quaternion, robosuite's convention (angle 2 acos(w), no sign flip).
 
