@@ -10,13 +10,15 @@ Rows (each measured on the current machine in this run; a row that cannot run sa
   every row a pair, the costliest case), forward + backward + AdamW; the two arms alternate in ABBA order and
   the ratio is the median of the per-round ratios, which cancels drift on a shared machine. Goal <= 1.03.
 - the one batched two-branch forward + backward against two sequential ones (the same rows): time, and peak
-  memory (CUDA: ``torch.cuda.max_memory_allocated``; CPU: growth of ``ru_maxrss`` over a fresh spawned process's
-  baseline during the first forward + backward, since tracemalloc does not see torch's allocator).
-- PairDataModule samples/s against raw tar reading of the same shards and against the training consumption
-  (batch size / method step time). Goal >= 10x consumption.
+  memory (CUDA: ``torch.cuda.max_memory_allocated``; CPU: the torch profiler's allocator high-water mark).
+  Goal <= 0.9.
+- both again at a larger denoiser (:data:`LARGER_DENOISER`; ``--skip large`` leaves them out).
+- PairDataModule samples/s (after the epoch that starts its persistent workers) against raw tar reading of the
+  same shards (goal >= 0.5) and against the training consumption (batch size / method step time; goal >= 10).
 - pair rendering pairs/s against the raw render bound (``benchmarks/render_bench.py``), 1 and N processes.
-- closed-loop evaluation episodes/min with 1 and N workers (``scvc_lightning.evaluation``), untrained policy, so
-  every episode runs to the step limit.
+- closed-loop evaluation episodes/min, lock-step batches against one episode at a time for the same episodes,
+  with 1 worker (steady state, in this process) and N workers (spawned, start-up included); untrained policy, so
+  every episode runs to the step limit. Goal >= 2.
 - the paired task bootstrap: 10,000 resamples over 1,599 tasks.
 - on CUDA also: bf16-mixed step time and peak memory against float32.
 
@@ -43,7 +45,11 @@ from typing import Any, Callable
 import torch
 
 GOAL_STEP_RATIO = 1.03
+GOAL_BRANCH_RATIO = 0.9
 GOAL_DATA_OVER_CONSUMPTION = 10.0
+GOAL_DATA_OVER_RAW = 0.5
+GOAL_EVAL_SPEEDUP = 2.0
+EVAL_BATCH_SIZE = 8  # the lock-step batch of the evaluation rows (EvalConfig's default)
 
 
 @dataclass
@@ -154,12 +160,26 @@ def synthetic_batch(batch_size: int = 16, image_size: int = 64, num_proprio: int
     }
 
 
-def build_module(lambda_cv: float, device: torch.device):
-    """SCVCModule with the reference denoiser at its defaults (= configs/method.yaml), no ramp, AdamW."""
+# The second size of the step rows: 1.5x the width and depth of configs/method.yaml's (about 3.4x the FLOPs of
+# the transformer blocks), small enough for the quick run on 2 CPU cores.
+LARGER_DENOISER = {"dim": 192, "depth": 6, "num_heads": 6}
+
+
+def _size_label(denoiser: dict[str, int] | None) -> str:
+    if not denoiser:
+        return "reference denoiser at config sizes"
+    return "reference denoiser at " + ", ".join(f"{k} {v}" for k, v in denoiser.items())
+
+
+def build_module(lambda_cv: float, device: torch.device, denoiser: dict[str, int] | None = None):
+    """SCVCModule with the reference denoiser at its defaults (= configs/method.yaml) or at the sizes in
+    ``denoiser`` (ReferenceDenoiser arguments), no ramp, AdamW."""
+    from scvc_lightning.denoisers import ReferenceDenoiser
     from scvc_lightning.module import SCVCModule
 
     torch.manual_seed(0)
-    module = SCVCModule(lambda_cv=lambda_cv, ramp_fraction=0.0, check_invariant_targets=False)
+    extra = {"denoiser": ReferenceDenoiser(**denoiser)} if denoiser else {}
+    module = SCVCModule(lambda_cv=lambda_cv, ramp_fraction=0.0, check_invariant_targets=False, **extra)
     module.set_normalization(default_stats())
     module.to(device).train()
     optimizer = torch.optim.AdamW(module.parameters(), lr=3e-4, weight_decay=0.01)
@@ -190,13 +210,14 @@ def make_train_step(module, optimizer, batch: dict[str, Any], autocast_dtype: to
     return step
 
 
-def bench_train_step(device: torch.device, batch_size: int, num_rounds: int) -> tuple[list[Row], float]:
+def bench_train_step(device: torch.device, batch_size: int, num_rounds: int,
+                     denoiser: dict[str, int] | None = None) -> tuple[list[Row], float]:
     """Method over control step time; returns the rows and the method's seconds per step."""
     batch = _to(synthetic_batch(batch_size), device)
-    fns = {"method": make_train_step(*build_module(2.0, device), batch),
-           "control": make_train_step(*build_module(0.0, device), batch),
+    fns = {"method": make_train_step(*build_module(2.0, device, denoiser), batch),
+           "control": make_train_step(*build_module(0.0, device, denoiser), batch),
            # a second, identical control arm: its ratio to the first is the noise floor of this measurement
-           "control_again": make_train_step(*build_module(0.0, device), batch)}
+           "control_again": make_train_step(*build_module(0.0, device, denoiser), batch)}
     times = interleaved_times(fns, num_rounds, num_warmup=3, device=device)
     # Two control instances, averaged per round: what is left of an instance's own speed (allocation, cache
     # placement) cancels, and their ratio to each other (A/A) shows the noise floor.
@@ -206,9 +227,10 @@ def bench_train_step(device: torch.device, batch_size: int, num_rounds: int) -> 
     t_method, t_control = statistics.median(times["method"]), statistics.median(controls)
     verdict = "" if ratio <= GOAL_STEP_RATIO else (
         "; above the goal, within the A/A noise" if ratio - 1 <= abs(noise - 1) else "; GOAL MISSED")
-    row = Row("training step, method (lambda 2) / control (lambda 0)", f"{_ms(t_method)} / step",
+    size = "" if not denoiser else ", larger denoiser"
+    row = Row(f"training step, method (lambda 2) / control (lambda 0){size}", f"{_ms(t_method)} / step",
               f"{_ms(t_control)} / step", f"{ratio:.3f}", f"<= {GOAL_STEP_RATIO}",
-              f"batch {batch_size} pairs of 64x64, reference denoiser at config sizes, fwd+bwd+AdamW, {num_rounds} "
+              f"batch {batch_size} pairs of 64x64, {_size_label(denoiser)}, fwd+bwd+AdamW, {num_rounds} "
               f"interleaved rounds, median of per-round ratios to the mean of two control instances; A/A (one control "
               f"instance / the other): {noise:.3f}"
               + verdict)
@@ -219,9 +241,9 @@ def bench_train_step(device: torch.device, batch_size: int, num_rounds: int) -> 
 # One batched two-branch forward against two sequential forwards
 
 
-def _branch_inputs(device: torch.device, batch_size: int):
+def _branch_inputs(device: torch.device, batch_size: int, denoiser: dict[str, int] | None = None):
     """(denoiser, x_sigma (2B, T, C, H, W), sigma (2B,), clean (2B, ...), cond) of a method batch."""
-    module, _ = build_module(2.0, device)
+    module, _ = build_module(2.0, device, denoiser)
     batch = _to(synthetic_batch(batch_size), device)
     asm = module.assembler(batch)
     rows = torch.arange(batch_size, device=device)
@@ -280,8 +302,8 @@ def profiled_peak(run: Callable[[], Any]) -> float:
     return float(peak)
 
 
-def peak_memory(device: torch.device, batch_size: int, batched: bool) -> float:
-    run = make_branch_pass(*_branch_inputs(device, batch_size), batched=batched)
+def peak_memory(device: torch.device, batch_size: int, batched: bool, denoiser: dict[str, int] | None = None) -> float:
+    run = make_branch_pass(*_branch_inputs(device, batch_size, denoiser), batched=batched)
     run()  # warm-up: lazily created state (optimizer-free here, but autograd and allocator caches)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -294,21 +316,24 @@ def peak_memory(device: torch.device, batch_size: int, batched: bool) -> float:
         return profiled_peak(run)
 
 
-def bench_branches(device: torch.device, batch_size: int, num_rounds: int) -> list[Row]:
-    inputs = _branch_inputs(device, batch_size)
+def bench_branches(device: torch.device, batch_size: int, num_rounds: int, denoiser: dict[str, int] | None = None,
+                   with_memory: bool = True) -> list[Row]:
+    inputs = _branch_inputs(device, batch_size, denoiser)
     fns = {"batched": make_branch_pass(*inputs, batched=True), "sequential": make_branch_pass(*inputs, batched=False)}
     times = interleaved_times(fns, num_rounds, num_warmup=2, device=device)
     ratio = paired_ratio(times["batched"], times["sequential"])
-    mem_b, mem_s = peak_memory(device, batch_size, True), peak_memory(device, batch_size, False)
+    size = "" if not denoiser else ", larger denoiser"
+    verdict = "" if ratio <= GOAL_BRANCH_RATIO else "; GOAL MISSED"
+    rows = [Row(f"two branches: one batched fwd+bwd / two sequential{size}", _ms(statistics.median(times["batched"])),
+                _ms(statistics.median(times["sequential"])), f"{ratio:.3f}", f"<= {GOAL_BRANCH_RATIO}",
+                f"2 x {batch_size} rows, {_size_label(denoiser)}, {num_rounds} interleaved rounds" + verdict)]
+    if not with_memory:
+        return rows
+    mem_b, mem_s = peak_memory(device, batch_size, True, denoiser), peak_memory(device, batch_size, False, denoiser)
     how = ("torch.cuda.max_memory_allocated above the inputs" if device.type == "cuda"
            else "torch.profiler memory events (CPU allocator high-water mark above the inputs)")
-    return [
-        Row("two branches: one batched fwd+bwd / two sequential", _ms(statistics.median(times["batched"])),
-            _ms(statistics.median(times["sequential"])), f"{ratio:.3f}", "< 1",
-            f"2 x {batch_size} rows, reference denoiser, {num_rounds} interleaved rounds"),
-        Row("two branches: peak memory, batched / sequential", _mib(mem_b), _mib(mem_s),
-            f"{mem_b / mem_s:.2f}" if mem_s > 0 else "", "", how),
-    ]
+    return rows + [Row(f"two branches: peak memory, batched / sequential{size}", _mib(mem_b), _mib(mem_s),
+                       f"{mem_b / mem_s:.2f}" if mem_s > 0 else "", "", how)]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -379,15 +404,18 @@ def bench_data(shards: Path | None, batch_size: int, num_workers: int, repeats: 
             shards = Path(tmp) / "shards"
             write_synthetic_shards(shards, 4, 128, 64)
             source = "synthetic 64x64 shards"
-        raw = _best_rate(lambda: raw_tar_epoch(shards), repeats)
+        raw = _best_rate(lambda: raw_tar_epoch(shards), repeats + 1)
         dm = PairDataModule(str(shards), batch_size=batch_size, num_workers=num_workers)
         dm.setup("fit")
         loader = dm.train_dataloader()
-        rate = _best_rate(lambda: datamodule_epoch(loader), repeats)
+        first = _best_rate(lambda: datamodule_epoch(loader), 1)  # starts the (persistent) workers
+        rate = _best_rate(lambda: datamodule_epoch(loader), repeats + 1)
         num = dm.index.num_samples("train")
+    raw_ok = rate / raw >= GOAL_DATA_OVER_RAW
     rows = [Row(f"{figure} / raw tar reading", f"{rate:.0f} samples/s", f"{raw:.0f} samples/s", f"{rate / raw:.3f}",
-                "", f"{source} ({num} train samples), batch {batch_size}, {num_workers} workers, best of {repeats} "
-                "epochs; raw = tarfile walk touching every member")]
+                f">= {GOAL_DATA_OVER_RAW}", f"{source} ({num} train samples), batch {batch_size}, {num_workers} "
+                f"workers, best of {repeats + 1} epochs after the first ({first:.0f} samples/s with the workers' "
+                "start); raw = one process's tarfile walk touching every member" + ("" if raw_ok else "; GOAL MISSED"))]
     if method_step_s is not None:
         consumption = batch_size / method_step_s
         ok = rate / consumption >= GOAL_DATA_OVER_CONSUMPTION
@@ -445,36 +473,66 @@ def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
     return root / "ckpt" / "bench.ckpt"
 
 
-def bench_eval(num_workers: int, quick: bool, shards: Path | None) -> list[Row]:
+def _timed_eval(ckpt: Path, out: Path, *, episodes: int, max_steps: int, workers: int, batch_size: int) -> float:
+    """Seconds for ``scvc eval`` of ``episodes`` Lift episodes under the nominal camera."""
+    from scvc_lightning.evaluation.cli import EvalConfig, evaluate
+
+    config = EvalConfig(tasks=["Lift"], buckets=["nominal"], trials=episodes, max_steps={"Lift": max_steps},
+                        workers=workers, batch_size=batch_size)
+    start = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        evaluate(config, ckpt, out, show_progress=False)
+    return time.perf_counter() - start
+
+
+def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: int = EVAL_BATCH_SIZE) -> list[Row]:
+    """Lock-step batches of ``batch_size`` against one episode at a time, the same episodes side by side.
+
+    One worker: in this process, after a warm-up that loads the policy and builds the envs both arms reuse (the
+    steady state of a long evaluation), arms in ABBA order. N workers: spawned processes, start-up included.
+    """
     figure = "closed-loop evaluation episodes/min"
     try:
-        from scvc_lightning.evaluation.cli import EvalConfig, evaluate
+        import scvc_lightning.evaluation.cli  # noqa: F401
     except Exception as exc:
         return [not_measured(figure, f"scvc_lightning.evaluation unavailable ({type(exc).__name__}: {exc})")]
     max_steps = 40 if quick else 150
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
         try:
-            ckpt = _eval_checkpoint(Path(tmp), shards)
+            ckpt = _eval_checkpoint(root, shards)
         except Exception as exc:
             return [not_measured(figure, f"no checkpoint ({type(exc).__name__}: {exc})"[:200])]
+        runs = iter(range(10 ** 6))
+
+        def timed(**kwargs: int) -> float:
+            return _timed_eval(ckpt, root / f"eval{next(runs)}", max_steps=max_steps, **kwargs)
+
         for n in sorted({1, num_workers}):
-            trials = (2 if quick else 4) * n
-            config = EvalConfig(tasks=["Lift"], buckets=["nominal"], trials=trials, max_steps={"Lift": max_steps},
-                                workers=n)
-            start = time.perf_counter()
+            episodes = batch_size * n * (1 if quick else 2)
             try:
-                with contextlib.redirect_stdout(io.StringIO()):
-                    evaluate(config, ckpt, Path(tmp) / f"eval{n}", show_progress=False)
+                if n == 1:
+                    timed(episodes=batch_size, workers=1, batch_size=batch_size)  # warm-up: policy, envs, lanes
+                    order = [1, batch_size, batch_size, 1]
+                else:
+                    order = [1, batch_size]
+                seconds: dict[int, list[float]] = {1: [], batch_size: []}
+                for b in order:
+                    seconds[b].append(timed(episodes=episodes, workers=n, batch_size=b))
             except Exception as exc:
-                return rows + [not_measured(f"{figure}, {n} worker(s)", f"{type(exc).__name__}: {exc}"[:200])]
-            minutes = (time.perf_counter() - start) / 60
-            rows.append(Row(f"{figure}, {n} worker(s)", f"{trials / minutes:.1f} episodes/min",
-                            note=f"Lift, nominal camera, {trials} episodes of {max_steps} steps (untrained policy "
-                                 "runs to the limit), config-size model, 8 sampler steps per chunk, incl. start-up"))
-    if len(rows) == 2:
-        rows[1].reference = rows[0].measured
-        rows[1].ratio = f"{float(rows[1].measured.split()[0]) / float(rows[0].measured.split()[0]):.2f}"
+                rows.append(not_measured(f"{figure}, {n} worker(s)", f"{type(exc).__name__}: {exc}"[:200]))
+                continue
+            one, batched = (episodes / (statistics.mean(seconds[b]) / 60) for b in (1, batch_size))
+            how = ("in this process, policy and envs built beforehand, ABBA" if n == 1
+                   else f"{n} spawned workers, start-up (imports, checkpoint, envs) included")
+            speedup = batched / one
+            rows.append(Row(f"{figure}, {n} worker(s), lock-step batch {batch_size} / one at a time",
+                            f"{batched:.1f} episodes/min", f"{one:.1f} episodes/min", f"{speedup:.2f}",
+                            f">= {GOAL_EVAL_SPEEDUP:g}",
+                            f"Lift, nominal camera, the same {episodes} episodes of {max_steps} steps (untrained "
+                            f"policy runs to the limit), config-size model, 8 sampler steps per chunk; {how}"
+                            + ("" if speedup >= GOAL_EVAL_SPEEDUP else "; GOAL MISSED")))
     return rows
 
 
@@ -539,6 +597,10 @@ def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str
     step_rows, method_step = bench_train_step(dev, batch_size, rounds)
     rows += step_rows
     rows += bench_branches(dev, batch_size, max(6, rounds // 2))
+    if "large" not in skip:
+        large_rounds = 6 if quick else 12
+        rows += bench_train_step(dev, batch_size, large_rounds, LARGER_DENOISER)[0]
+        rows += bench_branches(dev, batch_size, large_rounds, LARGER_DENOISER, with_memory=False)
     if dev.type == "cuda":
         rows += bench_bf16(dev, batch_size, rounds)
     if "data" not in skip:
@@ -557,13 +619,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
-    parser.add_argument("--skip", default="", help="comma-separated rows to skip: data, render, eval")
+    parser.add_argument("--skip", default="", help="comma-separated rows to skip: data, render, eval, large")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     args = parser.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"data", "render", "eval"}
+    unknown = skip - {"data", "render", "eval", "large"}
     if unknown:
-        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval")
+        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval, large")
     via_module = Path(sys.argv[0]).parent.name == "benchmarks"  # `python -m benchmarks` runs its __main__.py
     prefix = "python -m benchmarks " if via_module else "scvc bench "
     command = prefix + " ".join(sys.argv[1:] if argv is None else argv)

@@ -1,0 +1,115 @@
+"""Where an evaluation episode's time goes: sampler, env steps and observations, one at a time and in lock-step.
+
+Usage: ``python benchmarks/eval_profile.py [--ckpt PATH] [--episodes 8] [--max-steps 40] [--batch-size 8]``.
+Without ``--ckpt`` it trains the config-size model for one step on the shipped shards (as ``scvc bench`` does).
+Runs the same Lift episodes (nominal camera, untrained policy: every episode runs to the limit) in this process,
+first one at a time (``run_episode``) and then in lock-step batches (``run_episodes``), after a warm-up that builds
+the envs, and prints milliseconds per episode spent planning, stepping the envs and observing (render + proprio).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import statistics
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from scvc_lightning.cameras import NOMINAL
+from scvc_lightning.evaluation import rollout
+from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
+from scvc_lightning.evaluation.policy import SCVCPolicy
+from scvc_lightning.sim import env as sim_env
+
+SPENT: dict[str, float] = defaultdict(float)
+
+
+@contextlib.contextmanager
+def timing(owner: Any, name: str, label: str):
+    """Add the seconds spent in ``owner.name`` to ``SPENT[label]`` while the context is open."""
+    original = getattr(owner, name)
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            SPENT[label] += time.perf_counter() - start
+
+    setattr(owner, name, timed)
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
+
+
+def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int) -> dict[str, float]:
+    """Milliseconds per episode by component (and in total) for ``batch_size`` 1 (run_episode) or more."""
+    seeds = [rollout.episode_seed(0, "Lift", t) for t in range(episodes)]
+    SPENT.clear()
+    start = time.perf_counter()
+    with timing(SCVCPolicy, "plan", "plan"), timing(SCVCPolicy, "plan_batch", "plan"), \
+            timing(sim_env.SimEnv, "step", "env step"), timing(rollout, "observe", "observe"):
+        if batch_size == 1:
+            env = rollout.env_for("Lift", policy.image_size[0])
+            for seed in seeds:
+                rollout.run_episode(env, policy, camera=NOMINAL, seed=seed, max_steps=max_steps,
+                                    mask=ObservationMask(MaskSpec()))
+        else:
+            renderer = rollout.env_for("Lift", policy.image_size[0])
+            for first in range(0, episodes, batch_size):
+                chunk = seeds[first:first + batch_size]
+                rollout.run_episodes(policy, [
+                    rollout.EpisodeSpec(env=rollout.env_for("Lift", policy.image_size[0], lane=i), camera=NOMINAL,
+                                        seed=seed, max_steps=max_steps, mask=ObservationMask(MaskSpec()),
+                                        renderer=renderer) for i, seed in enumerate(chunk)])
+    total = time.perf_counter() - start
+    out = {k: 1e3 * v / episodes for k, v in SPENT.items()}
+    out["other"] = 1e3 * total / episodes - sum(out.values())
+    out["total"] = 1e3 * total / episodes
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="eval_profile", description=__doc__.splitlines()[0])
+    parser.add_argument("--ckpt", type=Path, default=None)
+    parser.add_argument("--shards", type=Path, default=Path("shards"))
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--max-steps", type=int, default=40)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--rounds", type=int, default=2, help="ABBA rounds; the median per component is printed")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # scvc eval's default threads_per_worker
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = args.ckpt
+        if ckpt is None:
+            from scvc_lightning.bench import _eval_checkpoint
+
+            ckpt = _eval_checkpoint(Path(tmp), args.shards)
+        policy = SCVCPolicy.from_checkpoint(ckpt)
+    run(policy, args.batch_size, 2, args.batch_size)  # warm-up: the rendering env and every lane's env
+    arms = (1, args.batch_size)
+    measured: dict[int, list[dict[str, float]]] = {b: [] for b in arms}
+    for r in range(args.rounds):
+        for b in (arms if r % 2 == 0 else arms[::-1]):
+            measured[b].append(run(policy, args.episodes, args.max_steps, b))
+    results = {b: {k: statistics.median(m.get(k, 0.0) for m in measured[b]) for k in measured[b][0]} for b in arms}
+    load = os.getloadavg()
+    print(f"ms per episode: {args.episodes} Lift episodes of {args.max_steps} steps, config-size model, 1 torch "
+          f"thread, median of {args.rounds} ABBA rounds (load {load[0]:.2f} / {load[1]:.2f})")
+    print(f"| component | one at a time | lock-step batch {args.batch_size} |\n|---|---:|---:|")
+    for key in ("plan", "env step", "observe", "other", "total"):
+        print(f"| {key} | {results[1].get(key, 0.0):.0f} | {results[args.batch_size].get(key, 0.0):.0f} |")
+    print(f"speed-up: {results[1]['total'] / results[args.batch_size]['total']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
