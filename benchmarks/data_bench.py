@@ -10,6 +10,8 @@ only walks the tar and touches every member's bytes, so the ratio is the price o
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import sys
 import tarfile
 import tempfile
@@ -62,6 +64,33 @@ def datamodule_epoch(loader) -> int:
     return sum(len(batch[schema.KEY]) for batch in loader)
 
 
+def _process_cpu(pid: int) -> float:
+    """User + system CPU seconds of a live process (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def cpu_per_sample(run, loader=None) -> float | None:
+    """CPU microseconds per sample of one ``run()``: this process, the loader's persistent workers and any
+    worker processes that ended in it; a figure the load of a shared machine inflates far less than the
+    wall-clock rate."""
+    workers = getattr(getattr(loader, "_iterator", None), "_workers", None) or []
+    try:
+        before = [_process_cpu(w.pid) for w in workers]
+    except OSError:
+        return None
+    start, children = time.process_time(), _children_cpu()
+    count = run()
+    cpu = time.process_time() - start + _children_cpu() - children
+    cpu += sum(_process_cpu(w.pid) - b for w, b in zip(workers, before))
+    return 1e6 * cpu / count
+
+
 def best_rate(run, repeats: int) -> tuple[float, int]:
     best = 0.0
     count = 0
@@ -96,11 +125,17 @@ def main(argv: list[str] | None = None) -> int:
         dm.setup("fit")
         loader = dm.train_dataloader()
         dm_rate, dm_count = best_rate(lambda: datamodule_epoch(loader), args.repeats)
+        raw_cpu = cpu_per_sample(lambda: raw_tar_epoch(shard_dir))
+        dm_cpu = cpu_per_sample(lambda: datamodule_epoch(loader), loader)
     print(f"shards: {raw_count} samples, {num_bytes / 2 ** 20:.1f} MiB, {num_bytes / raw_count / 1024:.1f} KiB/sample")
     print(f"raw tar reading:  {raw_rate:9.0f} samples/s")
     print(f"PairDataModule:   {dm_rate:9.0f} samples/s  ({dm_count} samples/epoch, batch {args.batch_size}, "
           f"{args.num_workers} workers)")
     print(f"ratio (PairDataModule / raw): {dm_rate / raw_rate:.3f}")
+    if raw_cpu is not None and dm_cpu is not None:
+        print(f"CPU per sample: raw {raw_cpu:.0f} us (one process), PairDataModule {dm_cpu:.0f} us (main process and "
+              f"workers); on {args.num_workers or 1} idle core(s) for the workers that bounds the ratio at "
+              f"{max(1, args.num_workers) * raw_cpu / dm_cpu:.2f}  (load {os.getloadavg()[0]:.2f})")
     return 0
 
 

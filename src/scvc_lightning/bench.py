@@ -585,6 +585,11 @@ READING_NOTES = """## Reading the table
 - Rows marked `not measured` say why (no CUDA device, no OpenGL backend, no source checkout for `benchmarks/`)."""
 
 
+# What follows this line in the --out file is kept when the table above it is rewritten: profiles measured by
+# other commands (benchmarks/data_profile.py, benchmarks/eval_profile.py), each section naming its command.
+KEPT_MARKER = "<!-- kept by scvc bench --out: the sections below name the commands that measured them -->"
+
+
 def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str] = frozenset(),
         device: str | None = None) -> tuple[list[Row], dict[str, str]]:
     """Measure every row; returns the rows and the machine facts (load average taken before anything runs)."""
@@ -639,9 +644,15 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown(rows, facts, command.strip(), shared)
     print(text)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+        write_report(args.out, text)
     return 0
+
+
+def write_report(path: Path, text: str) -> None:
+    """Write the table to ``path``, keeping whatever an existing file has after :data:`KEPT_MARKER`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    kept = path.read_text().partition(KEPT_MARKER)[2] if path.is_file() else ""
+    path.write_text(text + (f"\n{KEPT_MARKER}{kept}" if kept else ""))
 
 
 if __name__ == "__main__":

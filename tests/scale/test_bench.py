@@ -76,3 +76,12 @@ def test_three_arms_take_every_position_equally_often() -> None:
     assert rounds == ["abc", "bca", "cab", "cba", "acb", "bac"]
     for position in range(3):
         assert sorted(r[position] for r in rounds) == ["a", "a", "b", "b", "c", "c"]
+
+
+def test_report_keeps_the_sections_after_the_marker(tmp_path) -> None:
+    out = tmp_path / "benchmarks.md"
+    bench.write_report(out, "# Benchmarks\nfirst table\n")
+    assert out.read_text() == "# Benchmarks\nfirst table\n"
+    out.write_text(out.read_text() + f"\n{bench.KEPT_MARKER}\n## Where the time goes\nprofile\n")
+    bench.write_report(out, "# Benchmarks\nsecond table\n")
+    assert out.read_text() == f"# Benchmarks\nsecond table\n\n{bench.KEPT_MARKER}\n## Where the time goes\nprofile\n"
