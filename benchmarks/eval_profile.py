@@ -77,6 +77,21 @@ def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int) -> d
     return out
 
 
+def construction(num: int = 3) -> dict[str, tuple[float, float]]:
+    """(CPU seconds, MiB of resident memory) per env built, for a rendering env and a lane env (no context)."""
+    def rss_mib() -> float:
+        return int(Path(f"/proc/{os.getpid()}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+    sim_env.make_env("Lift", 64)  # once-per-process costs first (robosuite's numba cache, imports)
+    out = {}
+    for name, render in (("rendering env", True), ("lane env (no render context)", False)):
+        envs, mem, cpu = [], rss_mib(), time.process_time()
+        for _ in range(num):
+            envs.append(sim_env.make_env("Lift", 64, render=render))
+        out[name] = ((time.process_time() - cpu) / num, (rss_mib() - mem) / num)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="eval_profile", description=__doc__.splitlines()[0])
     parser.add_argument("--ckpt", type=Path, default=None)
@@ -108,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     for key in ("plan", "env step", "observe", "other", "total"):
         print(f"| {key} | {results[1].get(key, 0.0):.0f} | {results[args.batch_size].get(key, 0.0):.0f} |")
     print(f"speed-up: {results[1]['total'] / results[args.batch_size]['total']:.2f}")
+    print("\n| env construction (Lift, 64 px) | CPU s per env | MiB per env |\n|---|---:|---:|")
+    for name, (cpu, mib) in construction().items():
+        print(f"| {name} | {cpu:.2f} | {mib:.0f} |")
     return 0
 
 

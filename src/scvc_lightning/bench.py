@@ -575,13 +575,18 @@ def markdown(rows: list[Row], facts: dict[str, str], command: str, shared_note: 
 
 READING_NOTES = """## Reading the table
 
-- The A/A figure in the first row is the ratio of two identical control arms timed the same way: the noise
+- The A/A figure in each step row is the ratio of two identical control arms timed the same way: the noise
   floor of the step-time ratio on this machine at this load. A method/control ratio within it is a tie.
 - The batched two-branch pass and the two sequential passes compute the same gradients (tested in
   `tests/scale/test_bench.py`); the memory row is the allocator high-water mark of one forward + backward, so
   the batched pass's larger single-op transients show there while the saved activations are the same.
-- Evaluation rates include each worker's start-up (spawn, imports, checkpoint load, env construction); with few
-  episodes per worker, or fewer free cores than workers, N workers can be slower than one.
+- The data rows are measured after the epoch that starts the loader's persistent workers (the first epoch's
+  rate is in the note). The raw reader is one process; PairDataModule runs two workers and the main process, so
+  on a machine whose other processes leave one core free the ratio falls to about the ratio of CPU per sample
+  (`benchmarks/data_bench.py` prints both).
+- Evaluation: the same episodes in lock-step batches and one at a time. The 1-worker row is the steady state of
+  a long evaluation (policy and envs built beforehand); the N-worker row includes every spawned worker's start-up,
+  which dominates short runs. Batching shortens only the sampler's share of an episode ("Where the time goes").
 - Rows marked `not measured` say why (no CUDA device, no OpenGL backend, no source checkout for `benchmarks/`)."""
 
 

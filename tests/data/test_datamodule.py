@@ -317,3 +317,23 @@ def test_lightning_fit_sees_equal_epochs(make_shards) -> None:
     trainer.fit(model, datamodule=dm)
     assert trainer.global_step == 2 * (12 // 3)
     assert sorted(model.epochs[0]) == sorted(model.epochs[1]) and model.epochs[0] != model.epochs[1]
+
+
+def test_persistent_workers_stop_cleanly_when_a_reference_cycle_is_collected(make_shards) -> None:
+    """A Trainer holding its loaders frees them by garbage collection. Without the loader's own shutdown, torch's
+    iterator __del__ may run after the queues' pipes are closed and then waits out its 5 s join timeout for each
+    worker; a hang of that kind (10 s here) is what the bound below detects, not a speed target."""
+    import gc
+    import time
+
+    make_shards([6, 6])
+    dm = PairDataModule(str(make_shards.shard_dir), batch_size=2, num_workers=2, shuffle_buffer=0)
+    loader = dm.train_dataloader()
+    assert len(_keys(list(loader))) == 12 and len(_keys(list(loader))) == 12  # two epochs, the same two workers
+    workers = list(loader._iterator._workers)
+    loader.itself = loader  # the reference cycle
+    del loader
+    start = time.monotonic()
+    gc.collect()
+    assert time.monotonic() - start < 5.0
+    assert not any(w.is_alive() for w in workers)

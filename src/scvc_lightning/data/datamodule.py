@@ -38,6 +38,7 @@ import logging
 import random
 import tarfile
 import warnings
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Sequence
@@ -474,6 +475,12 @@ class PairHeldoutStream(_EpochState, IterableDataset):
 # Loader and DataModule
 
 
+def _shutdown_workers(iterator: Any) -> None:
+    shutdown = getattr(iterator, "_shutdown_workers", None)
+    if shutdown is not None:
+        shutdown()
+
+
 def _as_is(batch: dict[str, Any]) -> dict[str, Any]:
     """The DataLoader's per-item ``collate_fn``: batches arrive collated, so nothing to do (module level: it must
     pickle for spawn-started workers)."""
@@ -507,6 +514,7 @@ class PairLoader(DataLoader):
             dataset.share_state()
         super().__init__(dataset, batch_size=None, persistent_workers=persistent, collate_fn=_as_is, **kwargs)
         self.pin_batches = bool(pin_memory) and torch.cuda.is_available()
+        self._workers_finalizer: weakref.finalize | None = None
         self.skipped = skipped
         self.epoch_fn = epoch_fn
         self._num_iters = 0
@@ -574,7 +582,14 @@ class PairLoader(DataLoader):
         if isinstance(self.dataset, PairTrainStream):
             self.dataset.skip_batches = skip
         self._num_delivered = skip
-        return self._collect(super().__iter__())
+        batches = super().__iter__()
+        if self._iterator is not None and self._workers_finalizer is None:
+            # The workers outlive the epoch, so they are shut down when this loader goes. torch does that in the
+            # iterator's __del__, which a garbage-collected cycle (a Trainer holding its loaders) may call after
+            # closing the queues' pipes; the shutdown then waits 5 s per worker for a signal that cannot arrive.
+            # A weakref callback runs before any __del__ of the cycle, with the iterator intact.
+            self._workers_finalizer = weakref.finalize(self, _shutdown_workers, self._iterator)
+        return self._collect(batches)
 
     def _collect(self, batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         known = set(self.skipped)
