@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime as dt
 import io
 import os
@@ -262,22 +263,24 @@ def _branch_inputs(device: torch.device, batch_size: int, denoiser: dict[str, in
 def make_branch_pass(module, x_sigma, sigma, clean, cond, batched: bool) -> Callable[[], None]:
     """Forward + backward of both branches, in one call of 2B rows or two calls of B rows."""
     from scvc_lightning.denoisers.base import Conditioning
+    from scvc_lightning.sampling import denoise
 
     half = x_sigma.shape[0] // 2
 
     def cond_rows(sl: slice) -> Conditioning:
-        return Conditioning(frame_roles=cond.frame_roles, conditioning_mask=cond.conditioning_mask,
-                            text=None if cond.text is None else cond.text[sl], text_embeddings=None)
+        return dataclasses.replace(cond, text=None if cond.text is None else cond.text[sl], text_embeddings=None)
 
     def run() -> None:
         module.zero_grad(set_to_none=True)
         if batched:
-            out = module._denoise(x_sigma, sigma, clean, cond)
+            out = denoise(module.denoiser, x_sigma, sigma, clean, cond, module.sigma_conditioning)
             loss = ((out - clean) ** 2).mean()
         else:
             first, second = slice(0, half), slice(half, 2 * half)
-            out_0 = module._denoise(x_sigma[first], sigma[first], clean[first], cond_rows(first))
-            out_p = module._denoise(x_sigma[second], sigma[second], clean[second], cond_rows(second))
+            out_0 = denoise(module.denoiser, x_sigma[first], sigma[first], clean[first], cond_rows(first),
+                            module.sigma_conditioning)
+            out_p = denoise(module.denoiser, x_sigma[second], sigma[second], clean[second], cond_rows(second),
+                            module.sigma_conditioning)
             loss = 0.5 * (((out_0 - clean[first]) ** 2).mean() + ((out_p - clean[second]) ** 2).mean())
         loss.backward()
 
@@ -619,6 +622,10 @@ def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str
              else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
     rows += (bench_eval(num_procs, quick, shards) if "eval" not in skip
              else [not_measured("closed-loop evaluation episodes/min", "skipped with --skip eval")])
+    if "liberoplus" not in skip:
+        from scvc_lightning.bench_liberoplus import bench_liberoplus
+
+        rows += bench_liberoplus(num_procs, quick, shards)
     rows += bench_bootstrap(3 if quick else 5)
     return rows, facts
 
@@ -629,13 +636,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
-    parser.add_argument("--skip", default="", help="comma-separated rows to skip: data, render, eval, large")
+    parser.add_argument("--skip", default="",
+                        help="comma-separated rows to skip: data, render, eval, large, liberoplus")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     args = parser.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"data", "render", "eval", "large"}
+    unknown = skip - {"data", "render", "eval", "large", "liberoplus"}
     if unknown:
-        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval, large")
+        parser.error(f"--skip {sorted(unknown)}: choose from data, render, eval, large, liberoplus")
     via_module = Path(sys.argv[0]).parent.name == "benchmarks"  # `python -m benchmarks` runs its __main__.py
     prefix = "python -m benchmarks " if via_module else "scvc bench "
     command = prefix + " ".join(sys.argv[1:] if argv is None else argv)

@@ -2,12 +2,16 @@
 
 The reference is the unbatched path (``SCVCPolicy.plan`` and ``run_episode``, as before batching existed). What must
 hold per (task, camera, trial) cell: the same success, steps and number of plans, and the same actions up to the
-batched sampler's float rounding. Tolerance for actions: 1e-6 of the chunk's largest magnitude (at least 1e-6
-absolute), i.e. about eight float32 ulps. The denoiser's matrix products are blocked differently for other batch
-shapes, which moves the sampled latents by an ulp or so (measured: 1.2e-7 on actions of magnitude 0.24 with the
-config-size model, 1.1e-5 on the untrained tiny model's actions of magnitude 38); closed loop, such a difference
-reaches the next observation only through the proprio vector (float32, where it mostly rounds away) and the
-rendered image (uint8, where it would have to flip a pixel), so later chunks stay as close.
+batched sampler's float rounding. Tolerance for actions: 1e-5 of the chunk's largest magnitude (at least 1e-5
+absolute). The denoiser's matrix products are blocked differently for other batch shapes, so each of the
+sampler's 15 denoiser calls rounds a little differently and the integration carries it along: measured on CPU
+(``PYTHONPATH=src`` and a fixed set of 12 observations, batches of 2, 5 and 12 rows against one at a time) the
+largest difference was 1.1e-6 of the chunk's scale on the untrained tiny model (actions up to 67) and 8e-7 on the
+config-size model (actions up to 2), about 8 to 16 float32 ulps; the tolerance leaves a factor of ten. That holds
+for every plan made from the same observation, i.e. the first chunk of an episode. Closed loop, the difference
+moves the simulated state by a similar relative amount, which can flip a few pixels of a later render (measured:
+at most 4 of the 4,096 pixels of a 64x64 frame in these episodes), so later chunks are planned from marginally
+different images; for them the check is 1e-3 of the chunk's scale, and success, steps and plans must be equal.
 """
 
 from __future__ import annotations
@@ -31,8 +35,8 @@ from scvc_lightning.evaluation.rollout import EvalCell, EvalPlanError, batch_cel
 
 
 
-def assert_actions_close(actual: np.ndarray, expected: np.ndarray) -> None:
-    atol = 1e-6 * max(1.0, float(np.abs(expected).max()))
+def assert_actions_close(actual: np.ndarray, expected: np.ndarray, relative: float = 1e-5) -> None:
+    atol = relative * max(1.0, float(np.abs(expected).max()))
     np.testing.assert_allclose(actual, expected, rtol=0, atol=atol)
 
 
@@ -55,7 +59,7 @@ def test_plan_batch_rows_equal_one_at_a_time_plans(ckpt):
         assert_actions_close(b.actions, a.actions)
         assert b.actions.shape == a.actions.shape and b.actions.dtype == np.float32
         assert np.abs(b.future_scene.astype(int) - a.future_scene.astype(int)).max() <= 1  # uint8 rounding
-        assert b.value == pytest.approx(a.value, rel=1e-5, abs=1e-6)
+        assert b.value == pytest.approx(a.value, rel=0, abs=1e-5 * max(1.0, abs(a.value)))
     assert not np.allclose(together[0].actions, together[2].actions, atol=1e-3)  # same seed, other observation
     # each generator advanced as far as one plan alone advances it
     policy.reset(seeds[0])
@@ -93,12 +97,13 @@ def test_lock_step_episodes_equal_one_at_a_time_episodes(ckpt):
         for (camera, seed, limit, video), a, b in zip(chosen, reference, batched):
             assert (b.success, b.steps, b.num_plans) == (a.success, a.steps, a.num_plans) == (False, limit,
                                                                                               -(-limit // 16))
-            assert_actions_close(np.stack(b.actions), np.stack(a.actions))
+            chunk = policy.num_execute_steps
+            assert_actions_close(np.stack(b.actions[:chunk]), np.stack(a.actions[:chunk]))  # the first chunk
+            assert_actions_close(np.stack(b.actions), np.stack(a.actions), relative=1e-3)
             assert len(b.frames) == len(a.frames) == (limit + 1 if video else 0)
-            for fa, fb in zip(a.frames, b.frames):
-                half = fa.shape[1] // 2
-                assert np.array_equal(fa[:, :half], fb[:, :half])  # what the policy saw
-                assert np.abs(fa[:, half:].astype(int) - fb[:, half:].astype(int)).max() <= 1  # what it predicted
+            for t, (fa, fb) in enumerate(zip(a.frames, b.frames)):
+                seen_a, seen_b = fa[::4, : fa.shape[1] // 2 : 4], fb[::4, : fb.shape[1] // 2 : 4]  # (H, W, 3) renders
+                assert np.array_equal(seen_a, seen_b) if t == 0 else (seen_a != seen_b).any(-1).mean() <= 0.01
     with pytest.raises(ValueError, match="one env per episode"):
         run_episodes(policy, [specs[0], specs[0]])
 

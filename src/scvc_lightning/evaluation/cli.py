@@ -75,15 +75,17 @@ class EvalConfig:
     max_steps: per-task step limit (20 Hz control steps); the scripted experts need ~34 (Lift) to ~150 steps.
     num_execute_steps: actions of each chunk executed open loop before replanning; null = the whole chunk (16).
     num_sample_steps: sampler steps per chunk; null = the checkpoint's ``num_sample_steps``.
-    chunk_size: K, the action chunk the checkpoint was trained with.
+    chunk_size: K of the action chunk; null (default) reads it from the checkpoint, and a value that disagrees
+        with the checkpoint's K is refused (it would execute rows past the trained chunk, or repeat them).
     weights: ``ema`` (the checkpoint's state_dict; the EMA average when the run used EMAWeightAveraging) or
         ``current`` (the raw weights).
     mask / fill: the masking audit (Sec. VI-B): blank ``scene`` or ``wrist`` with ``black``, ``gray``, ``noise``.
     msaa / reflections: render settings; keep the training renders' (both off by default, ``scvc render``).
     workers: evaluation processes; threads_per_worker: torch threads in each.
     batch_size: episodes each worker runs in lock-step, one env each, with one batched sampler call per replanning
-        step; 1 runs them one at a time. Default 8: on 2 CPU cores the sampler's cost per episode stops falling
-        beyond about 8 rows (``scvc bench``); on a GPU larger batches pay (memory: one env per lane).
+        step; 1 runs them one at a time. Default 8: on 2 CPU cores the sampler's cost per chunk and row stops
+        falling from about 4 rows on (``benchmarks/eval_profile.py``), and 8 leaves room for episodes that end early.
+        A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
     videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
     """
 
@@ -97,7 +99,7 @@ class EvalConfig:
     max_steps: dict[str, int] = field(default_factory=lambda: {"Lift": 150, "Stack": 300, "PickPlaceCan": 300})
     num_execute_steps: int | None = None
     num_sample_steps: int | None = None
-    chunk_size: int = 16
+    chunk_size: int | None = None
     weights: str = "ema"
     mask: str | None = None
     fill: str = "black"
@@ -124,8 +126,10 @@ class EvalConfig:
              "max_steps", "map each task to a positive step limit, e.g. {Lift: 150}")
         missing = [t for t in self.tasks if t not in self.max_steps]
         need(not missing, "max_steps", f"add a step limit for {missing}")
-        need(self.num_execute_steps is None or 1 <= self.num_execute_steps <= self.chunk_size, "num_execute_steps",
-             f"use 1..chunk_size ({self.chunk_size}) or null")
+        need(self.chunk_size is None or self.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
+        need(self.num_execute_steps is None or (self.num_execute_steps >= 1 and (
+            self.chunk_size is None or self.num_execute_steps <= self.chunk_size)), "num_execute_steps",
+             f"use 1..chunk_size ({self.chunk_size or 'the checkpoint K'}) or null")
         need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
         need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
         need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
@@ -387,12 +391,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fill", choices=FILLS, help="fill of the masked stream (default black)")
     parser.add_argument("--videos", type=int, help="episodes that get a GIF + PNG strip")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
+    benchmark.add_argument("--suites", nargs="+", help="override suites")
+    benchmark.add_argument("--shard-index", type=int, help="this job-array part (with --num-shards)")
+    benchmark.add_argument("--num-shards", type=int, help="number of job-array parts")
+    benchmark.add_argument("--merge", action="store_true", help="merge the --num-shards parts into --out")
     return parser
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     data = EvalConfig.from_yaml(args.config).to_dict()
-    simple = {"workers": args.workers, "batch_size": args.batch_size, "official_tasks": args.official_tasks, "tasks": args.tasks,
+    simple = {"workers": args.workers, "batch_size": args.batch_size, "official_tasks": args.official_tasks,
+              "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
               "fill": args.fill, "videos": args.videos}
@@ -406,6 +416,18 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from scvc_lightning.evaluation import liberoplus
+
+    if liberoplus.is_liberoplus_config(args.config):
+        if args.batch_size not in (None, 1):
+            print("scvc eval: --batch-size is for the robosuite tasks; LIBERO-Plus episodes run one at a time",
+                  file=sys.stderr)
+            return 2
+        return liberoplus.main_from_args(args)
+    if args.suites or args.shard_index is not None or args.num_shards is not None or args.merge:
+        print("scvc eval: --suites, --shard-index, --num-shards and --merge are for LIBERO-Plus configs "
+              "(benchmark: liberoplus, e.g. configs/eval_liberoplus.yaml)", file=sys.stderr)
+        return 2
     from scvc_lightning.sim.backend import RenderBackendError
 
     try:

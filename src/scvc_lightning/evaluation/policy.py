@@ -73,7 +73,8 @@ class SCVCPolicy:
             Default K = 16, the chunk Cosmos Policy executes.
         num_sample_steps: sampler steps per chunk; None = the module's ``num_sample_steps``.
         chunk_size: K, the action-chunk length; None reads it from the checkpoint (``vector_shapes``), falling
-            back to the data pipeline's default :data:`scvc_lightning.sim.pairs.CHUNK` = 16.
+            back to the data pipeline's default :data:`scvc_lightning.sim.pairs.CHUNK` = 16 for a module that has
+            never seen a batch. A value that disagrees with the checkpoint's K is refused.
         weights: a label for reports: which weights the module holds ("ema", "current" or "single").
     """
 
@@ -85,9 +86,12 @@ class SCVCPolicy:
         if module.frame_shape is None:
             raise ValueError("the module does not know its latent frame shape (it has never seen an image): load it "
                              "from a checkpoint written after training, or set module.frame_shape")
-        if chunk_size is None:
-            shapes = getattr(module, "vector_shapes", None) or {}
-            chunk_size = int(shapes[schema.ACTIONS][0]) if schema.ACTIONS in shapes else CHUNK
+        shapes = getattr(module, "vector_shapes", None) or {}
+        trained = int(shapes[schema.ACTIONS][0]) if schema.ACTIONS in shapes else None
+        if chunk_size is not None and trained is not None and int(chunk_size) != trained:
+            raise ValueError(f"chunk_size={chunk_size} but the checkpoint was trained on chunks of K={trained} "
+                             "actions; leave chunk_size unset (null) to use the checkpoint's K")
+        chunk_size = trained if chunk_size is None and trained is not None else (chunk_size or CHUNK)
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         num_execute_steps = chunk_size if num_execute_steps is None else int(num_execute_steps)
@@ -210,7 +214,7 @@ class SCVCPolicy:
         sampler noise drawn from ``generators[i]``, as :meth:`plan` would draw it for that episode alone.
 
         Row ``i``'s plan equals ``plan(observations[i])`` with that generator up to float rounding: the denoiser's
-        matrix products run with other batch shapes (about 1e-7 on actions in [-1, 1] on CPU; tested in
+        matrix products run with other batch shapes (on CPU about 1e-6 of the chunk's largest action; tested in
         ``tests/evaluation/test_batched_eval.py``). No queue is touched; :class:`PolicyLane` keeps each episode's.
         """
         if len(observations) != len(generators) or not observations:
@@ -219,11 +223,15 @@ class SCVCPolicy:
         rows = [self.build_batch(obs) for obs in observations]
         batch = {k: (torch.cat([r[k] for r in rows]) if isinstance(v, torch.Tensor) else [x for r in rows for x in r[k]])
                  for k, v in rows[0].items()}  # the rows of build_batch stacked: (B, ...) tensors, lists of B
+        # Row i's initial noise is what predict_latents draws from generators[i] for a batch of one.
+        shape = (1, len(self.module.block_spec.frames), *self.module.frame_shape)  # (1, T, C, h, w)
+        noise = torch.cat([torch.randn(shape, generator=g, device=g.device).to(self.module.device)
+                           for g in generators])
         was_training = self.module.training
         self.module.eval()
         try:
-            latents = self.module.predict_latents(batch, view=0, generator=list(generators),
-                                                  num_steps=self.num_sample_steps)  # (B, T, C, h, w)
+            latents = self.module.predict_latents(batch, view=0, num_steps=self.num_sample_steps,
+                                                  noise=noise)  # (B, T, C, h, w)
             out = self.module.decode_outputs(batch, latents)
         finally:
             self.module.train(was_training)

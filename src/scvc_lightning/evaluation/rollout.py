@@ -253,7 +253,8 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
     step. An episode leaves the batch at its first success or after its ``max_steps``, and ``on_done(i, result)``
     is called right then (so per-episode records are written as episodes finish). Per episode the order of
     observe, plan, video frame and step is that of :func:`run_episode`, so the results equal the one-at-a-time
-    results except for float rounding in the batched sampler (docs in :meth:`SCVCPolicy.plan_batch`).
+    results except for float rounding in the batched sampler (:meth:`SCVCPolicy.plan_batch`), which moves the
+    simulated state by as little and can flip a pixel of a later render now and then.
     Returns the results in the order of ``specs``.
     """
     from scvc_lightning.sim.env import set_agentview
@@ -330,7 +331,7 @@ class WorkerSettings:
     max_steps: dict[str, int] = field(default_factory=dict)
     num_execute_steps: int | None = None
     num_sample_steps: int | None = None
-    chunk_size: int = 16
+    chunk_size: int | None = None  # None: the checkpoint's K
     mask: MaskSpec = MaskSpec()
     msaa: bool = False
     reflections: bool = False

@@ -67,6 +67,7 @@ class SimEnv:
     render_enabled: bool
     canonical_agentview: tuple[np.ndarray, np.ndarray]
     agentview_id: int
+    orientation: str = "upright"  # or "libero": rotated 180 degrees from the GL read-out (see render)
 
     @property
     def sim(self) -> Any:
@@ -239,10 +240,12 @@ def set_agentview(env: SimEnv, params: CameraParams) -> tuple[np.ndarray, np.nda
 
 
 def render(env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
-    """Render ``camera`` at the configured size as upright uint8 (H, W, 3).
+    """Render ``camera`` at the configured size as uint8 (H, W, 3) in the env's ``orientation``.
 
     MuJoCo reads pixels with the OpenGL origin at the bottom-left, so rows come bottom-up; this is the one place
-    in the package that flips them (row 0 is the top of the image afterwards).
+    in the package that flips them. ``"upright"``: rows flipped (row 0 is the top of the image). ``"libero"``: rows
+    and columns flipped, the 180-degree rotation of the read-out that LIBERO's evaluation applies to every camera
+    (``obs["agentview_image"][::-1, ::-1]``) and that LIBERO-trained policies expect.
     """
     if not env.render_enabled:
         raise RuntimeError(f"{env.task}: this env was built with render=False; build it with make_env(..., render=True)")
@@ -251,7 +254,7 @@ def render(env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
     # several tasks per worker) that is the last one built, and another env's context draws the wrong scene.
     env.sim._render_context_offscreen.gl_ctx.make_current()
     image = env.sim.render(width=size, height=size, camera_name=camera)
-    return np.ascontiguousarray(image[::-1])
+    return np.ascontiguousarray(image[::-1, ::-1] if env.orientation == "libero" else image[::-1])
 
 
 def render_with(renderer: SimEnv, env: SimEnv, camera: str = AGENTVIEW) -> np.ndarray:
@@ -262,9 +265,10 @@ def render_with(renderer: SimEnv, env: SimEnv, camera: str = AGENTVIEW) -> np.nd
     is bit for bit the one ``env`` would render with a context of its own (``tests/sim/test_env.py``). A render
     context costs about 0.6 s and 200 MiB on CPU (Mesa llvmpipe), so the envs of evaluation lanes share one.
     """
-    if renderer.task != env.task or renderer.settings != env.settings:
-        raise ValueError(f"render_with: the renderer is {renderer.task} at {renderer.settings}, the env {env.task} at "
-                         f"{env.settings}; a renderer draws envs of its own task and render settings only")
+    if (renderer.task, renderer.settings, renderer.orientation) != (env.task, env.settings, env.orientation):
+        raise ValueError(f"render_with: the renderer is {renderer.task} at {renderer.settings} ({renderer.orientation}), "
+                         f"the env {env.task} at {env.settings} ({env.orientation}); a renderer draws envs of its own "
+                         "task and render settings only")
     if not renderer.render_enabled:
         raise RuntimeError(f"{renderer.task}: the renderer was built with render=False; build it with render=True")
     context = renderer.sim._render_context_offscreen
