@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import re
 import tarfile
 from pathlib import Path
 
@@ -151,7 +152,7 @@ def _decode_outcome(decode, data: bytes):
     try:
         return decode(data)
     except Exception as exc:  # noqa: BLE001
-        return f"{type(exc).__name__}: {exc}"
+        return re.sub(r"0x[0-9a-f]+", "0x?", f"{type(exc).__name__}: {exc}")  # Pillow names its BytesIO by address
 
 
 def test_png_decoding_matches_pillow_on_renders_and_edge_cases(monkeypatch) -> None:

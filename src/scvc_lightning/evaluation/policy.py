@@ -221,8 +221,9 @@ class SCVCPolicy:
             raise ValueError(f"plan_batch needs one generator per observation, got {len(observations)} observations "
                              f"and {len(generators)} generators")
         rows = [self.build_batch(obs) for obs in observations]
-        batch = {k: (torch.cat([r[k] for r in rows]) if isinstance(v, torch.Tensor) else [x for r in rows for x in r[k]])
-                 for k, v in rows[0].items()}  # the rows of build_batch stacked: (B, ...) tensors, lists of B
+        # the rows of build_batch stacked: (B, ...) tensors, lists of B
+        batch = {k: torch.cat([r[k] for r in rows]) if isinstance(v, torch.Tensor) else [x for r in rows for x in r[k]]
+                 for k, v in rows[0].items()}
         # Row i's initial noise is what predict_latents draws from generators[i] for a batch of one.
         shape = (1, len(self.module.block_spec.frames), *self.module.frame_shape)  # (1, T, C, h, w)
         noise = torch.cat([torch.randn(shape, generator=g, device=g.device).to(self.module.device)

@@ -248,13 +248,14 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
     """Several closed-loop episodes in lock-step, each exactly as :func:`run_episode` runs it alone.
 
     Every episode has its own env (one per spec, none shared; it may borrow a renderer's context, see
-    :func:`observe`), mask and policy lane (queue and sampler noise seeded with its episode seed). At each control step the episodes whose queues are empty are observed and
-    planned in ONE batched sampler call (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env
-    step. An episode leaves the batch at its first success or after its ``max_steps``, and ``on_done(i, result)``
-    is called right then (so per-episode records are written as episodes finish). Per episode the order of
-    observe, plan, video frame and step is that of :func:`run_episode`, so the results equal the one-at-a-time
-    results except for float rounding in the batched sampler (:meth:`SCVCPolicy.plan_batch`), which moves the
-    simulated state by as little and can flip a pixel of a later render now and then.
+    :func:`observe`), mask and policy lane (queue and sampler noise seeded with its episode seed). At each control
+    step the episodes whose queues are empty are observed and planned in ONE batched sampler call
+    (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env step. An episode leaves the batch
+    at its first success or after its ``max_steps``, and ``on_done(i, result)`` is called right then (so
+    per-episode records are written as episodes finish). Per episode the order of observe, plan, video frame and
+    step is that of :func:`run_episode`, so the results equal the one-at-a-time results except for float rounding
+    in the batched sampler (:meth:`SCVCPolicy.plan_batch`), which moves the simulated state by as little and can
+    flip a pixel of a later render now and then.
     Returns the results in the order of ``specs``.
     """
     from scvc_lightning.sim.env import set_agentview

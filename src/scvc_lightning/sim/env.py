@@ -266,9 +266,9 @@ def render_with(renderer: SimEnv, env: SimEnv, camera: str = AGENTVIEW) -> np.nd
     context costs about 0.6 s and 200 MiB on CPU (Mesa llvmpipe), so the envs of evaluation lanes share one.
     """
     if (renderer.task, renderer.settings, renderer.orientation) != (env.task, env.settings, env.orientation):
-        raise ValueError(f"render_with: the renderer is {renderer.task} at {renderer.settings} ({renderer.orientation}), "
-                         f"the env {env.task} at {env.settings} ({env.orientation}); a renderer draws envs of its own "
-                         "task and render settings only")
+        raise ValueError(f"render_with: the renderer is {renderer.task} at {renderer.settings} "
+                         f"({renderer.orientation}), the env {env.task} at {env.settings} ({env.orientation}); a "
+                         "renderer draws envs of its own task and render settings only")
     if not renderer.render_enabled:
         raise RuntimeError(f"{renderer.task}: the renderer was built with render=False; build it with render=True")
     context = renderer.sim._render_context_offscreen
