@@ -65,7 +65,7 @@ def test_table_rows_and_bad_skip(capsys) -> None:
     assert "| render | not measured: no OpenGL |" in text and "- cpu: 2 cores" in text and "Note: shared." in text
     with pytest.raises(SystemExit):
         bench.main(["--skip", "gpu"])
-    assert "--skip ['gpu']: choose from data, render, eval, liberoplus, cosmos" in capsys.readouterr().err
+    assert "--skip ['gpu']: choose from data, render, eval, large, liberoplus, cosmos" in capsys.readouterr().err
 
 
 def test_three_arms_take_every_position_equally_often() -> None:
@@ -92,3 +92,12 @@ def test_cosmos_batched_and_sequential_branch_passes_compute_the_same_gradients(
     assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 10
     for name in grads[0]:
         torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_report_keeps_the_sections_after_the_marker(tmp_path) -> None:
+    out = tmp_path / "benchmarks.md"
+    bench.write_report(out, "# Benchmarks\nfirst table\n")
+    assert out.read_text() == "# Benchmarks\nfirst table\n"
+    out.write_text(out.read_text() + f"\n{bench.KEPT_MARKER}\n## Where the time goes\nprofile\n")
+    bench.write_report(out, "# Benchmarks\nsecond table\n")
+    assert out.read_text() == f"# Benchmarks\nsecond table\n\n{bench.KEPT_MARKER}\n## Where the time goes\nprofile\n"

@@ -144,6 +144,81 @@ def test_wrist_camera_renders_and_ignores_agentview_moves(lift_env):
     assert wrist_nominal.std() > 5  # not a blank frame
 
 
+def _robosuite_default_render_context(env) -> None:
+    """The reference construction: robosuite's own offscreen context (its defaults, as it builds it at reset),
+    then rebuilt with our framebuffer size and sample count (what make_env did before building it once)."""
+    import mujoco
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    context = MjRenderContextOffscreen(env.sim, device_id=env.raw.render_gpu_device_id)
+    context.vopt.geomgroup[0] = 1 if env.raw.render_collision_mesh else 0
+    context.vopt.geomgroup[1] = 1 if env.raw.render_visual_mesh else 0
+    model = env.sim.model
+    model.vis.quality.offsamples = 0
+    model.vis.global_.offwidth = model.vis.global_.offheight = env.settings.image_size
+    context.con.free()
+    context._set_mujoco_context_and_buffers()
+    context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    env.render_enabled = True
+
+
+@pytest.mark.slow
+def test_render_context_built_once_renders_like_robosuites_default(lift_env):
+    """make_env builds one render context at our settings; the images equal those of robosuite's default context
+    rebuilt at those settings, bit for bit, and stay right when several envs (several tasks) share a process."""
+    from scvc_lightning.sim.env import WRIST, make_env, render, set_agentview
+
+    reference = make_env("Lift", image_size=64, render=False, seed=0)
+    _robosuite_default_render_context(reference)
+    other_task = make_env("Stack", image_size=64, seed=0)  # built last: its GL context is the current one
+    actions = np.random.default_rng(4).uniform(-1, 1, size=(30, 7))
+    frames = []
+    for env in (lift_env, reference, lift_env):
+        env.reset(3)
+        set_agentview(env, CameraParams(azimuth=25.0, elevation=10.0))
+        images = []
+        for t, action in enumerate(actions):
+            env.step(action)
+            if t % 10 == 0:
+                env.sim.forward()
+                images += [render(env), render(env, WRIST), render(other_task)]
+        frames.append(np.stack(images))
+    np.testing.assert_array_equal(frames[0], frames[1])
+    np.testing.assert_array_equal(frames[0], frames[2])
+    assert not np.array_equal(frames[0][0], frames[0][2])  # the Stack scene is another image
+    reference.close()
+    other_task.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["Lift", "Stack", "PickPlaceCan"])
+def test_a_renderer_draws_a_blind_env_as_it_would_draw_itself(task):
+    """render_with(renderer, env) equals env's own render bit for bit, for its state and its camera."""
+    from scvc_lightning.sim.env import WRIST, make_env, render, render_with, set_agentview
+
+    renderer, seeing, blind = (make_env(task, image_size=32, render=r, seed=0) for r in (True, True, False))
+    actions = np.random.default_rng(5).uniform(-1, 1, size=(12, 7))
+    for env in (seeing, blind):
+        env.reset(8)
+        set_agentview(env, CameraParams(azimuth=-40.0, scale=120.0))
+        for action in actions:
+            env.step(action)
+        env.sim.forward()
+    renderer.reset(1)  # another state and the nominal camera: none of it may show
+    for camera in ("agentview", WRIST):
+        own = render(seeing, camera)
+        np.testing.assert_array_equal(render_with(renderer, blind, camera), own)
+        np.testing.assert_array_equal(render_with(renderer, seeing, camera), own)
+    assert not np.array_equal(render(renderer), render(seeing))  # the renderer's own view is untouched
+    with pytest.raises(RuntimeError, match="built with render=False"):
+        render(blind)
+    other = make_env("Lift" if task != "Lift" else "Stack", image_size=32, render=False)
+    with pytest.raises(ValueError, match="draws envs of its own task and render settings only"):
+        render_with(renderer, other)
+    for env in (renderer, seeing, blind, other):
+        env.close()
+
+
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is not None,
                     reason="libOSMesa is installed here, so MUJOCO_GL=osmesa is not a broken backend")
 def test_broken_gl_backend_gives_one_clear_error(tmp_path):

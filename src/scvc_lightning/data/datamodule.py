@@ -38,6 +38,7 @@ import logging
 import random
 import tarfile
 import warnings
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Sequence
@@ -49,7 +50,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from scvc_lightning.data import schema
 from scvc_lightning.data.latent_shards import latent_batch, stored_latents
-from scvc_lightning.data.samples import SampleError, decode_sample
+from scvc_lightning.data.samples import SampleError, decode_sample, load_decoders
 from scvc_lightning.data.shards import (REGENERATE_HINT, ShardError, ShardIndex, iter_raw_samples, load_index,
                                         merge_stats, verify_shards)
 
@@ -80,8 +81,17 @@ class SkippedSamplesWarning(UserWarning):
 # Collation
 
 
-def _chw(image: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(image.transpose(2, 0, 1))  # (H, W, 3) -> (3, H, W)
+def _views(name: str, samples: Sequence[dict[str, Any]], views: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """uint8 (B, V, 3, H, W) from each sample's (view 0, view 1) images (H, W, 3), written in place once."""
+    shapes = {(len(pair), *(image.shape[2], image.shape[0], image.shape[1])) for pair in views for image in pair}
+    if len(shapes) > 1:
+        raise SampleError(f"samples {[s['key'] for s in samples]} disagree on the shape of {name}: "
+                          f"{sorted(shapes)}; shards rendered with different settings cannot share a batch")
+    out = np.empty((len(views), *shapes.pop()), dtype=np.uint8)
+    for row, pair in enumerate(views):
+        for view, image in enumerate(pair):
+            out[row, view] = image.transpose(2, 0, 1)  # (H, W, 3) -> (3, H, W)
+    return out
 
 
 def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False) -> dict[str, Any]:
@@ -91,6 +101,17 @@ def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False
     camera) in slot 1 and ``is_pair`` False. The wrist camera is fixed by a third-person move, so its one image
     fills both view slots.
     """
+    return as_tensors(collate_arrays(samples, include_wrist))
+
+
+def as_tensors(batch: dict[str, Any]) -> dict[str, Any]:
+    """The batch with every numpy array as a tensor over the same memory (``torch.from_numpy``, no copy)."""
+    return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+
+
+def collate_arrays(samples: Sequence[dict[str, Any]], include_wrist: bool = False) -> dict[str, Any]:
+    """:func:`collate_pairs` with numpy arrays where the batch has tensors: the form a batch leaves a DataLoader
+    worker in (see :class:`PairLoader`)."""
     if not samples:
         raise ValueError("collate_pairs needs at least one sample")
     current, future, wrist_current, wrist_future, cameras = [], [], [], [], []
@@ -103,41 +124,41 @@ def collate_pairs(samples: Sequence[dict[str, Any]], include_wrist: bool = False
                               f"{perturbed_cam}")
         cameras.append([nominal_cam, perturbed_cam])
         other = "perturbed" if pair else "nominal"
-        current.append(np.stack([_chw(s["nominal_current"]), _chw(s[f"{other}_current"])]))  # (V, 3, H, W)
-        future.append(np.stack([_chw(s["nominal_future"]), _chw(s[f"{other}_future"])]))
+        current.append((s["nominal_current"], s[f"{other}_current"]))
+        future.append((s["nominal_future"], s[f"{other}_future"]))
         if include_wrist:
             if "wrist_current" not in s:
                 raise SampleError(f"sample {s['key']}: include_wrist=True but the sample has no wrist images; "
                                   "render the shards with the wrist camera or set include_wrist=False")
-            wrist_current.append(np.stack([_chw(s["wrist_current"])] * 2))
-            wrist_future.append(np.stack([_chw(s["wrist_future"])] * 2))
+            wrist_current.append((s["wrist_current"],) * 2)
+            wrist_future.append((s["wrist_future"],) * 2)
 
-    def stack(name: str, arrays: list[np.ndarray]) -> torch.Tensor:
+    def stack(name: str, arrays: list[np.ndarray]) -> np.ndarray:
         shapes = {a.shape for a in arrays}
         if len(shapes) > 1:
             raise SampleError(f"samples {[s['key'] for s in samples]} disagree on the shape of {name}: "
                               f"{sorted(shapes)}; shards rendered with different settings cannot share a batch")
-        return torch.from_numpy(np.stack(arrays))
+        return np.stack(arrays)
 
     batch: dict[str, Any] = {
-        schema.IMAGE_CURRENT: stack("image_current", current),  # uint8 (B, V, 3, H, W)
-        schema.IMAGE_FUTURE: stack("image_future", future),
+        schema.IMAGE_CURRENT: _views("image_current", samples, current),  # uint8 (B, V, 3, H, W)
+        schema.IMAGE_FUTURE: _views("image_future", samples, future),
         schema.PROPRIO: stack("proprio", [s["proprio"] for s in samples]),  # (B, P)
         schema.PROPRIO_FUTURE: stack("proprio_future", [s["proprio_future"] for s in samples]),
         schema.ACTIONS: stack("actions", [s["actions"] for s in samples]),  # (B, K, A)
         schema.VALUE: stack("value", [s["value"] for s in samples]),  # (B, 1)
-        schema.IS_PAIR: torch.tensor([s["meta"]["kind"] == schema.KIND_DEMO for s in samples], dtype=torch.bool),
-        schema.CAMERA: torch.tensor(cameras, dtype=torch.float32),  # (B, V, 5)
+        schema.IS_PAIR: np.array([s["meta"]["kind"] == schema.KIND_DEMO for s in samples], dtype=np.bool_),
+        schema.CAMERA: np.array(cameras, dtype=np.float32),  # (B, V, 5)
         schema.KEY: [s["key"] for s in samples],
         schema.TASK: [s["meta"]["task"] for s in samples],
         schema.LANGUAGE: [s["meta"]["language"] for s in samples],
-        schema.EPISODE: torch.tensor([int(s["meta"]["episode"]) for s in samples], dtype=torch.int64),
-        schema.TIMESTEP: torch.tensor([int(s["meta"]["timestep"]) for s in samples], dtype=torch.int64),
+        schema.EPISODE: np.array([int(s["meta"]["episode"]) for s in samples], dtype=np.int64),
+        schema.TIMESTEP: np.array([int(s["meta"]["timestep"]) for s in samples], dtype=np.int64),
     }
     if include_wrist:
-        batch[schema.WRIST_CURRENT] = stack("wrist_current", wrist_current)
-        batch[schema.WRIST_FUTURE] = stack("wrist_future", wrist_future)
-    batch.update({k: torch.from_numpy(v) for k, v in latent_batch(samples, include_wrist).items()})  # if stored
+        batch[schema.WRIST_CURRENT] = _views("wrist_current", samples, wrist_current)
+        batch[schema.WRIST_FUTURE] = _views("wrist_future", samples, wrist_future)
+    batch.update(latent_batch(samples, include_wrist))  # the stored latents, if the shards have them
     return batch
 
 
@@ -207,6 +228,23 @@ def _nonfinite_samples(path: Path, key: str) -> list[str]:
     return found
 
 
+def _collate_for_transport(samples: Sequence[dict[str, Any]], include_wrist: bool) -> dict[str, Any]:
+    """A collated batch as it should leave this process: numpy arrays inside a DataLoader worker, tensors in the
+    main process. Tensors leave a worker through torch's shared memory, one new segment per tensor, which costs
+    about 10 ms per image tensor on the sandboxed 2-core machines (docs/benchmarks.md); numpy arrays are pickled
+    through the worker's pipe instead, and :class:`PairLoader` turns them into tensors without a copy."""
+    batch = collate_arrays(samples, include_wrist)
+    return batch if get_worker_info() is not None else as_tensors(batch)
+
+
+def _import_before_fork() -> None:
+    """Import what the workers read with (webdataset, the PNG decoder) in the main process, so that fork-started
+    workers inherit it instead of importing it again (spawned workers import it themselves)."""
+    import webdataset.filters  # noqa: F401
+
+    load_decoders()
+
+
 def _worker_slot() -> tuple[int, int]:
     info = get_worker_info()
     return (0, 1) if info is None else (info.id, info.num_workers)
@@ -229,7 +267,38 @@ def _split_quota(total: int, weights: Sequence[int]) -> list[int]:
 # Datasets
 
 
-class PairTrainStream(IterableDataset):
+class _EpochState:
+    """``epoch`` and ``skip_batches`` of a stream, kept in a two-element tensor that :class:`PairLoader` moves to
+    shared memory: its DataLoader workers are persistent, so the copy of the stream in each worker reads the
+    epoch the main process set before the iteration began."""
+
+    _state: torch.Tensor
+
+    def _init_state(self) -> None:
+        self._state = torch.zeros(2, dtype=torch.int64)  # (epoch, skip_batches)
+
+    def share_state(self) -> None:
+        """Move the state to shared memory (before the workers start; fork and spawn alike see it then)."""
+        self._state.share_memory_()
+
+    @property
+    def epoch(self) -> int:
+        return int(self._state[0])
+
+    @epoch.setter
+    def epoch(self, value: int) -> None:
+        self._state[0] = int(value)
+
+    @property
+    def skip_batches(self) -> int:
+        return int(self._state[1])
+
+    @skip_batches.setter
+    def skip_batches(self, value: int) -> None:
+        self._state[1] = int(value)
+
+
+class PairTrainStream(_EpochState, IterableDataset):
     """Training batches of one rank: exactly ``num_batches`` collated batches per epoch (see the module doc).
 
     Args:
@@ -264,8 +333,8 @@ class PairTrainStream(IterableDataset):
         self.batch_size, self.num_batches = batch_size, num_batches
         self.shuffle_buffer, self.seed, self.resample = shuffle_buffer, seed, resample
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
-        self.epoch = 0  # set by PairLoader before each epoch's workers start
-        self.skip_batches = 0  # batches of this epoch already delivered before a resume; set by PairLoader
+        _import_before_fork()
+        self._init_state()  # epoch, and batches of it already delivered before a resume: both set by PairLoader
 
     def __len__(self) -> int:
         return self.num_batches
@@ -350,12 +419,12 @@ class PairTrainStream(IterableDataset):
             next(stream)
         for _ in range(num_batches - num_skip):
             samples = [next(stream) for _ in range(self.batch_size)]
-            batch = collate_pairs(samples, self.include_wrist)
+            batch = _collate_for_transport(samples, self.include_wrist)
             batch[SKIPPED_BATCH_KEY] = policy.take()
             yield batch
 
 
-class PairHeldoutStream(IterableDataset):
+class PairHeldoutStream(_EpochState, IterableDataset):
     """Held-out batches of one rank: every held-out sample once per pass, in index order (see the module doc)."""
 
     def __init__(self, index: ShardIndex, *, rank: int, world_size: int, batch_size: int,
@@ -372,7 +441,8 @@ class PairHeldoutStream(IterableDataset):
         rank_items = [items[i % len(items)] for i in range(num_padded)][rank::world_size]
         self.batches = [rank_items[i:i + batch_size] for i in range(0, len(rank_items), batch_size)]
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
-        self.epoch = 0
+        _import_before_fork()
+        self._init_state()
 
     def __len__(self) -> int:
         return len(self.batches)
@@ -397,7 +467,7 @@ class PairHeldoutStream(IterableDataset):
                 if not samples:
                     raise ShardError(f"every sample of held-out batch {items} is unreadable "
                                      f"(on_corrupt='skip'); {REGENERATE_HINT}")
-                batch = collate_pairs(samples, self.include_wrist)
+                batch = _collate_for_transport(samples, self.include_wrist)
                 batch[SKIPPED_BATCH_KEY] = policy.take()
                 yield batch
                 next_batch += 1
@@ -405,6 +475,18 @@ class PairHeldoutStream(IterableDataset):
 
 # ----------------------------------------------------------------------------------------------------------------
 # Loader and DataModule
+
+
+def _shutdown_workers(iterator: Any) -> None:
+    shutdown = getattr(iterator, "_shutdown_workers", None)
+    if shutdown is not None:
+        shutdown()
+
+
+def _as_is(batch: dict[str, Any]) -> dict[str, Any]:
+    """The DataLoader's per-item ``collate_fn``: batches arrive collated, so nothing to do (module level: it must
+    pickle for spawn-started workers)."""
+    return batch
 
 
 class PairLoader(DataLoader):
@@ -424,8 +506,17 @@ class PairLoader(DataLoader):
     """
 
     def __init__(self, dataset: PairTrainStream | PairHeldoutStream, *, skipped: list[SkippedSample],
-                 epoch_fn: Callable[[], int] | None = None, **kwargs: Any) -> None:
-        super().__init__(dataset, batch_size=None, persistent_workers=False, **kwargs)
+                 epoch_fn: Callable[[], int] | None = None, pin_memory: bool = False, **kwargs: Any) -> None:
+        # Batches come collated (numpy arrays from a worker, see _collate_for_transport) and are made tensors
+        # (and pinned) here in _collect, so the DataLoader itself neither converts nor pins. Workers persist
+        # across epochs (starting them costs more than an epoch of the shipped shards takes to read); each
+        # iteration's epoch reaches them through the stream's shared state.
+        persistent = kwargs.get("num_workers", 0) > 0
+        if persistent:
+            dataset.share_state()
+        super().__init__(dataset, batch_size=None, persistent_workers=persistent, collate_fn=_as_is, **kwargs)
+        self.pin_batches = bool(pin_memory) and torch.cuda.is_available()
+        self._workers_finalizer: weakref.finalize | None = None
         self.skipped = skipped
         self.epoch_fn = epoch_fn
         self._num_iters = 0
@@ -490,19 +581,29 @@ class PairLoader(DataLoader):
         return outer, 0
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        # Workers are not persistent, so each epoch's workers receive the dataset with this epoch in it.
+        # Set before the DataLoader (re)starts its workers' iteration: they read it from the shared state.
         epoch, skip = self._next_epoch()
         self._num_iters += 1
         self.dataset.epoch = epoch
         if isinstance(self.dataset, PairTrainStream):
             self.dataset.skip_batches = skip
         self._num_delivered = skip
-        return self._collect(super().__iter__())
+        batches = super().__iter__()
+        if self._iterator is not None and self._workers_finalizer is None:
+            # The workers outlive the epoch, so they are shut down when this loader goes. torch does that in the
+            # iterator's __del__, which a garbage-collected cycle (a Trainer holding its loaders) may call after
+            # closing the queues' pipes; the shutdown then waits 5 s per worker for a signal that cannot arrive.
+            # A weakref callback runs before any __del__ of the cycle, with the iterator intact.
+            self._workers_finalizer = weakref.finalize(self, _shutdown_workers, self._iterator)
+        return self._collect(batches)
 
     def _collect(self, batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         known = set(self.skipped)
         this_epoch: list[SkippedSample] = []
         for batch in batches:
+            batch = as_tensors(batch)
+            if self.pin_batches:
+                batch = {k: v.pin_memory() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             for record in batch.pop(SKIPPED_BATCH_KEY, []):
                 record = SkippedSample(*record)
                 if record not in known:

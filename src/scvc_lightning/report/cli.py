@@ -1,8 +1,9 @@
-"""``scvc report guard|ghosting|wrong-coordinate``: the shrinkage-guard figures (paper Sec. IV-C, Fig. 4).
+"""``scvc report guard|ghosting|wrong-coordinate|curve``: the shrinkage-guard figures (paper Sec. IV-C, Fig. 4).
 
     guard             held-out covariant guard against step for several runs, with 1/(1+4 lambda) (docs/guard.md)
     ghosting          decoded future-scene predictions of two checkpoints under both views (Fig. 4)
     wrong-coordinate  train method / control / wrong-coordinate briefly and plot their guard
+    curve             closed-loop success against training step from several `scvc eval` runs
 
 Exit status: 0 on success, 1 when a check does not come out as predicted (wrong-coordinate), 2 for bad arguments
 or missing inputs. Each subcommand module owns its parser; this file only dispatches.
@@ -19,6 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ghosting": ("scvc_lightning.report.ghosting", "decoded future scenes of two checkpoints, both views"),
     "wrong-coordinate": ("scvc_lightning.report.wrong_coordinate",
                          "train the three arms briefly and plot their held-out guard"),
+    "curve": ("scvc_lightning.report.curve", "closed-loop success against training step (Wilson intervals)"),
 }
 
 
