@@ -22,7 +22,7 @@ TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "report": ("scvc_lightning.report.cli", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
     "verify": ("scvc_lightning.verify.cli", "runnable checks of the paper's claims"),
     "liberoplus": ("scvc_lightning.sim.liberoplus.cli", "set up the LIBERO-Plus extra (config, assets link)"),
-    "bench": ("scvc_lightning.bench", "performance benchmarks"),
+    "bench": ("scvc_lightning.commands.bench", "performance benchmarks"),
     "experiment": ("scvc_lightning.experiment", "the held-out viewpoint experiment end to end"),
 }
 

@@ -3,16 +3,13 @@ small real pair shards and a small SCVCModule that trains in milliseconds a step
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))  # the shared shard builders of tests/data
+from shard_factory import make_sample  # tests/data, on pytest's pythonpath (pyproject.toml)
 
-from shard_factory import make_sample  # noqa: E402
-
-from scvc_lightning.data.shards import update_index, write_shard_atomic  # noqa: E402
+from scvc_lightning.data.shards import update_index, write_shard_atomic
 
 # 16 x 16 images through a factor-2 space-to-depth codec give 12 x 8 x 8 latent frames.
 DENOISER_ARGS = {"num_frames": 7, "frame_channels": 12, "frame_height": 8, "frame_width": 8, "patch_size": 4,

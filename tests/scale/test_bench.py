@@ -6,13 +6,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from scvc_lightning import bench
+from scvc_lightning.benchmarks import bootstrap, common, step, table
+from scvc_lightning.commands import bench
 
 
 def test_interleaving_alternates_order_and_counts_rounds() -> None:
     calls: list[str] = []
     fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
-    times = bench.interleaved_times(fns, num_rounds=4, num_warmup=1, device=torch.device("cpu"))
+    times = common.interleaved_times(fns, num_rounds=4, num_warmup=1, device=torch.device("cpu"))
     assert calls == ["a", "b"] + ["a", "b", "b", "a", "b", "a", "a", "b"]  # warm-up, then AB BA BA AB
     assert [len(t) for t in times.values()] == [4, 4] and all(x >= 0 for t in times.values() for x in t)
 
@@ -20,7 +21,7 @@ def test_interleaving_alternates_order_and_counts_rounds() -> None:
 def test_paired_ratio_is_the_median_of_round_ratios() -> None:
     # drift doubles both arms from round to round, the ratio within a round stays 1.5; one disturbed round
     # (ratio 15) does not move the median of three.
-    assert bench.paired_ratio([3.0, 6.0, 120.0], [2.0, 4.0, 8.0]) == pytest.approx(1.5)
+    assert common.paired_ratio([3.0, 6.0, 120.0], [2.0, 4.0, 8.0]) == pytest.approx(1.5)
 
 
 def test_profiled_peak_sees_a_known_allocation() -> None:
@@ -33,17 +34,17 @@ def test_profiled_peak_sees_a_known_allocation() -> None:
         y = torch.empty(num_bytes // 4, dtype=torch.uint8)  # smaller, after the free: the peak stays at 64 MiB
         y.fill_(1)
 
-    peak = bench.profiled_peak(run)
+    peak = step.profiled_peak(run)
     assert num_bytes <= peak < num_bytes + 2 ** 20
 
 
 def test_batched_and_sequential_branch_passes_compute_the_same_gradients() -> None:
     """The timed comparison is fair only if both variants do the same work: equal gradients (float tolerance)."""
-    inputs = bench._branch_inputs(torch.device("cpu"), batch_size=2)
+    inputs = step._branch_inputs(torch.device("cpu"), batch_size=2)
     module = inputs[0]
     grads = []
     for batched in (True, False):
-        bench.make_branch_pass(*inputs, batched=batched)()
+        step.make_branch_pass(*inputs, batched=batched)()
         grads.append({n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 10
     for name in grads[0]:
@@ -52,15 +53,15 @@ def test_batched_and_sequential_branch_passes_compute_the_same_gradients() -> No
 
 def test_train_step_is_seeded_like_the_module() -> None:
     """Two fresh modules with the same lambda give the same loss sequence (seeded noise per step index)."""
-    batch = bench.synthetic_batch(batch_size=2)
-    losses = [[bench.make_train_step(*bench.build_module(2.0, torch.device("cpu")), batch)() for _ in range(1)]
+    batch = step.synthetic_batch(batch_size=2)
+    losses = [[step.make_train_step(*step.build_module(2.0, torch.device("cpu")), batch)() for _ in range(1)]
               for _ in range(2)]
     assert losses[0] == losses[1]
 
 
 def test_table_rows_and_bad_skip(capsys) -> None:
-    rows = bench.bench_bootstrap(repeats=1) + [bench.not_measured("render", "no OpenGL")]
-    text = bench.markdown(rows, {"cpu": "2 cores"}, "scvc bench --quick", "Note: shared.")
+    rows = bootstrap.bench_bootstrap(repeats=1) + [common.not_measured("render", "no OpenGL")]
+    text = table.markdown(rows, {"cpu": "2 cores"}, "scvc bench --quick", "Note: shared.")
     assert "| paired task bootstrap, 10,000 resamples x 1,599 tasks | " in text
     assert "| render | not measured: no OpenGL |" in text and "- cpu: 2 cores" in text and "Note: shared." in text
     with pytest.raises(SystemExit):
@@ -71,7 +72,7 @@ def test_table_rows_and_bad_skip(capsys) -> None:
 def test_three_arms_take_every_position_equally_often() -> None:
     calls: list[str] = []
     fns = {k: (lambda k=k: calls.append(k)) for k in "abc"}
-    bench.interleaved_times(fns, num_rounds=6, num_warmup=0, device=torch.device("cpu"))
+    common.interleaved_times(fns, num_rounds=6, num_warmup=0, device=torch.device("cpu"))
     rounds = ["".join(calls[i:i + 3]) for i in range(0, 18, 3)]
     assert rounds == ["abc", "bca", "cab", "cba", "acb", "bac"]
     for position in range(3):
@@ -81,13 +82,13 @@ def test_three_arms_take_every_position_equally_often() -> None:
 def test_cosmos_batched_and_sequential_branch_passes_compute_the_same_gradients() -> None:
     """The Cosmos rows compare equal work: the batched and the sequential passes give equal gradients."""
     pytest.importorskip("diffusers")
-    from scvc_lightning import bench_cosmos
+    from scvc_lightning.benchmarks import cosmos
 
-    module, _ = bench_cosmos.build_cosmos_module(2.0, torch.device("cpu"))
-    batch = bench.synthetic_batch(batch_size=2)
+    module, _ = cosmos.build_cosmos_module(2.0, torch.device("cpu"))
+    batch = step.synthetic_batch(batch_size=2)
     grads = []
     for batched in (True, False):
-        bench_cosmos._branch_pass(module, batch, batched)()
+        cosmos._branch_pass(module, batch, batched)()
         grads.append({n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 10
     for name in grads[0]:
@@ -96,8 +97,20 @@ def test_cosmos_batched_and_sequential_branch_passes_compute_the_same_gradients(
 
 def test_report_keeps_the_sections_after_the_marker(tmp_path) -> None:
     out = tmp_path / "benchmarks.md"
-    bench.write_report(out, "# Benchmarks\nfirst table\n")
+    table.write_report(out, "# Benchmarks\nfirst table\n")
     assert out.read_text() == "# Benchmarks\nfirst table\n"
-    out.write_text(out.read_text() + f"\n{bench.KEPT_MARKER}\n## Where the time goes\nprofile\n")
-    bench.write_report(out, "# Benchmarks\nsecond table\n")
-    assert out.read_text() == f"# Benchmarks\nsecond table\n\n{bench.KEPT_MARKER}\n## Where the time goes\nprofile\n"
+    out.write_text(out.read_text() + f"\n{table.KEPT_MARKER}\n## Where the time goes\nprofile\n")
+    table.write_report(out, "# Benchmarks\nsecond table\n")
+    assert out.read_text() == f"# Benchmarks\nsecond table\n\n{table.KEPT_MARKER}\n## Where the time goes\nprofile\n"
+
+
+def test_the_benchmarks_live_in_the_package_and_nothing_edits_sys_path() -> None:
+    """One benchmarks home: no top-level ``benchmarks/`` to reach, and no module of src/ or tests/ edits sys.path."""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    assert not (repo / "benchmarks").exists()
+    offenders = [str(p.relative_to(repo)) for root in ("src", "tests") for p in (repo / root).rglob("*.py")
+                 if p != Path(__file__).resolve()
+                 and any(f"sys.path.{verb}(" in p.read_text() for verb in ("insert", "append", "extend"))]
+    assert offenders == []

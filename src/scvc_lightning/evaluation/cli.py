@@ -84,7 +84,8 @@ class EvalConfig:
     workers: evaluation processes; threads_per_worker: torch threads in each.
     batch_size: episodes each worker runs in lock-step, one env each, with one batched sampler call per replanning
         step; 1 runs them one at a time. Default 8: on 2 CPU cores the sampler's cost per chunk and row stops
-        falling from about 4 rows on (``benchmarks/eval_profile.py``), and 8 leaves room for episodes that end early.
+        falling from about 4 rows on (``python -m scvc_lightning.benchmarks.eval_profile``), and 8 leaves room for
+        episodes that end early.
         A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
     videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
     """

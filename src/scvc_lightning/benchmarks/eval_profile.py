@@ -1,6 +1,6 @@
 """Where an evaluation episode's time goes: sampler, env steps and observations, one at a time and in lock-step.
 
-Usage: ``python benchmarks/eval_profile.py [--ckpt PATH] [--episodes 8] [--max-steps 40] [--batch-size 8]``.
+Usage: ``python -m scvc_lightning.benchmarks.eval_profile [--ckpt PATH] [--episodes 8] [--max-steps 40] [--batch-size 8]``.
 Without ``--ckpt`` it trains the config-size model for one step on the shipped shards (as ``scvc bench`` does).
 Runs the same Lift episodes (nominal camera, untrained policy: every episode runs to the limit) in this process,
 first one at a time (``run_episode``) and then in lock-step batches (``run_episodes``), after a warm-up that builds
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = args.ckpt
         if ckpt is None:
-            from scvc_lightning.bench import _eval_checkpoint
+            from scvc_lightning.benchmarks.evaluation import _eval_checkpoint
 
             ckpt = _eval_checkpoint(Path(tmp), args.shards)
         policy = SCVCPolicy.from_checkpoint(ckpt)

@@ -19,7 +19,8 @@ TASKS = ["put_the_bowl_on_top_of_the_cabinet_view_0_0_100_10_6_initstate_0",
 
 
 def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list:
-    from scvc_lightning.bench import Row, _eval_checkpoint, not_measured
+    from scvc_lightning.benchmarks.common import Row, not_measured
+    from scvc_lightning.benchmarks.evaluation import _eval_checkpoint
 
     figure = "LIBERO-Plus evaluation episodes/min"
     try:

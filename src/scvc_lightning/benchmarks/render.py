@@ -1,6 +1,6 @@
 """Pair-rendering throughput against the raw MuJoCo render rate of the same scene, measured in the same run.
 
-    python benchmarks/render_bench.py [--processes N] [--pairs 60] [--frames 200] [--image-size 64]
+    python -m scvc_lightning.benchmarks.render [--processes N] [--pairs 60] [--frames 200] [--image-size 64]
 
 A pair costs 4 agentview renders (nominal and perturbed camera, at t and t+K), so the render-bound pair rate is
 (raw frames/s) / 4. For 1 process and for N processes (each with its own env and GL context, started with spawn,
@@ -15,6 +15,8 @@ import argparse
 import multiprocessing as mp
 import os
 import time
+
+from scvc_lightning.benchmarks.common import Row, not_measured
 
 
 def _setup(image_size: int):
@@ -89,6 +91,26 @@ def measure(num_processes: int, image_size: int, num_frames: int, num_pairs: int
 
     raw = 0.5 * (rate(0, num_frames // 2) + rate(2, num_frames // 2))
     return raw, rate(1, num_pairs)
+
+
+def bench_render(num_processes: int, quick: bool) -> list[Row]:
+    figure = "pair rendering pairs/s / raw render bound"
+    try:
+        from scvc_lightning.sim.backend import ensure_gl_default
+
+        ensure_gl_default()
+    except Exception as exc:  # robosuite / MuJoCo / OpenGL missing: the row says why
+        return [not_measured(figure, f"{type(exc).__name__}: {exc}".splitlines()[0][:200])]
+    rows = []
+    for n in sorted({1, num_processes}):
+        try:
+            raw, pairs = measure(n, 64, 60 if quick else 200, 15 if quick else 60)
+        except Exception as exc:
+            return rows + [not_measured(f"{figure}, {n} process(es)", f"{type(exc).__name__}: {exc}"[:200])]
+        rows.append(Row(f"{figure}, {n} process(es)", f"{pairs:.1f} pairs/s", f"{raw / 4:.1f} pairs/s",
+                        f"{pairs / (raw / 4):.2f}", ">= 0.8",
+                        f"Lift 64x64, 4 renders per pair, raw {raw:.0f} frames/s under the same load"))
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:

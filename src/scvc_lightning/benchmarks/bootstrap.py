@@ -1,8 +1,11 @@
 """Time the paired task bootstrap at full LIBERO-Plus size: 10,000 resamples over 1,599 camera tasks.
 
-Usage: ``python benchmarks/bootstrap_bench.py [--tasks 1599] [--resamples 10000] [--repeats 5]``. Prints the best
-and median wall time of ``--repeats`` runs (goal: well under a second) and the interval, so a change to the
-resampling that alters results is visible too.
+The bootstrap row of ``scvc bench`` (:func:`bench_bootstrap`), and alone:
+
+    python -m scvc_lightning.benchmarks.bootstrap [--tasks 1599] [--resamples 10000] [--repeats 5]
+
+Prints the best and median wall time of ``--repeats`` runs (goal: well under a second) and the interval, so a
+change to the resampling that alters results is visible too.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import time
 
 import numpy as np
 
+from scvc_lightning.benchmarks.common import Row, _ms
 from scvc_lightning.stats import paired_task_bootstrap
 
 
@@ -26,8 +30,22 @@ def synthetic_task_rates(num_tasks: int, num_trials: int = 10, seed: int = 0) ->
     return control, method
 
 
+def bench_bootstrap(repeats: int) -> list[Row]:
+    figure = "paired task bootstrap, 10,000 resamples x 1,599 tasks"
+    control, method = synthetic_task_rates(1_599)
+    paired_task_bootstrap(control, method, num_resamples=100)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        paired_task_bootstrap(control, method, num_resamples=10_000, seed=0)
+        times.append(time.perf_counter() - start)
+    return [Row(figure, _ms(min(times)), note=f"best of {repeats}, median {_ms(statistics.median(times))}",
+                goal="well under 1 s")]
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bootstrap_bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m scvc_lightning.benchmarks.bootstrap",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=1_599, help="tasks per arm (default: the official 1,599)")
     parser.add_argument("--resamples", type=int, default=10_000, help="bootstrap resamples (default 10,000)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported (default 5)")

@@ -1,6 +1,6 @@
 """The Cosmos rows of ``scvc bench``: the tiny Cosmos-Predict2 denoiser (configs/cosmos/tiny.yaml) in training.
 
-Measured in the same run and the same way as the reference rows of :mod:`scvc_lightning.bench`: a synthetic batch
+Measured in the same run and the same way as the reference rows of :mod:`scvc_lightning.benchmarks.step`: a synthetic batch
 of the shipped shards' shapes (every row a pair, 64 x 64 images through the space-to-depth codec, 192 x 8 x 8
 latent frames), forward + backward + AdamW, the arms interleaved in rotating order, ratios as medians of per-round
 ratios. Rows: step time of the method (lambda 2) over the control (lambda 0) with an A/A noise floor (goal <= 1.03),
@@ -20,7 +20,7 @@ import torch
 
 def build_cosmos_module(lambda_cv: float, device: torch.device):
     """SCVCModule with the tiny random Cosmos denoiser of configs/cosmos/tiny.yaml, no ramp, AdamW."""
-    from scvc_lightning.bench import default_stats
+    from scvc_lightning.benchmarks.step import default_stats
     from scvc_lightning.denoisers import CosmosPredict2Denoiser
     from scvc_lightning.module import SCVCModule
 
@@ -33,7 +33,7 @@ def build_cosmos_module(lambda_cv: float, device: torch.device):
 
 
 def _peak(run: Callable[[], Any], device: torch.device) -> float:
-    from scvc_lightning.bench import profiled_peak
+    from scvc_lightning.benchmarks.step import profiled_peak
 
     run()  # warm-up
     if device.type == "cuda":
@@ -49,7 +49,7 @@ def _peak(run: Callable[[], Any], device: torch.device) -> float:
 
 def _branch_pass(module, batch: dict[str, Any], batched: bool) -> Callable[[], None]:
     """Forward + backward of both branches of every pair, in one call of 2B rows or two calls of B rows."""
-    from scvc_lightning.bench import make_branch_pass
+    from scvc_lightning.benchmarks.step import make_branch_pass
 
     device = module.device
     b = batch["actions"].shape[0]
@@ -68,8 +68,9 @@ def _branch_pass(module, batch: dict[str, Any], batched: bool) -> Callable[[], N
 
 
 def bench_cosmos(device: torch.device, batch_size: int, num_rounds: int) -> list:
-    from scvc_lightning.bench import (GOAL_STEP_RATIO, Row, _mib, _ms, _to, interleaved_times, make_train_step,
-                                      not_measured, paired_ratio, synthetic_batch)
+    from scvc_lightning.benchmarks.common import (GOAL_STEP_RATIO, Row, _mib, _ms, _to, interleaved_times,
+                                                  not_measured, paired_ratio)
+    from scvc_lightning.benchmarks.step import make_train_step, synthetic_batch
 
     figure = "tiny Cosmos-Predict2 denoiser"
     try:

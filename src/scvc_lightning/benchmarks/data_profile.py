@@ -1,6 +1,6 @@
 """Where a sample's time goes in PairDataModule: each stage with the reference reader and with the fast path.
 
-Usage: ``python benchmarks/data_profile.py [--shards shards] [--repeats 3]``. Runs every stage over all training
+Usage: ``python -m scvc_lightning.benchmarks.data_profile [--shards shards] [--repeats 3]``. Runs every stage over all training
 samples of the shards in this process (best of ``--repeats``) and prints microseconds per sample, for the readers
 of scvc_lightning before issue 14 (webdataset's tarfile reader, Pillow, ``np.load``, three-copy collation, torch
 tensors out of a worker) and the ones it has now (plain-ustar reader, OpenCV, cached ``.npy`` headers, one-copy

@@ -1,7 +1,11 @@
 """Samples/s of PairDataModule (verify, decode, shuffle, collate) against raw tar reading of the same shards.
 
-Usage: ``python benchmarks/data_bench.py [--shards DIR] [--num-shards 4] [--samples-per-shard 256]
-[--image-size 128] [--batch-size 16] [--num-workers 2] [--repeats 3]``. Without ``--shards`` it writes synthetic
+The data rows of ``scvc bench`` (:func:`bench_data`), and alone:
+
+    python -m scvc_lightning.benchmarks.data [--shards DIR] [--num-shards 4] [--samples-per-shard 256] \
+        [--image-size 128] [--batch-size 16] [--num-workers 2] [--repeats 3]
+
+Without ``--shards`` it writes synthetic
 pair shards (smooth images with noise, so the PNGs compress like renders rather than like white noise) into a
 temporary directory. Prints the best of ``--repeats`` epochs for both readers and their ratio; the raw reader
 only walks the tar and touches every member's bytes, so the ratio is the price of decoding and verification.
@@ -17,9 +21,11 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
+from scvc_lightning.benchmarks.common import GOAL_DATA_OVER_CONSUMPTION, GOAL_DATA_OVER_RAW, Row
 from scvc_lightning.data import schema
 from scvc_lightning.data.datamodule import PairDataModule
 from scvc_lightning.data.samples import encode_sample
@@ -101,8 +107,48 @@ def best_rate(run, repeats: int) -> tuple[float, int]:
     return best, count
 
 
+def _best_rate(run: Callable[[], int], repeats: int) -> float:
+    best = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        count = run()
+        best = max(best, count / (time.perf_counter() - start))
+    return best
+
+
+def bench_data(shards: Path | None, batch_size: int, num_workers: int, repeats: int,
+               method_step_s: float | None) -> list[Row]:
+    figure = "PairDataModule samples/s"
+    with tempfile.TemporaryDirectory() as tmp:
+        source = "shipped shards"
+        if shards is None or not (shards / "index.json").is_file():
+            shards = Path(tmp) / "shards"
+            write_synthetic_shards(shards, 4, 128, 64)
+            source = "synthetic 64x64 shards"
+        raw = _best_rate(lambda: raw_tar_epoch(shards), repeats + 1)
+        dm = PairDataModule(str(shards), batch_size=batch_size, num_workers=num_workers)
+        dm.setup("fit")
+        loader = dm.train_dataloader()
+        first = _best_rate(lambda: datamodule_epoch(loader), 1)  # starts the (persistent) workers
+        rate = _best_rate(lambda: datamodule_epoch(loader), repeats + 1)
+        num = dm.index.num_samples("train")
+    raw_ok = rate / raw >= GOAL_DATA_OVER_RAW
+    rows = [Row(f"{figure} / raw tar reading", f"{rate:.0f} samples/s", f"{raw:.0f} samples/s", f"{rate / raw:.3f}",
+                f">= {GOAL_DATA_OVER_RAW}", f"{source} ({num} train samples), batch {batch_size}, {num_workers} "
+                f"workers, best of {repeats + 1} epochs after the first ({first:.0f} samples/s with the workers' "
+                "start); raw = one process's tarfile walk touching every member" + ("" if raw_ok else "; GOAL MISSED"))]
+    if method_step_s is not None:
+        consumption = batch_size / method_step_s
+        ok = rate / consumption >= GOAL_DATA_OVER_CONSUMPTION
+        rows.append(Row(f"{figure} / training consumption", f"{rate:.0f} samples/s", f"{consumption:.0f} samples/s",
+                        f"{rate / consumption:.1f}", f">= {GOAL_DATA_OVER_CONSUMPTION:g}",
+                        "consumption = batch / method step time (row 1)" + ("" if ok else "; GOAL MISSED")))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="data_bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m scvc_lightning.benchmarks.data",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--shards", type=Path, default=None, help="existing shard dir (default: synthetic shards)")
     parser.add_argument("--num-shards", type=int, default=4)
     parser.add_argument("--samples-per-shard", type=int, default=256)

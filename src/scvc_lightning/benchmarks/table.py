@@ -1,0 +1,96 @@
+"""``scvc bench``'s run of every row (:func:`run`) and its markdown table (:func:`markdown`, :func:`write_report`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from scvc_lightning.benchmarks.bootstrap import bench_bootstrap
+from scvc_lightning.benchmarks.common import Row, machine_facts, not_measured
+from scvc_lightning.benchmarks.data import bench_data
+from scvc_lightning.benchmarks.evaluation import bench_eval
+from scvc_lightning.benchmarks.render import bench_render
+from scvc_lightning.benchmarks.step import LARGER_DENOISER, bench_bf16, bench_branches, bench_train_step
+
+SKIP_NAMES = ("data", "render", "eval", "large", "liberoplus", "cosmos")  # the rows `scvc bench --skip` leaves out
+
+
+def markdown(rows: list[Row], facts: dict[str, str], command: str, shared_note: str | None) -> str:
+    lines = ["| figure | measured | compared with | ratio | goal | how |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.figure} | {r.measured} | {r.reference} | {r.ratio} | {r.goal} | {r.note} |")
+    head = ["# Benchmarks", "",
+            "Written by `scvc bench` (`python -m scvc_lightning.benchmarks`); every figure below was measured in one "
+            "run on the machine described here. Rerun the command to regenerate this file; `--quick` takes about 2 to 3 minutes on 2 cores. "
+            "What each row measures is in the docstring of `scvc_lightning.benchmarks`.", "",
+            f"Command: `{command}`", ""] + [f"- {k}: {v}" for k, v in facts.items()]
+    if shared_note:
+        head += ["", shared_note]
+    return "\n".join(head + [""] + lines + ["", READING_NOTES]) + "\n"
+
+
+READING_NOTES = """## Reading the table
+
+- The A/A figure in each step row is the ratio of two identical control arms timed the same way: the noise
+  floor of the step-time ratio on this machine at this load. A method/control ratio within it is a tie.
+- The batched two-branch pass and the two sequential passes compute the same gradients (tested in
+  `tests/scale/test_bench.py`); the memory row is the allocator high-water mark of one forward + backward, so
+  the batched pass's larger single-op transients show there while the saved activations are the same.
+- The data rows are measured after the epoch that starts the loader's persistent workers (the first epoch's
+  rate is in the note). The raw reader is one process; PairDataModule runs two workers and the main process, so
+  on a machine whose other processes leave one core free the ratio falls to about the ratio of CPU per sample
+  (`python -m scvc_lightning.benchmarks.data` prints both).
+- Evaluation: the same episodes in lock-step batches and one at a time. The 1-worker row is the steady state of
+  a long evaluation (policy and envs built beforehand); the N-worker row includes every spawned worker's start-up,
+  which dominates short runs. Batching shortens only the sampler's share of an episode ("Where the time goes").
+- Rows marked `not measured` say why (no CUDA device, no OpenGL backend, an optional extra not installed)."""
+
+
+# What follows this line in the --out file is kept when the table above it is rewritten: profiles measured by
+# other commands (scvc_lightning.benchmarks.data_profile and .eval_profile), each section naming its command.
+KEPT_MARKER = "<!-- kept by scvc bench --out: the sections below name the commands that measured them -->"
+
+
+def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str] = frozenset(),
+        device: str | None = None) -> tuple[list[Row], dict[str, str]]:
+    """Measure every row; returns the rows and the machine facts (load average taken before anything runs)."""
+    facts = machine_facts()
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    batch_size = 16
+    rounds = 12 if quick else 30  # multiples of 6: every arm order equally often
+    num_procs = max(2, os.cpu_count() or 1)
+    rows: list[Row] = []
+    step_rows, method_step = bench_train_step(dev, batch_size, rounds)
+    rows += step_rows
+    rows += bench_branches(dev, batch_size, max(6, rounds // 2))
+    if "large" not in skip:
+        large_rounds = 6 if quick else 12
+        rows += bench_train_step(dev, batch_size, large_rounds, LARGER_DENOISER)[0]
+        rows += bench_branches(dev, batch_size, large_rounds, LARGER_DENOISER, with_memory=False)
+    if "cosmos" not in skip:
+        from scvc_lightning.benchmarks.cosmos import bench_cosmos
+
+        rows += bench_cosmos(dev, batch_size, rounds)
+    if dev.type == "cuda":
+        rows += bench_bf16(dev, batch_size, rounds)
+    if "data" not in skip:
+        rows += bench_data(shards, batch_size, num_workers=2, repeats=1 if quick else 3, method_step_s=method_step)
+    rows += (bench_render(num_procs, quick) if "render" not in skip
+             else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
+    rows += (bench_eval(num_procs, quick, shards) if "eval" not in skip
+             else [not_measured("closed-loop evaluation episodes/min", "skipped with --skip eval")])
+    if "liberoplus" not in skip:
+        from scvc_lightning.benchmarks.liberoplus import bench_liberoplus
+
+        rows += bench_liberoplus(num_procs, quick, shards)
+    rows += bench_bootstrap(3 if quick else 5)
+    return rows, facts
+
+
+def write_report(path: Path, text: str) -> None:
+    """Write the table to ``path``, keeping whatever an existing file has after :data:`KEPT_MARKER`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    kept = path.read_text().partition(KEPT_MARKER)[2] if path.is_file() else ""
+    path.write_text(text + (f"\n{KEPT_MARKER}{kept}" if kept else ""))
