@@ -1,7 +1,9 @@
 # SCVC, the method arm (paper Eq. (1)): consistency on the invariant frames only, lambda 2.0 ramped over 2% of
 # steps, one shared (sigma, n) per pair, matched same-state pairs. Trains the reference denoiser on the shipped
 # shards on CPU in a few minutes:  scvc fit --config configs/method.yaml
-# The other arms (control, wrong_coordinate, independent_noise, derangement) differ only in the `# arm` lines.
+# The other arms are overlays that change only `# arm` lines (the run name follows them), e.g.
+#   scvc fit --config configs/method.yaml --config configs/arms/control.yaml
+# with control, wrong_coordinate, independent_noise or derangement (configs/arms/).
 seed_everything: 0
 trainer:
   accelerator: auto

@@ -12,8 +12,22 @@ import yaml
 from scvc_lightning.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-ARM_CONFIGS = ["method", "control", "wrong_coordinate", "independent_noise", "derangement"]
-ARM_KEYS = {"lambda_cv", "ramp_fraction", "frames", "noise", "pairing"}
+METHOD = REPO / "configs" / "method.yaml"
+OVERLAYS = ["control", "wrong_coordinate", "independent_noise", "derangement"]  # configs/arms/<name>.yaml
+ARM_KEYS = {"lambda_cv", "ramp_fraction", "frames", "noise", "pairing"}  # the `# arm` lines of method.yaml
+
+
+def arm_configs(name: str) -> list[Path]:
+    """The --config files of an arm: method.yaml, then the arm's overlay."""
+    return [METHOD] + ([] if name == "method" else [REPO / "configs" / "arms" / f"{name}.yaml"])
+
+
+def arm_model(name: str) -> dict:
+    """The arm's ``model`` section: method.yaml's with the overlay's keys on top."""
+    model: dict = {}
+    for config in arm_configs(name):
+        model.update(yaml.safe_load(config.read_text()).get("model", {}))
+    return model
 
 
 def overrides(tmp_path: Path, max_steps: int = 2, every: int = 1) -> list[str]:
@@ -50,20 +64,33 @@ def flatten(d, prefix=""):
     return out
 
 
-@pytest.mark.parametrize("name", ARM_CONFIGS[1:])
-def test_arm_configs_differ_from_method_only_in_arm_lines(name):
-    method = flatten(yaml.safe_load((REPO / "configs" / "method.yaml").read_text()))
-    other = flatten(yaml.safe_load((REPO / "configs" / f"{name}.yaml").read_text()))
-    assert method.keys() == other.keys()
-    differing = {k for k in method if method[k] != other[k]}
-    assert differing and {k.split(".")[-1] for k in differing} <= ARM_KEYS
-    assert all(k.startswith("model.") for k in differing)
+@pytest.mark.parametrize("name", OVERLAYS)
+def test_arm_overlays_change_only_arm_lines_of_the_method(name):
+    method = flatten(yaml.safe_load(METHOD.read_text()))
+    overlay = flatten(yaml.safe_load((REPO / "configs" / "arms" / f"{name}.yaml").read_text()))
+    assert overlay and set(overlay) <= {f"model.{k}" for k in ARM_KEYS}
+    assert all(overlay[k] != method[k] for k in overlay)  # each key it states is a change
+    arm_lines = {line.split(":")[0].strip() for line in METHOD.read_text().splitlines() if line.endswith("# arm")}
+    assert arm_lines == ARM_KEYS
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ARM_CONFIGS)
+@pytest.mark.parametrize("name", ["method", *OVERLAYS])
+def test_the_run_name_follows_the_overlay(name, tmp_path):
+    from scvc_lightning.cli import lightning_cli
+
+    args = [a for c in arm_configs(name) for a in ("--config", str(c))]
+    cli = lightning_cli([*args, "--trainer.default_root_dir", str(tmp_path), "--data.shards", str(REPO / "shards")],
+                        run=False)
+    merged = arm_model(name)
+    expected = f"{merged['frames']}-{merged['noise']}-{merged['pairing']}-lambda{merged['lambda_cv']}"
+    assert [logger.name for logger in cli.trainer.loggers] == [expected, expected]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["method", *OVERLAYS])
 def test_fit_a_few_steps_from_every_shipped_config(name, tmp_path):
-    main(["fit", "--config", str(REPO / "configs" / f"{name}.yaml"), *overrides(tmp_path)])
+    main(["fit", *[a for c in arm_configs(name) for a in ("--config", str(c))], *overrides(tmp_path)])
     rows = read_metrics(tmp_path)
     logged = {k for row in rows for k, v in row.items() if v != ""}
     for key in ("train/loss", "train/loss_supervised", "train/loss_consistency", "train/lambda_cv",
@@ -72,7 +99,7 @@ def test_fit_a_few_steps_from_every_shipped_config(name, tmp_path):
     losses = [float(r["train/loss"]) for r in rows if r.get("train/loss")]
     assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
     lam = [float(r["train/lambda_cv"]) for r in rows if r.get("train/lambda_cv")]
-    expected = yaml.safe_load((REPO / "configs" / f"{name}.yaml").read_text())["model"]["lambda_cv"]
+    expected = arm_model(name)["lambda_cv"]
     # ramp over 2% of 2 steps is shorter than one step: step 0 has lambda 0, step 1 the full value
     assert lam == [0.0, expected]
     assert (tmp_path / "ckpt" / "last.ckpt").exists()

@@ -31,8 +31,10 @@ def _variant(tmp_path: Path, edit: dict, name: str = "variant.yaml") -> Path:
     data["render"]["base"] = absolute(data["render"]["base"])
     data["render"]["settings"]["cameras"]["carve"] = absolute(data["render"]["settings"]["cameras"]["carve"])
     data["eval"]["base"] = absolute(data["eval"]["base"])
+    data["train"]["base"] = absolute(data["train"]["base"])
     for key in ("reference", "control", "method"):
-        data["train"][key] = absolute(data["train"][key])
+        if data["train"][key] is not None:
+            data["train"][key] = absolute(data["train"][key])
     path = tmp_path / name
     path.write_text(yaml.safe_dump(deep_merge(data, edit)))
     return path
@@ -71,9 +73,28 @@ def test_bad_configs_are_refused_with_the_key(tmp_path, edit, message):
 
 
 def test_arms_that_differ_beyond_lambda_are_refused(tmp_path):
-    wrong = REPO / "configs" / "wrong_coordinate.yaml"
-    with pytest.raises(ExperimentError, match="differ in model.lambda_cv only"):
+    wrong = REPO / "configs" / "arms" / "wrong_coordinate.yaml"
+    with pytest.raises(ExperimentError, match=r"differ in model.lambda_cv only, but differ in \['model.frames', "
+                                              r"'model.lambda_cv'\]"):
         load_experiment(_variant(tmp_path, {"train": {"method": str(wrong)}}), str(OFFICIAL_TASKS))
+    swapped = {"train": {"control": None, "method": str(REPO / "configs" / "arms" / "control.yaml")}}
+    with pytest.raises(ExperimentError, match="needs model.lambda_cv 0"):
+        load_experiment(_variant(tmp_path, swapped), str(OFFICIAL_TASKS))
+
+
+def test_each_fit_is_the_base_then_its_overlays(tmp_path):
+    config = load_experiment(SMOKE, str(OFFICIAL_TASKS))
+    method, control = REPO / "configs" / "method.yaml", REPO / "configs" / "arms" / "control.yaml"
+    assert experiment.fit_configs(config.train, "method") == [str(method)]
+    assert experiment.fit_configs(config.train, "control") == [str(method), str(control)]
+    assert experiment.fit_configs(config.train, "reference") == [str(method), str(control)]
+    settings = experiment.fit_settings(config, "control", "shards", "0", None)
+    assert settings["configs"] == [str(method), str(control)] and len(settings["configs_sha256"]) == 2
+    listed = load_experiment(_variant(tmp_path, {"train": {"method": [], "control": [str(control)]}}),
+                             str(OFFICIAL_TASKS))
+    assert listed.train["method"] == [] and listed.train["control"] == [str(control)]
+    with pytest.raises(ExperimentError, match="train.method must be an overlay path"):
+        load_experiment(_variant(tmp_path, {"train": {"method": 3}}), str(OFFICIAL_TASKS))
 
 
 def test_official_buckets_without_the_task_list_are_refused_before_training(tmp_path):
@@ -202,3 +223,31 @@ def test_an_adopted_reference_must_be_single_view(tmp_path):
         else:
             with pytest.raises(ExperimentError, match="not a single-view reference"):
                 body(tmp_path)
+
+
+def test_a_fit_keeps_the_configs_callbacks_with_the_experiment_settings(tmp_path, monkeypatch):
+    """The arms' callbacks: method.yaml's four, with the experiment's EMA decay, checkpoint directory and interval
+    and guard batch cap; the guard keeps the config's sigma grid (so its dashboard matches plain `scvc fit`)."""
+    from scvc_lightning import fitting
+
+    config = load_experiment(SMOKE, str(OFFICIAL_TASKS))
+    settings = experiment.fit_settings(config, "control", "shards", "0", ("ref.ckpt", "0"))
+    launched = {}
+    monkeypatch.setattr(fitting, "launch_fit", lambda configs, **kwargs: launched.update(configs=configs, **kwargs))
+    with pytest.raises(ExperimentError, match="wrote no"):
+        experiment._fit(settings)(tmp_path / "control")
+    argv = fitting.fit_argv(launched["configs"], overlay=launched["overlay"], callback_args=launched["callback_args"],
+                            overlay_path=launched["overlay_path"])
+    assert argv[:5] == ["fit", "--config", settings["configs"][0], "--config", settings["configs"][1]]
+    overlay = yaml.safe_load(Path(argv[6]).read_text())
+    sigmas = [0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0]  # configs/method.yaml's grid
+    assert overlay["trainer"]["callbacks"] == [
+        {"class_path": "scvc_lightning.callbacks.WarmupEMA", "init_args": {"decay": 0.9}},
+        {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+         "init_args": {"save_last": True, "every_n_train_steps": 2, "save_top_k": -1,
+                       "dirpath": str(tmp_path / "control" / "checkpoints")}},
+        {"class_path": "lightning.pytorch.callbacks.LearningRateMonitor", "init_args": {"logging_interval": "step"}},
+        {"class_path": "scvc_lightning.callbacks.CovariantGuard", "init_args": {"sigmas": sigmas, "max_batches": None}},
+    ]
+    assert overlay["model"] == {"single_view": False, "noise_seed": 0, "init_weights": "ref.ckpt"}
+    assert overlay["trainer"]["max_steps"] == 4 and launched["ckpt_path"] is None

@@ -20,9 +20,10 @@ render:
     cameras: {carve: ../protocol/carve.yaml}
 
 train:
-  reference: ../control.yaml    # run with model.single_view true: nominal view only
-  control: ../control.yaml
-  method: ../method.yaml
+  base: ../method.yaml          # every fit: scvc fit --config base [--config overlay ...]
+  reference: ../arms/control.yaml  # overlay on base; run with model.single_view true: nominal view only
+  control: ../arms/control.yaml
+  method: null                  # the base alone
   reference_steps: 200
   arm_steps: 200                # the same budget for both arms
   batch_size: 16

@@ -1,9 +1,11 @@
 """The ``scvc`` command.
 
 ``scvc fit|validate|test|predict`` is Lightning's own ``LightningCLI`` over :class:`SCVCModule` and
-:class:`PairDataModule` (omegaconf parser mode, so configs can interpolate). Every other subcommand lives in the
-module that owns its concept and exposes ``main(argv: list[str] | None) -> int``; this file only dispatches, and
-imports each lazily so that ``scvc protocol buckets`` never imports robosuite or Lightning.
+:class:`PairDataModule` in ``omegaconf+`` parser mode: configs can interpolate, and the interpolations resolve
+after every ``--config`` and dotted argument is merged, so the run name that ``configs/method.yaml`` builds from
+``${model.lambda_cv}`` follows an arm overlay such as ``configs/arms/control.yaml``. Every other subcommand lives
+in the module that owns its concept and exposes ``main(argv: list[str] | None) -> int``; this file only
+dispatches, and imports each lazily so that ``scvc protocol buckets`` never imports robosuite or Lightning.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ def lightning_cli(args: list[str] | None = None, run: bool = True):
         PairDataModule,
         args=args,
         run=run,
-        parser_kwargs={"parser_mode": "omegaconf"},
+        parser_kwargs={"parser_mode": "omegaconf+"},
         save_config_kwargs={"overwrite": True},
         seed_everything_default=0,
     )

@@ -13,7 +13,8 @@ One command wires the existing tools, one stage each, in this order:
                 ``docs/results.md``, trained on the same shards), recording its hash.
 ``control``     ``scvc fit`` of ``lambda_cv = 0`` from the reference's weights on the identical manifest.
 ``method``      ``scvc fit`` of ``lambda_cv = 2`` from the same weights: seed, data, budget and noise schedule
-                as the control; the two arm configs are checked to differ in ``model.lambda_cv`` only.
+                as the control; the two arms (``train.base`` + each arm's overlay) are checked to differ in
+                ``model.lambda_cv`` only.
 ``eval_control``  ``scvc eval`` of the control's final checkpoint on ``nominal`` + every carve bucket.
 ``eval_method``   the same for the method, with the identical cells and seeds (paired).
 ``compare``     ``scvc compare``: the paired task bootstrap per bucket (table, forest plot).
@@ -73,10 +74,13 @@ class ExperimentConfig:
     """A resolved experiment YAML (``configs/experiment/heldout.yaml`` documents every key).
 
     render: ``base`` render YAML, ``settings`` deep-merged into it, ``workers``.
-    train: the three fit configs (``reference``, ``control``, ``method``), ``reference_steps`` and ``arm_steps``
-        (the arms share one budget), ``batch_size``, ``val_every`` (validation + guard interval in steps),
-        ``checkpoint_every`` (must divide both step counts, so the final step is checkpointed),
-        ``limit_val_batches``, ``ema_decay``, ``num_workers`` (DataLoader workers).
+    train: ``base``, the fit config every fit starts from, and the three fits' overlays on it (``reference``,
+        ``control``, ``method``: a path, a list of paths, or null for the base alone; every fit goes through
+        :func:`scvc_lightning.fitting.launch_fit`, and the base's callbacks must include the four that
+        ``configs/method.yaml`` has), ``reference_steps`` and ``arm_steps`` (the arms share one budget),
+        ``batch_size``, ``val_every`` (validation + guard interval in steps), ``checkpoint_every`` (must divide
+        both step counts, so the final step is checkpointed), ``limit_val_batches``, ``ema_decay``,
+        ``num_workers`` (DataLoader workers).
     eval: ``base`` eval YAML and ``settings`` overriding its keys; ``buckets: all`` means ``nominal`` plus every
         bucket of the render's carve spec.
     compare: ``resamples``, ``seed`` of the paired task bootstrap.
@@ -99,7 +103,9 @@ class ExperimentConfig:
 _TOP_KEYS = {"seed", "official_tasks", "render", "train", "eval", "compare"}
 _TRAIN_DEFAULTS: dict[str, Any] = {"batch_size": 16, "limit_val_batches": None, "ema_decay": 0.995,
                                    "num_workers": 0, "guard_max_batches": None, "reference_init": None}
-_TRAIN_REQUIRED = ("reference", "control", "method", "reference_steps", "arm_steps", "val_every", "checkpoint_every")
+_TRAIN_REQUIRED = ("base", "reference", "control", "method", "reference_steps", "arm_steps", "val_every",
+                   "checkpoint_every")
+FITS = ("reference", *ARMS)
 
 
 def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
@@ -140,14 +146,27 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _check_arms_differ_in_lambda_only(control: str, method: str) -> None:
+def fit_configs(train: Mapping[str, Any], fit: str) -> list[str]:
+    """The ``--config`` files of one fit, in order: ``train.base``, then the fit's overlays."""
+    return [train["base"], *train[fit]]
+
+
+def _merged_fit_config(configs: list[str]) -> dict[str, Any]:
+    merged: dict[str, Any] = {}
+    for config in configs:
+        merged = deep_merge(merged, yaml.safe_load(Path(config).read_text()) or {})
+    return merged
+
+
+def _check_arms_differ_in_lambda_only(train: Mapping[str, Any]) -> None:
     """Paper Sec. V-C: the arms share data, initialisation, budget and noise schedule; only lambda_CV differs."""
-    c = _flatten(yaml.safe_load(Path(control).read_text()) or {})
-    m = _flatten(yaml.safe_load(Path(method).read_text()) or {})
+    c = _flatten(_merged_fit_config(fit_configs(train, "control")))
+    m = _flatten(_merged_fit_config(fit_configs(train, "method")))
     differing = sorted(k for k in set(c) | set(m) if c.get(k) != m.get(k))
     if differing != ["model.lambda_cv"]:
-        raise ExperimentError(f"train.control ({control}) and train.method ({method}) must differ in model.lambda_cv "
-                              f"only, but differ in {differing}; use configs/control.yaml and configs/method.yaml")
+        raise ExperimentError(f"train.control ({train['control']}) and train.method ({train['method']}) on "
+                              f"train.base ({train['base']}) must differ in model.lambda_cv only, but differ in "
+                              f"{differing}; use configs/arms/control.yaml and no overlay on configs/method.yaml")
     if float(c["model.lambda_cv"]) != 0.0 or float(m["model.lambda_cv"]) <= 0.0:
         raise ExperimentError(f"train.control needs model.lambda_cv 0 and train.method a positive one, got "
                               f"{c['model.lambda_cv']} and {m['model.lambda_cv']}")
@@ -201,8 +220,13 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
     missing = [k for k in _TRAIN_REQUIRED if k not in train]
     if missing:
         raise ExperimentError(f"train: missing key(s) {missing}")
-    for name in ("reference", "control", "method"):
-        train[name] = _need_file(f"train.{name}", _resolve(root, train[name]))
+    train["base"] = _need_file("train.base", _resolve(root, train["base"]))
+    for name in FITS:
+        overlays = train[name]
+        overlays = [] if overlays is None else [overlays] if isinstance(overlays, str) else overlays
+        if not isinstance(overlays, list) or not all(isinstance(o, str) for o in overlays):
+            raise ExperimentError(f"train.{name} must be an overlay path, a list of them or null, got {overlays!r}")
+        train[name] = [_need_file(f"train.{name}", _resolve(root, o)) for o in overlays]
     if train["reference_init"] is not None:
         train["reference_init"] = _need_file("train.reference_init", _resolve(root, train["reference_init"]))
     for name in ("reference_steps", "arm_steps", "val_every", "checkpoint_every", "batch_size"):
@@ -212,7 +236,7 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
         if train[name] % train["checkpoint_every"]:
             raise ExperimentError(f"train.checkpoint_every={train['checkpoint_every']} must divide train.{name}="
                                   f"{train[name]}, so that the final step is the checkpoint that gets evaluated")
-    _check_arms_differ_in_lambda_only(train["control"], train["method"])
+    _check_arms_differ_in_lambda_only(train)
 
     evaluation = dict(data["eval"])
     unknown = sorted(set(evaluation) - {"base", "settings"})
@@ -371,7 +395,9 @@ def fit_settings(config: ExperimentConfig, stage: str, shards: str, index_sha: s
                  init: tuple[str, str] | None) -> dict[str, Any]:
     t = config.train
     steps = t["reference_steps"] if stage == "reference" else t["arm_steps"]
-    return {"config": t[stage], "config_sha256": sha256_file(t[stage]), "single_view": stage == "reference",
+    configs = fit_configs(t, stage)
+    return {"configs": configs, "configs_sha256": [sha256_file(c) for c in configs],
+            "single_view": stage == "reference",
             "max_steps": steps, "seed": config.seed, "batch_size": t["batch_size"], "val_every": t["val_every"],
             "checkpoint_every": t["checkpoint_every"], "limit_val_batches": t["limit_val_batches"],
             "ema_decay": t["ema_decay"], "num_workers": t["num_workers"],
@@ -379,40 +405,26 @@ def fit_settings(config: ExperimentConfig, stage: str, shards: str, index_sha: s
             "init_weights": None if init is None else {"path": init[0], "sha256": init[1]}}
 
 
-def _guard_sigmas(fit_config: str) -> list[float]:
-    """The guard's sigma grid as the shipped fit config states it (so the dashboard matches plain ``scvc fit``)."""
-    data = yaml.safe_load(Path(fit_config).read_text()) or {}
-    for callback in (data.get("trainer") or {}).get("callbacks") or []:
-        if str(callback.get("class_path", "")).endswith("CovariantGuard"):
-            return list((callback.get("init_args") or {}).get("sigmas", []))
-    return []
-
-
 def _fit(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
         import torch
 
-        from scvc_lightning.cli import main as scvc_main
+        from scvc_lightning.fitting import launch_fit
 
         ckpt_dir = stage_dir / "checkpoints"
-        guard_args: dict[str, Any] = {"max_batches": settings["guard_max_batches"]}
-        sigmas = _guard_sigmas(settings["config"])
-        if sigmas:
-            guard_args["sigmas"] = sigmas
-        override = {"trainer": {
+        # the configs' callbacks, each with the experiment's settings; the guard keeps its configured sigma grid
+        callback_args = {
+            "scvc_lightning.callbacks.WarmupEMA": {"decay": settings["ema_decay"]},
+            "lightning.pytorch.callbacks.ModelCheckpoint": {
+                "dirpath": str(ckpt_dir), "every_n_train_steps": settings["checkpoint_every"], "save_top_k": -1,
+                "save_last": True},
+            "lightning.pytorch.callbacks.LearningRateMonitor": {"logging_interval": "step"},
+            "scvc_lightning.callbacks.CovariantGuard": {"max_batches": settings["guard_max_batches"]},
+        }
+        overlay = {"trainer": {
             "default_root_dir": str(stage_dir),
             "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
                         "init_args": {"save_dir": str(stage_dir), "name": "logs", "version": 0}}],
-            "callbacks": [
-                {"class_path": "scvc_lightning.callbacks.WarmupEMA",
-                 "init_args": {"decay": settings["ema_decay"]}},
-                {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
-                 "init_args": {"dirpath": str(ckpt_dir), "every_n_train_steps": settings["checkpoint_every"],
-                               "save_top_k": -1, "save_last": True}},
-                {"class_path": "lightning.pytorch.callbacks.LearningRateMonitor",
-                 "init_args": {"logging_interval": "step"}},
-                {"class_path": "scvc_lightning.callbacks.CovariantGuard", "init_args": guard_args},
-            ],
             "max_steps": settings["max_steps"],
             "val_check_interval": settings["val_every"],
             "check_val_every_n_epoch": None,
@@ -424,16 +436,14 @@ def _fit(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
             "data": {"shards": settings["shards"], "batch_size": settings["batch_size"],
                      "num_workers": settings["num_workers"], "seed": settings["seed"]},
         }
-        if override["trainer"]["limit_val_batches"] is None:
-            del override["trainer"]["limit_val_batches"]
-        override_path = stage_dir / "fit_override.yaml"
-        override_path.write_text(yaml.safe_dump(override, sort_keys=False))
-        args = ["fit", "--config", settings["config"], "--config", str(override_path)]
+        if overlay["trainer"]["limit_val_batches"] is None:
+            del overlay["trainer"]["limit_val_batches"]
         last = ckpt_dir / "last.ckpt"
-        if last.is_file():  # cut off mid-fit: resume from the last checkpoint instead of starting over
+        resume = last.is_file()
+        if resume:  # cut off mid-fit: resume from the last checkpoint instead of starting over
             print(f"    resuming {stage_dir.name} from {last}", flush=True)
-            args += ["--ckpt_path", str(last)]
-        scvc_main(args)
+        launch_fit(settings["configs"], overlay=overlay, callback_args=callback_args,
+                   overlay_path=stage_dir / "fit_override.yaml", ckpt_path=last if resume else None)
         if not last.is_file():
             raise ExperimentError(f"{stage_dir.name}: the fit wrote no {last}")
         step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
@@ -599,8 +609,10 @@ def report_markdown(config: ExperimentConfig, out: Path, command: str, dones: Ma
         f"(leak guard passed); {summary.get('num_pairs', 0)} rows rendered this run, kinds {summary.get('kinds')}",
         (f"- reference: adopted `{t['reference_init']}` (single-view, step "
          f"{dones['reference']['outputs']['global_step']})" if t["reference_init"] is not None else
-         f"- reference: `{t['reference']}` with model.single_view true, {t['reference_steps']} steps"),
-        f"- arms: control `{t['control']}` (lambda 0) and method `{t['method']}`, {t['arm_steps']} steps each "
+         f"- reference: `{' + '.join(fit_configs(t, 'reference'))}` with model.single_view true, "
+         f"{t['reference_steps']} steps"),
+        f"- arms: control `{' + '.join(fit_configs(t, 'control'))}` (lambda 0) and method "
+        f"`{' + '.join(fit_configs(t, 'method'))}`, {t['arm_steps']} steps each "
         f"from the reference's final (EMA) weights, batch {t['batch_size']}, identical manifest, seed and noise "
         "schedule",
         f"- eval: {len(ev['buckets'])} buckets ({', '.join(ev['buckets'])}), {ev['tuples_per_bucket']} official "

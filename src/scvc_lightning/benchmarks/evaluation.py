@@ -15,9 +15,7 @@ from scvc_lightning.benchmarks.common import EVAL_BATCH_SIZE, GOAL_EVAL_SPEEDUP,
 
 def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
     """A 1-step ``scvc fit`` of configs/method.yaml sizes (the policy's cost does not depend on training)."""
-    import yaml
-
-    from scvc_lightning.cli import lightning_cli
+    from scvc_lightning.fitting import launch_fit
 
     if shards is None or not (shards / "index.json").is_file():
         raise FileNotFoundError("needs the shipped shards (--shards) to build a checkpoint with their shapes")
@@ -30,10 +28,7 @@ def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
            "model": {"lambda_cv": 2.0,
                      "optimizer": {"class_path": "torch.optim.AdamW", "init_args": {"lr": 3e-4}}},
            "data": {"shards": str(shards), "batch_size": 4, "num_workers": 0}}
-    (root / "fit.yaml").write_text(yaml.safe_dump(cfg))
-    with contextlib.redirect_stdout(io.StringIO()):
-        cli = lightning_cli(["--config", str(root / "fit.yaml")], run=False)
-        cli.trainer.fit(cli.model, datamodule=cli.datamodule)
+    launch_fit([], overlay=cfg, overlay_path=root / "fit.yaml", quiet=True)
     return root / "ckpt" / "bench.ckpt"
 
 

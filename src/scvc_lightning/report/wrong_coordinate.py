@@ -1,16 +1,18 @@
 """``scvc report wrong-coordinate``: the on-model check of Proposition 2 (paper Sec. IV-C, "qualitative on-model check").
 
-It trains three arms briefly on the same shards, each with its shipped config and the ``CovariantGuard``
-callback, and plots their held-out covariant guard with :mod:`scvc_lightning.report.guard`:
+It trains three arms briefly on the same shards, each with its shipped config (``configs/method.yaml`` and the
+arm's overlay) and the ``CovariantGuard`` callback, and plots their held-out covariant guard with
+:mod:`scvc_lightning.report.guard`:
 
-    method            configs/method.yaml            consistency on the invariant block only (Eq. (1))
-    control           configs/control.yaml           lambda 0: both branches supervised, no consistency
-    wrong_coordinate  configs/wrong_coordinate.yaml  consistency also on the covariant future scene
+    method            method.yaml                              consistency on the invariant block only (Eq. (1))
+    control           method.yaml + arms/control.yaml          lambda 0: both branches supervised, no consistency
+    wrong_coordinate  method.yaml + arms/wrong_coordinate.yaml consistency also on the covariant future scene
 
 Prediction (Proposition 2, method-notes "The covariant guard"): the wrong-coordinate arm's guard falls toward
 1/(1 + 4 lambda) (paper: 0.18 after 2k steps at lambda 2 on the 2B model), while the method and the control stay
-near 1. Each arm is ``scvc fit --config ARM.yaml`` in a child process, with only the training length, the
-validation interval and (optionally) the guard's held-out batch cap changed, so the lambda ramp and everything
+near 1. Each arm is ``scvc fit --config method.yaml [--config arms/ARM.yaml]`` in a child process
+(:func:`scvc_lightning.fitting.launch_fit`), with only the training length, the validation interval and
+(optionally) the guard's held-out batch cap changed, so the lambda ramp and everything
 else keep their config defaults. The arms' logs land in ``OUT_ROOT/runs/<run name>/version_N`` (the configs'
 relative logger ``save_dir`` resolves against ``OUT_ROOT``), and ``OUT_ROOT/summary.json`` records, per arm, the
 command, wall time, steps and last guard value.
@@ -23,69 +25,56 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
-ARMS: dict[str, str] = {"method": "method.yaml", "control": "control.yaml", "wrong_coordinate": "wrong_coordinate.yaml"}
+from scvc_lightning.fitting import launch_fit
+
+BASE = "method.yaml"
+# arm -> its overlays on BASE, relative to the configs directory
+ARMS: dict[str, list[str]] = {"method": [], "control": ["arms/control.yaml"],
+                              "wrong_coordinate": ["arms/wrong_coordinate.yaml"]}
 GUARD_CLASS = "scvc_lightning.callbacks.CovariantGuard"
 
 
-def derived_config(config: Path, out: Path, guard_max_batches: int | None) -> Path:
-    """The arm's config, unchanged except for the CovariantGuard's ``max_batches`` (written to ``out``).
-
-    Lightning's CLI replaces a list as a whole, so a callback's argument cannot be overridden on the command line;
-    a copy of the config with that one value changed is the transparent way (the run saves it as config.yaml)."""
-    import yaml
-
-    if guard_max_batches is None:
-        return config
-    data = yaml.safe_load(config.read_text())
-    callbacks = data.get("trainer", {}).get("callbacks") or []
-    guards = [c for c in callbacks if isinstance(c, dict) and c.get("class_path") == GUARD_CLASS]
-    if len(guards) != 1:
-        raise ValueError(f"{config}: expected one {GUARD_CLASS} callback under trainer.callbacks, found {len(guards)}; "
-                         "add it (see configs/method.yaml)")
-    guards[0].setdefault("init_args", {})["max_batches"] = int(guard_max_batches)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(f"# {config.name} with CovariantGuard.max_batches = {guard_max_batches} "
-                   "(scvc report wrong-coordinate)\n" + yaml.safe_dump(data, sort_keys=False))
-    return out
+def arm_configs(configs: Path, arm: str) -> list[Path]:
+    """The ``--config`` files of ``arm``, in order: the method config, then the arm's overlays."""
+    return [configs / BASE, *(configs / overlay for overlay in ARMS[arm])]
 
 
-def fit_command(config: Path, shards: Path, max_steps: int, val_check_interval: int) -> list[str]:
-    """The ``scvc fit`` command line of one arm."""
-    return [sys.executable, "-m", "scvc_lightning.cli", "fit", "--config", str(config), "--data.shards", str(shards),
-            "--trainer.max_steps", str(max_steps), "--trainer.val_check_interval", str(val_check_interval),
-            "--trainer.enable_progress_bar", "false"]
+def fit_args(shards: Path, max_steps: int, val_check_interval: int) -> list[str]:
+    """The dotted ``scvc fit`` arguments every arm gets after its configs."""
+    return ["--data.shards", str(shards), "--trainer.max_steps", str(max_steps),
+            "--trainer.val_check_interval", str(val_check_interval), "--trainer.enable_progress_bar", "false"]
 
 
 def _new_log_dirs(runs: Path, before: set[Path]) -> list[Path]:
     return sorted(p for p in runs.glob("*/version_*") if p.is_dir() and p not in before)
 
 
-def run_arm(name: str, config: Path, shards: Path, out_root: Path, max_steps: int, val_check_interval: int,
+def run_arm(name: str, configs: list[Path], shards: Path, out_root: Path, max_steps: int, val_check_interval: int,
             guard_max_batches: int | None) -> dict[str, Any]:
-    """Train one arm in a child process (cwd ``out_root``); returns its summary entry."""
-    config = derived_config(config, out_root / "configs" / f"{name}.yaml", guard_max_batches)
+    """Train one arm in a child process (cwd ``out_root``); returns its summary entry.
+
+    With ``guard_max_batches`` the configs' callbacks list, with only the guard's ``max_batches`` changed, goes
+    into ``OUT_ROOT/configs/<arm>.yaml`` as one more ``--config`` (the run saves the result as config.yaml)."""
     runs = out_root / "runs"
     before = set(runs.glob("*/version_*"))
-    cmd = fit_command(config, shards, max_steps, val_check_interval)
+    callback_args = None if guard_max_batches is None else {GUARD_CLASS: {"max_batches": int(guard_max_batches)}}
     log_path = out_root / f"{name}.log"
     start = time.perf_counter()
-    with open(log_path, "w") as log:
-        rc = subprocess.run(cmd, cwd=out_root, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"}).returncode
+    try:
+        run = launch_fit(configs, callback_args=callback_args, overlay_path=out_root / "configs" / f"{name}.yaml",
+                         args=fit_args(shards, max_steps, val_check_interval), log=log_path, cwd=out_root)
+    except RuntimeError as exc:
+        raise RuntimeError(f"arm {name!r}: {exc}") from exc
     wall = time.perf_counter() - start
-    if rc != 0:
-        raise RuntimeError(f"arm {name!r} failed (exit {rc}); see {log_path}")
     log_dirs = _new_log_dirs(runs, before)
     if not log_dirs:
         raise RuntimeError(f"arm {name!r} wrote no logger directory under {runs}; see {log_path}")
-    return {"arm": name, "config": str(config), "command": " ".join(cmd), "cwd": str(out_root),
+    return {"arm": name, "configs": [str(c) for c in configs], "command": " ".join(run.command), "cwd": str(out_root),
             "wall_s": round(wall, 1), "max_steps": max_steps, "val_check_interval": val_check_interval,
             "log_dirs": [str(p) for p in log_dirs]}
 
@@ -106,11 +95,11 @@ def verdict(last: dict[str, float], first: dict[str, float]) -> tuple[bool, str]
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scvc report wrong-coordinate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--configs", default="configs", help="directory holding method.yaml, control.yaml, "
-                   "wrong_coordinate.yaml (default: ./configs)")
+    p.add_argument("--configs", default="configs", help="directory holding method.yaml, arms/control.yaml, "
+                   "arms/wrong_coordinate.yaml (default: ./configs)")
     p.add_argument("--shards", default="shards", help="shard directory (index.json, with held-out shards)")
     p.add_argument("--out-root", default="runs/wrong_coordinate_check",
-                   help="where the arms' runs/, logs, derived configs and summary.json go")
+                   help="where the arms' runs/, logs, guard-cap overlays and summary.json go")
     p.add_argument("--figure", default=None, help="guard figure (.png or .html); default OUT_ROOT/guard.png")
     p.add_argument("--max-steps", type=int, default=250)
     p.add_argument("--val-check-interval", type=int, default=50)
@@ -137,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         entries = json.loads(summary_path.read_text())["arms"]
     else:
         configs, shards = Path(args.configs).resolve(), Path(args.shards).resolve()
-        missing = [str(configs / ARMS[a]) for a in args.arms if not (configs / ARMS[a]).exists()]
+        missing = sorted({str(c) for a in args.arms for c in arm_configs(configs, a) if not c.exists()})
         if missing or not (shards / "index.json").exists():
             print(f"scvc report wrong-coordinate: missing {missing or [str(shards / 'index.json')]}; pass --configs "
                   "and --shards (run from the repository root for the defaults)", file=sys.stderr)
@@ -147,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for arm in args.arms:
             print(f"training {arm} ({args.max_steps} steps, guard every {args.val_check_interval}) ...", flush=True)
             try:
-                entries.append(run_arm(arm, configs / ARMS[arm], shards, out_root, args.max_steps,
+                entries.append(run_arm(arm, arm_configs(configs, arm), shards, out_root, args.max_steps,
                                        args.val_check_interval, args.guard_max_batches))
             except (RuntimeError, ValueError) as exc:
                 print(f"scvc report wrong-coordinate: {exc}", file=sys.stderr)
