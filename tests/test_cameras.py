@@ -1,23 +1,24 @@
-"""The LIBERO-Plus camera transform against the official test vectors (shared/data/liberoplus)."""
+"""The LIBERO-Plus camera transform against the official test vectors (tests/reference_data/liberoplus)."""
 
 import csv
 import re
 
 import numpy as np
 import pytest
+from liberoplus_data import CAMERA_POSE_VECTORS
 
 from scvc_lightning.cameras import CameraParams, perturbed_pose, quat_to_matrix, wrap_degrees
 
 NAME = re.compile(r"_view_(\d+)_(\d+)_(\d+)_(\d+)_(\d+)_initstate_(\d+)$")
 
 
-def load_vectors(shared_dir):
-    with open(shared_dir / "data" / "liberoplus" / "camera_pose_vectors.csv") as f:
+def load_vectors():
+    with open(CAMERA_POSE_VECTORS) as f:
         return list(csv.DictReader(f))
 
 
-def test_transform_matches_the_official_vectors(shared_dir):
-    rows = load_vectors(shared_dir)
+def test_transform_matches_the_official_vectors():
+    rows = load_vectors()
     assert len(rows) == 48
     families = set()
     for row in rows:

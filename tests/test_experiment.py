@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from liberoplus_data import TASK_CLASSIFICATION as OFFICIAL_TASKS
 
 from scvc_lightning import experiment
 from scvc_lightning.experiment import (STAGES, ExperimentError, check_stage, deep_merge, load_experiment,
@@ -16,7 +17,6 @@ from scvc_lightning.experiment import (STAGES, ExperimentError, check_stage, dee
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "configs" / "experiment" / "heldout_smoke.yaml"
 FULL = REPO / "configs" / "experiment" / "heldout.yaml"
-OFFICIAL_TASKS = REPO / ".." / "shared" / "data" / "liberoplus" / "task_classification.json"
 NUM_BUCKETS = 13  # nominal + the 12 buckets of the packaged carve spec
 
 

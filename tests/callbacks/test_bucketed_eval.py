@@ -10,6 +10,7 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from liberoplus_data import TASK_CLASSIFICATION as TASK_JSON
 
 from scvc_lightning.callbacks.bucketed_eval import BucketedEval, bucket_success, rank_cells
 from scvc_lightning.data import schema
@@ -21,8 +22,6 @@ from scvc_lightning.evaluation.rollout import EvalPlanError, episode_seed
 from scvc_lightning.latents import SpaceToDepthCodec
 from scvc_lightning.module import SCVCModule
 
-REPO = Path(__file__).resolve().parents[2]
-TASK_JSON = REPO / ".." / "shared" / "data" / "liberoplus" / "task_classification.json"
 IMAGE_SIZE = 32  # SpaceToDepthCodec(8) -> latent frames (192, 4, 4)
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from liberoplus_data import TASK_CLASSIFICATION as TASK_JSON
 from PIL import Image
 from test_policy import IMAGE_SIZE, build_tiny_checkpoint
 
@@ -29,7 +30,6 @@ from scvc_lightning.evaluation.rollout import (EvalPlanError, bucket_cameras, ep
 from scvc_lightning.stats import wilson_interval
 
 REPO = Path(__file__).resolve().parents[2]
-TASK_JSON = REPO / ".." / "shared" / "data" / "liberoplus" / "task_classification.json"
 CONFIG = REPO / "configs" / "eval.yaml"
 MAX_STEPS = 40
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from liberoplus_data import TASK_CLASSIFICATION as TASK_JSON  # noqa: F401  (the packaged copy, gzip)
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
-LIBEROPLUS = REPO_ROOT / ".." / "shared" / "data" / "liberoplus"
-TASK_JSON = LIBEROPLUS / "task_classification.json"
 
 _NAME = re.compile(r"_view_(\d+)_(\d+)_(\d+)_(\d+)_(\d+)_initstate_\d+$")
 

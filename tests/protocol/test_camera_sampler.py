@@ -21,9 +21,9 @@ NUM = 20_000
 
 
 @pytest.fixture(scope="module")
-def official_params():
+def official_params(task_classification_json):
     import json
-    data = json.loads(TASK_JSON.read_text())
+    data = json.loads(task_classification_json.read_text())
     return [raw_params(e["name"]) for suite in data.values() for e in suite if e["category"] == "Camera Viewpoints"]
 
 
@@ -110,8 +110,8 @@ def test_jitter_makes_dense_axes_continuous_and_stays_within_half_a_bin(carve):
     assert all(abs(a - round(a)) <= 0.5 for a in azimuths)
 
 
-def test_shipped_marginal_is_regenerated_from_the_shared_json(carve, official):
-    fitted = fit_marginal(carve, official.tasks, source=describe_source(TASK_JSON))
+def test_shipped_marginal_is_regenerated_from_the_official_json(carve, official, task_classification_json):
+    fitted = fit_marginal(carve, official.tasks, source=describe_source(task_classification_json))
     assert OfficialMarginal.default() == fitted
     from importlib.resources import files
     assert files("scvc_lightning.protocol").joinpath(DEFAULT_MARGINAL_RESOURCE).read_text() == fitted.to_yaml()

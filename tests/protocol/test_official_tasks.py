@@ -6,7 +6,7 @@ import json
 from collections import Counter
 
 import pytest
-from protocol_reference import TASK_JSON, raw_params
+from protocol_reference import raw_params
 
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.protocol import TaskListError, TaskNameError, load_official_tasks, parse_task_name
@@ -104,5 +104,7 @@ def test_malformed_files_raise(tmp_path):
         load_official_tasks(bad)
 
 
-def test_task_json_is_the_shared_file():
-    assert TASK_JSON.is_file(), f"tests read the shared LIBERO-Plus classification at {TASK_JSON}"
+def test_the_packaged_gzip_reads_as_the_plain_json(official, task_classification_json):
+    plain = load_official_tasks(task_classification_json)
+    assert plain.tasks == official.tasks and len(plain.tasks) > 1000
+    assert [u.name for u in plain.unparsed] == [u.name for u in official.unparsed]

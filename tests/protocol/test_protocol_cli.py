@@ -93,9 +93,10 @@ def test_check_with_a_custom_carve(tmp_path, capsys):
     assert main(["check", str(manifest), "--carve", str(tmp_path / "missing.yaml")]) == 2
 
 
-def test_fit_marginal_regenerates_the_shipped_file(tmp_path, capsys):
+def test_fit_marginal_regenerates_the_shipped_file(tmp_path, capsys, task_classification_json):
     out = tmp_path / "official_marginal.yaml"
-    assert main(["fit-marginal", "--tasks", str(TASK_JSON), "--out", str(out)]) == 0
+    # the shipped file records upstream's file name and hash, so it is regenerated from the plain JSON
+    assert main(["fit-marginal", "--tasks", str(task_classification_json), "--out", str(out)]) == 0
     assert "1599 tasks" in capsys.readouterr().out
     assert OfficialMarginal.load(out) == OfficialMarginal.default()
 
