@@ -64,29 +64,49 @@ def test_floor_is_frozen_once_and_evaluation_is_deterministic(heldout):
     assert CovariantGuard.reference_level(module) == pytest.approx(1 / 9)
 
 
-def test_guard_is_logged_during_fit(heldout, tmp_path):
+def fit_and_read_metrics(dm, module, tmp_path, sigmas):
     import csv
 
     import lightning as L
     from lightning.pytorch.loggers import CSVLogger
 
+    trainer = L.Trainer(max_steps=2, val_check_interval=1, limit_val_batches=1, logger=CSVLogger(tmp_path, "run"),
+                        callbacks=[CovariantGuard(sigmas=sigmas)], enable_checkpointing=False,
+                        enable_progress_bar=False, num_sanity_val_steps=0)
+    trainer.fit(module, PairDataModule(shards=dm.shards, batch_size=4, num_workers=0))
+    with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
+        return [r for r in csv.DictReader(f) if r.get("guard/covariant_ratio")]
+
+
+def test_guard_logged_during_fit_is_the_closed_form(heldout, tmp_path):
+    # D = a x_sigma whatever the optimizer does (its only parameter enters multiplied by 0): the ratio is a exactly
+    rows = fit_and_read_metrics(heldout, module_for(heldout, Scaled(0.3), lambda_cv=2.0), tmp_path, [0.5, 2.0])
+    assert len(rows) == 2  # one per validation, val_check_interval=1 over max_steps=2
+    for row in rows:
+        assert float(row["guard/covariant_ratio"]) == pytest.approx(0.3, rel=1e-6)
+        assert float(row["guard/covariant_ratio/sigma_0.5"]) == pytest.approx(0.3, rel=1e-6)
+        assert float(row["guard/covariant_ratio/sigma_2"]) == pytest.approx(0.3, rel=1e-6)
+        assert float(row["guard/reference"]) == pytest.approx(1 / 9)  # 1 / (1 + 4 * 2)
+
+
+def test_guard_logged_during_fit_is_the_guard_of_the_trained_weights(heldout, tmp_path):
     from scvc_lightning.denoisers import ReferenceDenoiser
 
     denoiser = ReferenceDenoiser(frame_channels=12, frame_height=8, frame_width=8, patch_size=4, dim=16, depth=1,
                                  num_heads=2)
     module = SCVCModule(denoiser=denoiser, codec=SpaceToDepthCodec(2))
-    dm = PairDataModule(shards=heldout.shards, batch_size=4, num_workers=0)
-    trainer = L.Trainer(max_steps=2, val_check_interval=1, limit_val_batches=1, logger=CSVLogger(tmp_path, "run"),
-                        callbacks=[CovariantGuard(sigmas=[0.5, 2.0])], enable_checkpointing=False,
-                        enable_progress_bar=False, num_sanity_val_steps=0)
-    trainer.fit(module, dm)
-    with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
-        rows = list(csv.DictReader(f))
-    ratios = [float(r["guard/covariant_ratio"]) for r in rows if r.get("guard/covariant_ratio")]
-    assert len(ratios) == 2 and all(0 < r < 10 for r in ratios)
-    refs = [float(r["guard/reference"]) for r in rows if r.get("guard/reference")]
-    assert refs and all(ref == pytest.approx(1 / 9) for ref in refs)
-    assert any(r.get("guard/covariant_ratio/sigma_0.5") for r in rows)
+    rows = fit_and_read_metrics(heldout, module, tmp_path, [0.5, 2.0])
+    assert len(rows) == 2
+    # the last validation ran after the last optimizer step: a fresh guard on the final weights (same seed, so the
+    # same noise; the floor depends on the data only) must reproduce what was logged
+    fresh = CovariantGuard(sigmas=[0.5, 2.0]).evaluate(module, heldout.val_dataloader())
+    assert float(rows[-1]["guard/covariant_ratio"]) == pytest.approx(fresh["guard/covariant_ratio"], rel=1e-5)
+    assert float(rows[-1]["guard/covariant_ratio/sigma_0.5"]) == pytest.approx(
+        fresh["guard/covariant_ratio/sigma_0.5"], rel=1e-5)
+    assert float(rows[-1]["guard/reference"]) == pytest.approx(1 / 9)  # SCVCModule default lambda_cv = 2
+    # a random-init denoiser is not D = x: the ratio differs from 1, and the two checkpoints differ
+    assert fresh["guard/covariant_ratio"] != pytest.approx(1.0, abs=1e-3)
+    assert rows[0]["guard/covariant_ratio"] != rows[1]["guard/covariant_ratio"]
 
 
 def test_bad_arguments_are_named():
