@@ -35,6 +35,11 @@ def test_preconditioning_values_worked_by_hand():
     assert edm.c_skip(s, SD).item() == pytest.approx(0.1, abs=1e-15)
     assert edm.c_in(s, SD).item() == pytest.approx(1 / math.sqrt(2.5), abs=1e-15)
     assert edm.c_noise(s).item() == pytest.approx(0.10136627702704110, abs=1e-15)
+    # c_out = 3 sd^2 / (sd sqrt(10)) = 3 sd / sqrt(10); w = (10 sd^2) / (9 sd^4) = 10 / (9 sd^2)
+    assert edm.c_out(s, SD).item() == pytest.approx(1.5 / math.sqrt(10), abs=1e-15)
+    assert edm.loss_weight(s, SD).item() == pytest.approx(40 / 9, abs=1e-12)
+    # c_noise = ln(sigma) / 4: 1 at sigma = e^4, 0 at sigma = 1
+    assert edm.c_noise(torch.tensor([math.exp(4.0), 1.0], dtype=torch.float64)).tolist() == pytest.approx([1.0, 0.0])
 
 
 def test_per_frame_sigma_keeps_clean_frames_at_their_own_level():
@@ -92,6 +97,38 @@ def test_hybrid_schedule_is_cosmos_policys_mixture_scaled_by_sqrt_frames():
     assert unscaled.quantile(0.4, num_frames=9) * 3 == pytest.approx(schedule.quantile(0.4, num_frames=9), rel=1e-6)
 
 
+def test_hybrid_mixture_fractions_are_the_documented_constants():
+    """Seeded draws, unscaled: the mass below 1 and above 85 can only come from the 70 % log-normal branch, and the
+    uniform branch spreads its 30 % evenly over (1, 85)."""
+    phi = lambda z: 0.5 * (1 + math.erf(z / math.sqrt(2)))  # noqa: E731
+    schedule = edm.HybridSchedule(frame_scaling=False)
+    sigma = schedule.sample(400_000, num_frames=9, generator=torch.Generator().manual_seed(2)).double()
+    below, above = (sigma < 1).double().mean().item(), (sigma > 85).double().mean().item()
+    assert below == pytest.approx(0.7 * phi(-math.log(4) / 1.2), abs=3e-3)  # 0.7 * 0.1233
+    assert above == pytest.approx(0.7 * (1 - phi(math.log(85 / 4) / 1.2)), abs=3e-4)  # 0.7 * 0.0055
+    # between 40 and 80 the log-normal branch holds 0.7 * (Phi((ln 20) / 1.2) - Phi((ln 10) / 1.2)); the rest is
+    # the uniform branch's 0.3 * 40 / 84
+    middle = ((sigma > 40) & (sigma < 80)).double().mean().item()
+    expected = 0.7 * (phi(math.log(20) / 1.2) - phi(math.log(10) / 1.2)) + 0.3 * 40 / 84
+    assert middle == pytest.approx(expected, abs=3e-3)
+    one_branch = edm.HybridSchedule(uniform_fraction=1.0, frame_scaling=False)
+    pure = one_branch.sample(100_000, num_frames=1, generator=torch.Generator().manual_seed(3))
+    assert 1.0 <= pure.min().item() and pure.max().item() <= 85.0
+    assert pure.mean().item() == pytest.approx(43.0, abs=0.3)  # the mean of U(1, 85)
+
+
+@pytest.mark.parametrize("schedule", [edm.LogNormalSchedule(), edm.LogNormalSchedule(0.0, 1.0, frame_scaling=True),
+                                      edm.HybridSchedule(), edm.HybridSchedule(frame_scaling=False)], ids=repr)
+def test_quantile_and_cdf_are_inverses(schedule):
+    for q in (0.001, 0.05, 0.3, 0.5, 0.9, 0.999):
+        assert schedule.cdf(schedule.quantile(q, num_frames=4), num_frames=4) == pytest.approx(q, rel=1e-9)
+    for sigma in (0.01, 0.5, 3.0, 50.0):
+        assert schedule.quantile(schedule.cdf(sigma, num_frames=4), num_frames=4) == pytest.approx(sigma, rel=1e-6)
+    assert schedule.cdf(0.0, num_frames=4) == 0.0
+    grid = [schedule.cdf(s, num_frames=4) for s in (0.01, 0.1, 1.0, 10.0, 100.0)]
+    assert grid == sorted(grid) and len(set(grid)) == len(grid)  # strictly increasing
+
+
 @pytest.mark.parametrize("kwargs, match", [({"p_std": 0}, "p_std"), ({"uniform_fraction": 1.5}, "uniform_fraction"),
                                            ({"uniform_min": 5, "uniform_max": 2}, "uniform_min"),
                                            ({"sampler_quantiles": (0.5, 0.2)}, "sampler_quantiles")])
@@ -108,3 +145,7 @@ def test_karras_schedule_endpoints_and_monotonicity():
     assert bool((s[:-1] > s[1:]).all())
     # rho = 1 is uniform in sigma
     assert edm.karras_sigmas(4, 1.0, 4.0, rho=1.0).tolist() == pytest.approx([4.0, 3.0, 2.0, 1.0, 0.0])
+    # rho = 2 is uniform in sqrt(sigma): sqrt 3, 2, 1 -> 9, 4, 1
+    assert edm.karras_sigmas(3, 1.0, 9.0, rho=2.0).tolist() == pytest.approx([9.0, 4.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="num_steps"):
+        edm.karras_sigmas(0)
