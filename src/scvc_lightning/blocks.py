@@ -17,7 +17,7 @@ from typing import Any, Iterable, Mapping
 
 import torch
 
-from scvc_lightning.data import schema
+from scvc_lightning import batch_keys as keys
 
 
 class FrameRole(str, Enum):
@@ -30,14 +30,14 @@ class FrameRole(str, Enum):
 # "vector" sources are injected into a frame; "blank" is all zeros.
 SOURCES: dict[str, tuple[str, str | None]] = {
     "blank": ("blank", None),
-    "proprio": ("vector", schema.PROPRIO),
-    "scene": ("image", schema.IMAGE_CURRENT),
-    "wrist": ("image", schema.WRIST_CURRENT),
-    "action": ("vector", schema.ACTIONS),
-    "future_proprio": ("vector", schema.PROPRIO_FUTURE),
-    "future_scene": ("image", schema.IMAGE_FUTURE),
-    "future_wrist": ("image", schema.WRIST_FUTURE),
-    "value": ("vector", schema.VALUE),
+    "proprio": ("vector", keys.PROPRIO),
+    "scene": ("image", keys.IMAGE_CURRENT),
+    "wrist": ("image", keys.WRIST_CURRENT),
+    "action": ("vector", keys.ACTIONS),
+    "future_proprio": ("vector", keys.PROPRIO_FUTURE),
+    "future_scene": ("image", keys.IMAGE_FUTURE),
+    "future_wrist": ("image", keys.WRIST_FUTURE),
+    "value": ("vector", keys.VALUE),
 }
 
 PAIR_TYPES = ("third_person", "wrist_moves")

@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from scvc_lightning import batch_keys as keys
 from scvc_lightning.blocks import SOURCES, BlockSpec
-from scvc_lightning.data import schema
 
 
 @runtime_checkable
@@ -93,7 +93,7 @@ class VectorNormalizer:
         self.low: dict[str, torch.Tensor] = {}
         self.high: dict[str, torch.Tensor] = {}
         self.mean: dict[str, torch.Tensor] = {}
-        for key in schema.VECTOR_KEYS:
+        for key in keys.VECTOR_KEYS:
             if key not in stats:
                 raise ValueError(
                     f"normalisation statistics lack {key!r} (have {sorted(stats)}); they come from the training "
@@ -145,7 +145,7 @@ class LatentAssembler:
         self.codec = codec
         self.normalizer = normalizer
         self.frame_shape = tuple(frame_shape)
-        self.use_stored = use_stored  # take an image's latents from the batch when it carries them (schema.LATENT_KEYS)
+        self.use_stored = use_stored  # take an image's latents from the batch when it carries them (keys.LATENT_KEYS)
 
     def vector_lengths(self, batch: Mapping[str, Any]) -> dict[str, int]:
         out = {}
@@ -158,7 +158,7 @@ class LatentAssembler:
 
     def assemble(self, batch: Mapping[str, Any], view: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """Latents of ``view`` (N,) per row (0 nominal, 1 perturbed) for batch ``rows`` (N,) (default all)."""
-        first = batch[schema.ACTIONS]
+        first = batch[keys.ACTIONS]
         device = first.device
         rows = torch.arange(first.shape[0], device=device) if rows is None else rows
         view = view.to(device)
@@ -177,7 +177,7 @@ class LatentAssembler:
                 )
             x = batch[key]
             if kind == "image":  # (B, V, 3, H, W) uint8
-                stored = batch.get(schema.LATENT_KEYS.get(key, "")) if self.use_stored else None
+                stored = batch.get(keys.LATENT_KEYS.get(key, "")) if self.use_stored else None
                 latent = stored[rows, view].float() if stored is not None else self.codec.encode(x[rows, view])
                 if tuple(latent.shape[1:]) != self.frame_shape:
                     raise ValueError(

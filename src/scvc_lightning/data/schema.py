@@ -29,6 +29,10 @@ unpickled.
 
 from __future__ import annotations
 
+from scvc_lightning.batch_keys import (  # noqa: F401  batch keys, re-exported: schema.X is what readers use
+    IMAGE_CURRENT, IMAGE_FUTURE, WRIST_CURRENT, WRIST_FUTURE, PROPRIO, PROPRIO_FUTURE, ACTIONS, VALUE, IS_PAIR,
+    CAMERA, KEY, TASK, LANGUAGE, EPISODE, TIMESTEP, LATENT_KEYS, VECTOR_KEYS)
+
 # Member names on disk.
 NOMINAL_CURRENT = "nominal_current.png"
 NOMINAL_FUTURE = "nominal_future.png"
@@ -59,32 +63,14 @@ SPLIT_HELDOUT = "heldout"
 CAMERA_FIELDS = ("azimuth", "elevation", "scale", "endpoint_yaw", "endpoint_pitch")
 NOMINAL_CAMERA = (0.0, 0.0, 100.0, 0.0, 0.0)
 
-# Batch keys after collation. V = 2 views: index 0 nominal, index 1 perturbed. For rollout rows the perturbed
-# slot holds a copy of the nominal view and IS_PAIR is False.
-IMAGE_CURRENT = "image_current"    # uint8 (B, V, 3, H, W)
-IMAGE_FUTURE = "image_future"      # uint8 (B, V, 3, H, W)
-WRIST_CURRENT = "wrist_current"    # uint8 (B, V, 3, H, W), optional
-WRIST_FUTURE = "wrist_future"      # uint8 (B, V, 3, H, W), optional
-PROPRIO = "proprio"                # float32 (B, P), raw units
-PROPRIO_FUTURE = "proprio_future"  # float32 (B, P)
-ACTIONS = "actions"                # float32 (B, K, A)
-VALUE = "value"                    # float32 (B, 1)
-IS_PAIR = "is_pair"                # bool (B,)
-CAMERA = "camera"                  # float32 (B, V, 5): bookkeeping only, never reaches the model
-KEY = "key"                        # list[str] sample keys
-TASK = "task"                      # list[str]
-LANGUAGE = "language"              # list[str]
-EPISODE = "episode"                # int64 (B,)
-TIMESTEP = "timestep"              # int64 (B,)
+# Batch keys after collation: defined in scvc_lightning.batch_keys (below the maths that maps frames to them) and
+# re-exported above, so that schema.IMAGE_CURRENT and the rest read as before.
 
 # Stored latents (optional): member latent_<image>.npy per image member, and per image batch key its latents
-# float32 (B, V, C, h, w) under LATENT_KEYS[key], collated like the images (rollout rows: nominal in both slots).
+# float32 (B, V, C, h, w) under LATENT_KEYS[key] (batch_keys), collated like the images (rollout rows: nominal in
+# both slots).
 IMAGE_MEMBER_NAMES = ("nominal_current", "nominal_future", "perturbed_current", "perturbed_future", "wrist_current",
                       "wrist_future")
 LATENT_MEMBER_PREFIX = "latent_"
-LATENT_KEYS = {IMAGE_CURRENT: "latent_image_current", IMAGE_FUTURE: "latent_image_future",
-               WRIST_CURRENT: "latent_wrist_current", WRIST_FUTURE: "latent_wrist_future"}
-
-VECTOR_KEYS = (PROPRIO, PROPRIO_FUTURE, ACTIONS, VALUE)
 MODEL_INPUT_KEYS = (IMAGE_CURRENT, IMAGE_FUTURE, WRIST_CURRENT, WRIST_FUTURE, PROPRIO, PROPRIO_FUTURE, ACTIONS,
                     VALUE, IS_PAIR, LANGUAGE)
