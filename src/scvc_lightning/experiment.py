@@ -34,12 +34,9 @@ from __future__ import annotations
 
 import argparse
 import copy
-import hashlib
 import json
 import os
-import platform
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -48,6 +45,9 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import yaml
+
+from scvc_lightning.runs import (canonical, first_difference, git_commit, machine_facts, sha256_file,
+                                 write_json_atomic)
 
 STAGES = ("render", "reference", "control", "method", "eval_control", "eval_method", "compare", "guard", "report")
 ARMS = ("control", "method")
@@ -245,36 +245,9 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
 # Stage bookkeeping
 
 
-def sha256_file(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
-def _canonical(data: Any) -> Any:
-    return json.loads(json.dumps(data, sort_keys=True))
-
-
-def _first_difference(stored: Any, current: Any, where: str = "") -> str:
-    if isinstance(stored, dict) and isinstance(current, dict):
-        for key in sorted(set(stored) | set(current)):
-            if stored.get(key) != current.get(key):
-                return _first_difference(stored.get(key), current.get(key), f"{where}.{key}" if where else key)
-    return f"{where or '<all>'}: {stored!r} -> {current!r}"
-
-
 def check_stage(out: Path, stage: str, settings: Mapping[str, Any]) -> bool:
     """True when ``stage`` is finished with these settings (skip it); raises when it ran with other settings."""
-    settings = _canonical(settings)
+    settings = canonical(settings)
     for name in (DONE_FILENAME, SETTINGS_FILENAME):
         path = out / stage / name
         if path.is_file():
@@ -283,7 +256,7 @@ def check_stage(out: Path, stage: str, settings: Mapping[str, Any]) -> bool:
                 later = STAGES[STAGES.index(stage) + 1:]
                 raise ExperimentError(
                     f"stage {stage!r} in {out} {'finished' if name == DONE_FILENAME else 'started'} with other "
-                    f"settings ({_first_difference(stored, settings)}). Restore the old setting, use another --out, "
+                    f"settings ({first_difference(stored, settings)}). Restore the old setting, use another --out, "
                     f"or delete {out / stage}" + (f" and the stages after it ({', '.join(later)})" if later else "")
                     + " to rerun")
             if name == DONE_FILENAME:
@@ -302,14 +275,14 @@ def run_stage(out: Path, stage: str, settings: Mapping[str, Any], body: Callable
         timings[stage] = {"seconds": done["seconds"], "skipped": True, "git_commit": done.get("git_commit")}
         return done
     print(f"==> [{number}/{len(STAGES)}] {stage}: running", flush=True)
-    _write_json_atomic(stage_dir / SETTINGS_FILENAME, {"stage": stage, "settings": _canonical(settings)})
+    write_json_atomic(stage_dir / SETTINGS_FILENAME, {"stage": stage, "settings": canonical(settings)})
     start = time.perf_counter()
     outputs = body(stage_dir)
     seconds = time.perf_counter() - start
-    done = {"stage": stage, "settings": _canonical(settings), "seconds": round(seconds, 2),
+    done = {"stage": stage, "settings": canonical(settings), "seconds": round(seconds, 2),
             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "git_commit": git_commit(Path(__file__).parent), "outputs": outputs}
-    _write_json_atomic(stage_dir / DONE_FILENAME, done)
+            "git_commit": commit_label(), "outputs": outputs}
+    write_json_atomic(stage_dir / DONE_FILENAME, done)
     print(f"==> [{number}/{len(STAGES)}] {stage}: finished in {seconds:.1f} s", flush=True)
     timings[stage] = {"seconds": done["seconds"], "skipped": False, "git_commit": done["git_commit"]}
     return done
@@ -556,22 +529,10 @@ def _guard(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     return body
 
 
-def git_commit(where: Path) -> str:
-    """``git rev-parse HEAD`` of the checkout holding ``where`` (+ ``-dirty`` with uncommitted or untracked files)."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=where,
-                               capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown (not a git checkout)"
-    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-
-
-def machine_facts() -> dict[str, Any]:
-    import torch
-
-    return {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
-            "cpu_count": os.cpu_count(), "cuda": torch.cuda.is_available()}
+def commit_label() -> str:
+    """This checkout's commit as ``done.json`` and ``report.md`` record it (``<sha>[-dirty]``)."""
+    commit = git_commit(Path(__file__).parent)
+    return "unknown (not a git checkout)" if commit is None else str(commit)
 
 
 def report_markdown(config: ExperimentConfig, out: Path, command: str, dones: Mapping[str, Mapping[str, Any]],
@@ -689,8 +650,7 @@ def run_experiment(config: ExperimentConfig, out: str | Path, command: str | Non
     settings = {"experiment": config.to_dict(), "inputs": {s: dones[s]["settings"] for s in STAGES[:-1]}}
 
     def write_report(stage_dir: Path) -> dict[str, Any]:
-        text = report_markdown(config, out, command, dones, timings, git_commit(Path(__file__).parent),
-                               machine_facts())
+        text = report_markdown(config, out, command, dones, timings, commit_label(), machine_facts())
         path = out / REPORT_FILENAME
         path.write_text(text)
         (stage_dir / "experiment.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))

@@ -69,6 +69,18 @@ def test_bad_config_names_the_key(bad, match):
         load_config(None, bad)
 
 
+def test_resuming_with_another_render_config_is_refused_naming_the_setting(tmp_path):
+    from scvc_lightning.sim.render import RenderConfigError, render_dataset
+
+    dirs = {"output_dir": str(tmp_path / "out"), "work_dir": str(tmp_path / "work")}
+    render_dataset(_load({**dirs, "cameras": {"carve": "default"}}), max_shards=0, show_progress=False)
+    stored = (tmp_path / "out" / "render_config.json").read_text()
+    with pytest.raises(RenderConfigError, match=r"different render config \(episodes.num_train: \d+ -> 99\)"):
+        render_dataset(_load({**dirs, "cameras": {"carve": "default"}, "episodes": {"num_train": 99}}),
+                       max_shards=0, show_progress=False)
+    assert (tmp_path / "out" / "render_config.json").read_text() == stored
+
+
 def test_plan_cameras_guards_training_rows_against_heldout_values(tmp_path):
     from scvc_lightning.protocol import LeakError
     from scvc_lightning.sim.render import plan_cameras

@@ -21,10 +21,8 @@ import hashlib
 import io
 import itertools
 import json
-import os
 import re
 import tarfile
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Iterator, Literal, Sequence
@@ -33,6 +31,7 @@ import numpy as np
 
 from scvc_lightning.data import schema
 from scvc_lightning.data.samples import SampleError, decode_sample
+from scvc_lightning.runs import sha256_file, write_atomic
 
 INDEX_NAME = "index.json"
 INDEX_SCHEMA_VERSION = 1
@@ -99,21 +98,6 @@ def shard_stats(decoded_samples: Sequence[dict[str, Any]]) -> dict[str, dict[str
             for name, a in acc.items()}
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_bytes_durably(tmp: Path, data: bytes) -> None:
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def write_shard_atomic(path: Path, samples: Sequence[dict[str, bytes]], split: str, *,
                        overwrite: bool = False) -> dict:
     """Write ``samples`` (from :func:`~scvc_lightning.data.samples.encode_sample`) as the tar ``path`` atomically.
@@ -152,21 +136,11 @@ def write_shard_atomic(path: Path, samples: Sequence[dict[str, bytes]], split: s
         decoded_samples.append(decoded)
     stats = shard_stats(decoded_samples)
     data = _tar_bytes(samples)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
     try:
-        _write_bytes_durably(tmp, data)
-        if overwrite:
-            os.replace(tmp, path)
-        else:
-            try:
-                os.link(tmp, path)  # atomic create-if-absent, even against a concurrent writer of the same name
-            except FileExistsError:
-                raise ShardError(f"shard {path} already exists (written concurrently?); pass overwrite=True to "
-                                 "replace it or choose another name") from None
-        _fsync_dir(path.parent)
-    finally:
-        tmp.unlink(missing_ok=True)
+        write_atomic(path, data, overwrite=overwrite)  # overwrite=False: atomic create-if-absent, even concurrently
+    except FileExistsError:
+        raise ShardError(f"shard {path} already exists (written concurrently?); pass overwrite=True to "
+                         "replace it or choose another name") from None
     return {
         "name": path.name,
         "split": split,
@@ -257,13 +231,7 @@ def update_index(shard_dir: Path, entry: dict) -> None:
         shards = {e["name"]: e for e in raw["shards"]}
         shards[entry["name"]] = entry
         raw["shards"] = [shards[name] for name in sorted(shards)]
-        tmp = index_path.with_name(f".{INDEX_NAME}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-        try:
-            _write_bytes_durably(tmp, json.dumps(raw, indent=1).encode())
-            os.replace(tmp, index_path)
-            _fsync_dir(shard_dir)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_atomic(index_path, json.dumps(raw, indent=1))
 
 
 def load_index(shard_dir: Path) -> ShardIndex:
@@ -467,15 +435,6 @@ class VerifyReport:
             lines = "\n  ".join(self.problems)
             raise ShardError(f"shard verification ({self.level}) found {len(self.problems)} problem(s):\n  {lines}\n"
                              f"Fix: {REGENERATE_HINT}, or train with on_corrupt='skip' to drop the bad samples")
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file, read in 1 MiB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def verify_shards(shard_dir: Path, split: str | None = None, level: VerifyLevel = "full") -> VerifyReport:

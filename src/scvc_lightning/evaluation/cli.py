@@ -29,7 +29,6 @@ import dataclasses
 import fcntl
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -38,7 +37,6 @@ from typing import Any, Iterator
 
 import yaml
 
-from scvc_lightning.data.shards import sha256_file
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
 from scvc_lightning.evaluation.policy import CheckpointError
@@ -46,6 +44,7 @@ from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_re
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, EvalPlanError, Evaluator, WorkerSettings,
                                                batch_cells, bucket_cameras, init_worker, plan_cells,
                                                run_batch_in_worker, run_in_worker, video_cells)
+from scvc_lightning.runs import changed_keys, check_settings, sha256_file
 
 FINGERPRINT_FILENAME = "eval_config.json"
 SUMMARY_MD = "summary.md"
@@ -174,22 +173,20 @@ def fingerprint(config: EvalConfig, ckpt: Path) -> dict[str, Any]:
     return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": sha256_file(ckpt)}}
 
 
+def _same_evaluation(stored: dict[str, Any], current: dict[str, Any]) -> bool:
+    """The checkpoint's hash and the result keys decide; a moved checkpoint file is the same evaluation."""
+    return stored["ckpt"]["sha256"] == current["ckpt"]["sha256"] and stored["config"] == current["config"]
+
+
 def _check_fingerprint(out: Path, current: dict[str, Any]) -> None:
-    path = out / FINGERPRINT_FILENAME
-    if path.is_file():
-        stored = json.loads(path.read_text())
-        if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"] or stored["config"] != current["config"]:
-            diff = sorted(k for k in set(stored["config"]) | set(current["config"])
-                          if stored["config"].get(k) != current["config"].get(k))
-            if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"]:
-                diff.append("ckpt")
-            raise EvalConfigError(f"{out} holds an evaluation with different settings ({', '.join(diff)}); resuming "
-                                  "would mix two evaluations in one file. Use another --out, or delete it")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(current, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, path)
+    def refuse(stored: dict[str, Any]) -> EvalConfigError:
+        diff = changed_keys(stored["config"], current["config"])
+        if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"]:
+            diff.append("ckpt")
+        return EvalConfigError(f"{out} holds an evaluation with different settings ({', '.join(diff)}); resuming "
+                               "would mix two evaluations in one file. Use another --out, or delete it")
+
+    check_settings(out / FINGERPRINT_FILENAME, current, refuse, same=_same_evaluation)
 
 
 @contextlib.contextmanager

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -38,7 +37,6 @@ import numpy as np
 import yaml
 
 from scvc_lightning.cameras import CameraParams
-from scvc_lightning.data.shards import sha256_file
 from scvc_lightning.evaluation.cli import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError, _check_fingerprint,
                                            _exclusive, _torch_threads, write_summary)
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
@@ -46,6 +44,7 @@ from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec, Obs
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EvalPlanError, _video_frame,
                                                episode_seed, observe, select_tuples, write_video)
+from scvc_lightning.runs import sha256_file, write_atomic
 
 BENCHMARK = "liberoplus"
 ALL_BUCKETS = "all"
@@ -472,9 +471,7 @@ def merge(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, num_shard
         raise EvalConfigError(f"cannot merge {out}: " + "; ".join(problems))
     _check_fingerprint(out, base)
     with _exclusive(out):
-        tmp = out / f".{RESULTS_FILENAME}.{os.getpid()}.tmp"
-        tmp.write_text("".join(r.to_json() + "\n" for r in records))
-        os.replace(tmp, out / RESULTS_FILENAME)
+        write_atomic(out / RESULTS_FILENAME, "".join(r.to_json() + "\n" for r in records))
         merged = read_records(out / RESULTS_FILENAME)
     data, text = write_summary(out, _summary_settings(config, ckpt, merged, len(cells), 0, start))
     print(text)

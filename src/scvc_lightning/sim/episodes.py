@@ -19,14 +19,13 @@ kept as ``env_rewards`` for reference.
 from __future__ import annotations
 
 import io
-import os
-import uuid
 import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from scvc_lightning.runs import write_atomic
 from scvc_lightning.sim.env import AGENTVIEW, SimEnv, get_state, proprio, render
 from scvc_lightning.sim.experts import Expert
 
@@ -148,9 +147,8 @@ def episode_filename(task: str, kind: str, index: int) -> str:
 
 
 def save_episode(path: Path, episode: Episode) -> None:
-    """Write ``episode`` to ``path`` atomically: a unique temp file in the same directory, fsync, rename."""
+    """Write ``episode`` to ``path`` atomically (:func:`~scvc_lightning.runs.write_atomic`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {}
     for f in fields(Episode):
         value = getattr(episode, f.name)
@@ -159,15 +157,7 @@ def save_episode(path: Path, episode: Episode) -> None:
         arrays[f.name] = np.asarray(value)  # str -> '<U' arrays, loadable without pickle
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(path, buf.getvalue())
 
 
 def load_episode(path: Path) -> Episode:

@@ -28,10 +28,8 @@ import argparse
 import json
 import math
 import multiprocessing as mp
-import os
 import sys
 import time
-import uuid
 from collections import Counter
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -42,6 +40,7 @@ import numpy as np
 from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.data import schema
+from scvc_lightning.runs import canonical, check_settings, first_difference, write_atomic
 from scvc_lightning.sim.backend import RenderBackendError
 
 CameraSource = Callable[[str, int, int], list[CameraParams]]  # (split, num, seed) -> perturbed cameras
@@ -475,19 +474,6 @@ def shard_rows(config: RenderConfig, plan: ShardPlan, source: CameraSource | Non
     return episodes, plan_cameras(config, rows, source)
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def manifest_part_path(config: RenderConfig, plan: ShardPlan) -> Path:
     return Path(config.work_dir) / "manifest" / f"{Path(plan.name).stem}.jsonl"
 
@@ -517,7 +503,7 @@ def build_shard(config: RenderConfig, plan: ShardPlan, source: CameraSource | No
         return {"name": plan.name, "skipped": True, "num_samples": 0, "seconds": 0.0}
     start = time.perf_counter()
     episodes, rows = shard_rows(config, plan, source)
-    _write_text_atomic(manifest_part_path(config, plan), _rows_jsonl(rows, plan.name))
+    write_atomic(manifest_part_path(config, plan), _rows_jsonl(rows, plan.name))
     env = _env_for(config, plan.task)
     samples = []
     for row in rows:
@@ -546,13 +532,14 @@ def _worker_build(args: tuple[dict[str, Any], ShardPlan]) -> dict[str, Any]:
 def _check_fingerprint(config: RenderConfig) -> None:
     """Refuse to resume into an output dir rendered from a different config (it would mix two datasets)."""
     path = Path(config.output_dir) / "render_config.json"
-    current = json.dumps(config.fingerprint(), sort_keys=True, indent=1)
-    if path.is_file():
-        if json.loads(path.read_text()) != json.loads(current):
-            raise RenderConfigError(f"{path} was written by a different render config; delete {config.output_dir} "
-                                    f"(and {config.work_dir}) or choose another output_dir / work_dir")
-    else:
-        _write_text_atomic(path, current + "\n")
+    current = config.fingerprint()
+
+    def refuse(stored: dict[str, Any]) -> RenderConfigError:
+        return RenderConfigError(f"{path} was written by a different render config "
+                                 f"({first_difference(stored, canonical(current))}); delete {config.output_dir} "
+                                 f"(and {config.work_dir}) or choose another output_dir / work_dir")
+
+    check_settings(path, current, refuse)
 
 
 def merge_manifest(config: RenderConfig, plans: Sequence[ShardPlan], source: CameraSource | None = None) -> Path:
@@ -562,10 +549,10 @@ def merge_manifest(config: RenderConfig, plans: Sequence[ShardPlan], source: Cam
         part = manifest_part_path(config, plan)
         if not part.is_file():
             _, rows = shard_rows(config, plan, source)
-            _write_text_atomic(part, _rows_jsonl(rows, plan.name))
+            write_atomic(part, _rows_jsonl(rows, plan.name))
         parts.append(part.read_text())
     out = Path(config.output_dir) / "manifest.jsonl"
-    _write_text_atomic(out, "".join(parts))
+    write_atomic(out, "".join(parts))
     return out
 
 
