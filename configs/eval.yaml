@@ -3,7 +3,7 @@
 # (task, camera) cell as in the paper's bucketed comparisons (LIBERO-Plus itself runs 1 trial per variant).
 #   scvc eval --config configs/eval.yaml --ckpt runs/.../last.ckpt --out evals/method \
 #             --official-tasks /path/to/LIBERO-plus/libero/libero/benchmark/task_classification.json
-# Keys not listed keep the defaults documented in scvc_lightning.evaluation.cli.EvalConfig.
+# Keys not listed keep the defaults documented in scvc_lightning.evaluation.bucketed.EvalConfig.
 tasks: [Lift]
 buckets: [nominal, c2_azimuth/interp, c2_azimuth/extrap]
 tuples_per_bucket: 5          # official camera tuples per bucket, spread over its range; null = all of them

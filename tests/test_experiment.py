@@ -10,6 +10,7 @@ import torch
 import yaml
 
 from scvc_lightning import experiment
+from scvc_lightning.commands import experiment as experiment_command
 from scvc_lightning.experiment import (STAGES, ExperimentError, check_stage, deep_merge, load_experiment,
                                        run_stage)
 
@@ -114,7 +115,7 @@ def test_a_started_stage_with_other_settings_is_refused(tmp_path):
 def test_smoke_experiment_writes_a_complete_report_and_a_rerun_skips_every_stage(tmp_path, capsys):
     out = tmp_path / "exp"
     argv = ["run", str(SMOKE), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]
-    assert experiment.main(argv) == 0
+    assert experiment_command.main(argv) == 0
     first = capsys.readouterr().out
     for stage in STAGES:
         done = json.loads((out / stage / "done.json").read_text())
@@ -158,7 +159,7 @@ def test_smoke_experiment_writes_a_complete_report_and_a_rerun_skips_every_stage
         assert (out / link).is_file()
 
     mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    assert experiment.main(argv) == 0
+    assert experiment_command.main(argv) == 0
     second = capsys.readouterr().out
     for stage in STAGES:
         assert f"] {stage}: done (" in second and f"] {stage}: running" not in second
@@ -166,7 +167,7 @@ def test_smoke_experiment_writes_a_complete_report_and_a_rerun_skips_every_stage
 
     # a changed setting of a finished stage is refused, naming the stage
     changed = _variant(tmp_path, {"eval": {"settings": {"trials": 2}}})
-    assert experiment.main(["run", str(changed), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]) == 2
+    assert experiment_command.main(["run", str(changed), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]) == 2
     assert "stage 'eval_control'" in capsys.readouterr().err
 
 

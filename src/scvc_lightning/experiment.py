@@ -32,12 +32,9 @@ Paths inside an experiment YAML are relative to that YAML's directory.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import os
-import shlex
-import sys
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -447,7 +444,7 @@ def eval_buckets(config: ExperimentConfig, requested: Any) -> list[str]:
 
 
 def eval_settings(config: ExperimentConfig, ckpt: str, ckpt_sha: str) -> dict[str, Any]:
-    from scvc_lightning.evaluation.cli import EvalConfig
+    from scvc_lightning.evaluation.bucketed import EvalConfig
 
     render = render_settings(config)["render"]
     carve = render.get("cameras", {}).get("carve")
@@ -468,7 +465,7 @@ def eval_settings(config: ExperimentConfig, ckpt: str, ckpt_sha: str) -> dict[st
 
 def _eval(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
-        from scvc_lightning.evaluation.cli import EvalConfig, evaluate
+        from scvc_lightning.evaluation.bucketed import EvalConfig, evaluate
 
         summary = evaluate(EvalConfig.from_dict(dict(settings["eval"]), "eval.settings"), settings["ckpt"],
                            stage_dir / "run")
@@ -659,38 +656,3 @@ def run_experiment(config: ExperimentConfig, out: str | Path, command: str | Non
     run_stage(out, "report", settings, write_report, timings)
     print(f"==> experiment: {out / REPORT_FILENAME} ({time.perf_counter() - start:.1f} s this call)", flush=True)
     return out / REPORT_FILENAME
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# CLI
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scvc experiment", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="render, train reference + both arms, evaluate, compare, report")
-    run.add_argument("config", help="experiment YAML, e.g. configs/experiment/heldout.yaml")
-    run.add_argument("--out", required=True, help="experiment directory (one folder per stage + report.md)")
-    run.add_argument("--official-tasks", default=None,
-                     help="LIBERO-Plus task_classification.json (overrides the YAML's official_tasks)")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
-    from scvc_lightning.evaluation.cli import EvalConfigError
-    from scvc_lightning.sim.render import RenderConfigError
-
-    try:
-        config = load_experiment(args.config, args.official_tasks)
-        run_experiment(config, args.out, command="scvc experiment " + shlex.join(argv))
-    except (ExperimentError, EvalConfigError, RenderConfigError) as exc:
-        print(f"scvc experiment: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

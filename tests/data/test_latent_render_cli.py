@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from scvc_lightning.sim.render import main
+from scvc_lightning.commands.render import main
 
 REPO = Path(__file__).resolve().parents[2]
 

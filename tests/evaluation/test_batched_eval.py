@@ -27,7 +27,7 @@ from test_policy import IMAGE_SIZE, build_tiny_checkpoint, observation
 
 from scvc_lightning.cameras import NOMINAL, CameraParams
 from scvc_lightning.cli import main
-from scvc_lightning.evaluation.cli import EvalConfig, EvalConfigError
+from scvc_lightning.evaluation.bucketed import EvalConfig, EvalConfigError
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.policy import SCVCPolicy
 from scvc_lightning.evaluation.records import read_records

@@ -20,7 +20,7 @@ from test_policy import IMAGE_SIZE, build_tiny_checkpoint
 
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.cli import main
-from scvc_lightning.evaluation.cli import EvalConfig, EvalConfigError
+from scvc_lightning.evaluation.bucketed import EvalConfig, EvalConfigError
 from scvc_lightning.evaluation.masking import GRAY_LEVEL, MaskSpec, ObservationMask, fill_image
 from scvc_lightning.evaluation.policy import Observation
 from scvc_lightning.evaluation.records import read_records

@@ -220,7 +220,7 @@ def test_wrist_layout_conditions_on_the_wrist_image():
 
 
 def test_a_checkpoint_with_another_chunk_length_executes_its_own_chunk(tmp_path):
-    from scvc_lightning.evaluation.cli import EvalConfig
+    from scvc_lightning.evaluation.bucketed import EvalConfig
     from scvc_lightning.evaluation.rollout import Evaluator, WorkerSettings
 
     ckpt = build_tiny_checkpoint(tmp_path, chunk=8)

@@ -37,8 +37,8 @@ import numpy as np
 import yaml
 
 from scvc_lightning.cameras import CameraParams
-from scvc_lightning.evaluation.cli import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError, _check_fingerprint,
-                                           _exclusive, _torch_threads, write_summary)
+from scvc_lightning.evaluation.bucketed import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError,
+                                                _check_fingerprint, _exclusive, _torch_threads, write_summary)
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
@@ -485,44 +485,3 @@ def is_liberoplus_config(path: str | Path) -> bool:
         return False
     data = yaml.safe_load(path.read_text()) or {}
     return isinstance(data, dict) and data.get("benchmark") == BENCHMARK
-
-
-def config_from_args(args: Any) -> LiberoEvalConfig:
-    """The YAML of ``--config`` with the command line's overrides (the robosuite evaluator's flags)."""
-    data = yaml.safe_load(Path(args.config).read_text()) or {}
-    simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
-              "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
-              "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos, "suites": args.suites}
-    data.update({k: v for k, v in simple.items() if v is not None})
-    if data.get("buckets") == [ALL_BUCKETS]:
-        data["buckets"] = ALL_BUCKETS
-    if args.mask is not None:
-        data["mask"] = None if args.mask == "none" else args.mask
-    if args.max_steps is not None:
-        data["max_steps"] = {suite: args.max_steps for suite in data.get("suites", LiberoEvalConfig().suites)}
-    return LiberoEvalConfig.from_dict(data, "command line")
-
-
-def main_from_args(args: Any) -> int:
-    """``scvc eval`` for a ``benchmark: liberoplus`` config (dispatched from ``evaluation.cli.main``)."""
-    from scvc_lightning.evaluation.policy import CheckpointError
-    from scvc_lightning.sim.backend import RenderBackendError
-    from scvc_lightning.sim.liberoplus import LiberoPlusMissingError, NotACameraTaskError, UnknownTaskError
-
-    try:
-        config = config_from_args(args)
-        if args.merge:
-            if args.num_shards is None:
-                raise EvalConfigError("--merge needs --num-shards N, the size of the job array that ran the parts")
-            merge(config, args.ckpt, args.out, args.num_shards)
-        else:
-            if args.shard_index is not None and args.num_shards is None:
-                raise EvalConfigError("--shard-index needs --num-shards")
-            evaluate(config, args.ckpt, args.out, shard_index=args.shard_index, num_shards=args.num_shards,
-                     show_progress=not args.no_progress)
-    except (EvalConfigError, EvalPlanError, CheckpointError, RenderBackendError, FileNotFoundError,
-            LiberoPlusMissingError, UnknownTaskError, NotACameraTaskError) as exc:
-        print(f"scvc eval: {exc}", file=sys.stderr)
-        return 2
-    return 0

@@ -118,7 +118,7 @@ def test_pairs_fit_eval_merge_compare(demo_file, tmp_path):
 
 def test_merge_refuses_missing_parts_and_bad_names(tmp_path, liberoplus_paths):
     from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, merge, plan_cells
-    from scvc_lightning.evaluation.cli import EvalConfigError
+    from scvc_lightning.evaluation.bucketed import EvalConfigError
     from scvc_lightning.sim.liberoplus.tasks import UnknownTaskError
 
     ckpt = tmp_path / "x.ckpt"

@@ -1,0 +1,365 @@
+"""Closed-loop bucketed evaluation of one checkpoint (paper Sec. V-C, Sec. VI); ``scvc eval`` is its command.
+
+    scvc eval --config configs/eval.yaml --ckpt runs/.../last.ckpt --out evals/method [--workers 2]
+              [--official-tasks PATH] [--videos N] [--mask scene|wrist --fill black|gray|noise]
+
+:func:`evaluate` runs ``trials`` episodes for every (task, camera) cell: the nominal camera (bucket ``nominal``) and
+``tuples_per_bucket`` official LIBERO-Plus camera tuples of each listed bucket (see
+:mod:`scvc_lightning.evaluation.rollout` for the cells, seeds and the episode contract). Each finished episode is
+appended to ``OUT/episodes.jsonl`` at once (fsynced), so an interrupted run loses only the episodes in flight;
+running the same command again skips the finished cells and runs the rest, which repeats and loses nothing.
+``OUT/eval_config.json`` fingerprints the settings that decide the results (config, checkpoint hash, mask), and a
+rerun with different ones is refused instead of mixing two evaluations in one file. At the end the per-bucket,
+per-task-and-bucket and per-cell success rates with Wilson 95% intervals are printed and written to
+``OUT/summary.md`` and ``OUT/summary.json``; ``scvc compare`` pairs two such directories.
+
+``--workers W`` spawns W processes, each with its own policy copy and env; results do not depend on W, because
+every episode is a function of its cell and seed alone. ``--batch-size B`` runs up to B cells of one task per worker
+in lock-step, each in its own env, with one batched sampler call per replanning step
+(:func:`~scvc_lightning.evaluation.rollout.run_episodes`); results do not depend on B either (the sampler's float
+rounding aside). Records are appended as episodes finish; with several workers a batch's records arrive when the
+whole batch is done, so a killed run loses at most the batches in flight.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import json
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import yaml
+
+from scvc_lightning.evaluation.compare import RESULTS_FILENAME
+from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
+from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_record, read_records, summarise
+from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, EvalPlanError, Evaluator, WorkerSettings,
+                                               batch_cells, bucket_cameras, init_worker, plan_cells,
+                                               run_batch_in_worker, run_in_worker, video_cells)
+from scvc_lightning.runs import changed_keys, check_settings, sha256_file
+
+FINGERPRINT_FILENAME = "eval_config.json"
+SUMMARY_MD = "summary.md"
+SUMMARY_JSON = "summary.json"
+LOCK_FILENAME = ".scvc_eval.lock"
+VIDEO_DIRNAME = "videos"
+
+
+class EvalConfigError(ValueError):
+    """A config value that cannot run; the message names the key, the value and the fix."""
+
+
+@dataclass
+class EvalConfig:
+    """``configs/eval.yaml``. Defaults follow the paper's pre-registered primary comparison (Sec. V-C).
+
+    tasks: robosuite tasks (``scvc_lightning.sim.env.TASKS``).
+    buckets: ``nominal`` and/or bucket names of the carve spec; the paper's primary endpoints are
+        ``c2_azimuth/interp`` and ``c2_azimuth/extrap``.
+    tuples_per_bucket: official camera tuples per bucket, spread over its range; null = every official tuple.
+    official_tasks: LIBERO-Plus's ``task_classification.json`` (or a text list of camera task names); needed
+        for every bucket but ``nominal``.
+    carve: carve spec YAML; null = the packaged default (``configs/protocol/carve.yaml``).
+    trials: episodes per (task, camera) cell; 10 as in the paper's bucketed comparisons (LIBERO-Plus itself
+        asks for 1 per variant: say which protocol produced a number).
+    seed: base seed of the initial states (paired across cameras and checkpoints).
+    max_steps: per-task step limit (20 Hz control steps); the scripted experts need ~34 (Lift) to ~150 steps.
+    num_execute_steps: actions of each chunk executed open loop before replanning; null = the whole chunk (16).
+    num_sample_steps: sampler steps per chunk; null = the checkpoint's ``num_sample_steps``.
+    chunk_size: K of the action chunk; null (default) reads it from the checkpoint, and a value that disagrees
+        with the checkpoint's K is refused (it would execute rows past the trained chunk, or repeat them).
+    weights: ``ema`` (the checkpoint's state_dict; the EMA average when the run used EMAWeightAveraging) or
+        ``current`` (the raw weights).
+    mask / fill: the masking audit (Sec. VI-B): blank ``scene`` or ``wrist`` with ``black``, ``gray``, ``noise``.
+    msaa / reflections: render settings; keep the training renders' (both off by default, ``scvc render``).
+    workers: evaluation processes; threads_per_worker: torch threads in each.
+    batch_size: episodes each worker runs in lock-step, one env each, with one batched sampler call per replanning
+        step; 1 runs them one at a time. Default 8: on 2 CPU cores the sampler's cost per chunk and row stops
+        falling from about 4 rows on (``benchmarks/eval_profile.py``), and 8 leaves room for episodes that end early.
+        A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
+    videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
+    """
+
+    tasks: list[str] = field(default_factory=lambda: ["Lift"])
+    buckets: list[str] = field(default_factory=lambda: [NOMINAL_BUCKET, "c2_azimuth/interp", "c2_azimuth/extrap"])
+    tuples_per_bucket: int | None = 5
+    official_tasks: str | None = None
+    carve: str | None = None
+    trials: int = 10
+    seed: int = 0
+    max_steps: dict[str, int] = field(default_factory=lambda: {"Lift": 150, "Stack": 300, "PickPlaceCan": 300})
+    num_execute_steps: int | None = None
+    num_sample_steps: int | None = None
+    chunk_size: int | None = None
+    weights: str = "ema"
+    mask: str | None = None
+    fill: str = "black"
+    msaa: bool = False
+    reflections: bool = False
+    workers: int = 1
+    threads_per_worker: int = 1
+    batch_size: int = 8
+    videos: int = 0
+
+    # settings that do not change any episode's result: excluded from the resume fingerprint
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "batch_size", "videos")
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, key: str, what: str) -> None:
+            if not ok:
+                raise EvalConfigError(f"eval config: {key}={getattr(self, key)!r} is invalid; {what}")
+
+        need(isinstance(self.tasks, list) and bool(self.tasks), "tasks", "list at least one task, e.g. [Lift]")
+        need(isinstance(self.buckets, list) and bool(self.buckets), "buckets", "list e.g. [nominal, c2_azimuth/extrap]")
+        need(self.tuples_per_bucket is None or self.tuples_per_bucket >= 1, "tuples_per_bucket", "use >= 1 or null")
+        need(self.trials >= 1, "trials", "use >= 1")
+        need(isinstance(self.max_steps, dict) and all(isinstance(v, int) and v >= 1 for v in self.max_steps.values()),
+             "max_steps", "map each task to a positive step limit, e.g. {Lift: 150}")
+        missing = [t for t in self.tasks if t not in self.max_steps]
+        need(not missing, "max_steps", f"add a step limit for {missing}")
+        need(self.chunk_size is None or self.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
+        need(self.num_execute_steps is None or (self.num_execute_steps >= 1 and (
+            self.chunk_size is None or self.num_execute_steps <= self.chunk_size)), "num_execute_steps",
+             f"use 1..chunk_size ({self.chunk_size or 'the checkpoint K'}) or null")
+        need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
+        need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
+        need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
+        need(self.fill in FILLS, "fill", f"use one of {FILLS}")
+        need(self.workers >= 1, "workers", "use >= 1")
+        need(self.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
+        need(isinstance(self.batch_size, int) and self.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
+        need(self.videos >= 0, "videos", "use >= 0")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> "EvalConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise EvalConfigError(f"{source}: unknown key(s) {unknown}; the eval config keys are {sorted(known)}")
+        return cls(**data)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "EvalConfig":
+        path = Path(path)
+        if not path.is_file():
+            raise EvalConfigError(f"eval config {str(path)!r} does not exist (the shipped one is configs/eval.yaml)")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise EvalConfigError(f"{path}: expected a mapping of eval settings, got {type(data).__name__}")
+        return cls.from_dict(data, str(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def mask_spec(self) -> MaskSpec:
+        return MaskSpec(self.mask, self.fill)
+
+
+def fingerprint(config: EvalConfig, ckpt: Path) -> dict[str, Any]:
+    """What decides the results of a run directory: the config's result keys, the checkpoint and task-file hashes."""
+    settings = {k: v for k, v in config.to_dict().items() if k not in EvalConfig.NON_RESULT_KEYS}
+    for key in ("official_tasks", "carve"):
+        if settings[key] is not None and Path(settings[key]).is_file():
+            settings[key] = {"path": str(settings[key]), "sha256": sha256_file(Path(settings[key]))}
+    return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": sha256_file(ckpt)}}
+
+
+def _same_evaluation(stored: dict[str, Any], current: dict[str, Any]) -> bool:
+    """The checkpoint's hash and the result keys decide; a moved checkpoint file is the same evaluation."""
+    return stored["ckpt"]["sha256"] == current["ckpt"]["sha256"] and stored["config"] == current["config"]
+
+
+def _check_fingerprint(out: Path, current: dict[str, Any]) -> None:
+    def refuse(stored: dict[str, Any]) -> EvalConfigError:
+        diff = changed_keys(stored["config"], current["config"])
+        if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"]:
+            diff.append("ckpt")
+        return EvalConfigError(f"{out} holds an evaluation with different settings ({', '.join(diff)}); resuming "
+                               "would mix two evaluations in one file. Use another --out, or delete it")
+
+    check_settings(out / FINGERPRINT_FILENAME, current, refuse, same=_same_evaluation)
+
+
+@contextlib.contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    """One writer per run directory: records are appended by a single process."""
+    with open(out / LOCK_FILENAME, "a+") as lock:
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise EvalConfigError(f"another `scvc eval` is writing to {out}; wait for it or use another --out") \
+                from None
+        try:
+            yield
+        finally:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def _torch_threads(num: int) -> Iterator[None]:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(num)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _rate_dict(rate: SuccessRate) -> dict[str, float | int]:
+    return {"successes": rate.successes, "trials": rate.trials, "rate": rate.rate, "low": rate.low, "high": rate.high}
+
+
+def _pct(rate: SuccessRate) -> str:
+    return f"{100 * rate.rate:5.1f}% [{100 * rate.low:5.1f}, {100 * rate.high:5.1f}]  ({rate.successes}/{rate.trials})"
+
+
+def summary_dict(summary: RunSummary, settings: dict[str, Any]) -> dict[str, Any]:
+    by_task_bucket: dict[str, dict[str, list[int]]] = {}
+    for t in summary.tasks.values():
+        counts = by_task_bucket.setdefault(t.env_task, {}).setdefault(t.bucket, [0, 0])
+        counts[0] += t.success.successes
+        counts[1] += t.success.trials
+    total = [sum(b.success.successes for b in summary.buckets.values()),
+             sum(b.success.trials for b in summary.buckets.values())]
+    return {
+        "settings": settings,
+        "num_episodes": total[1],
+        "overall": _rate_dict(SuccessRate.from_counts(*total)) if total[1] else None,
+        "buckets": {name: {**_rate_dict(b.success), "num_tasks": b.num_tasks, "mean_task_rate": b.mean_task_rate}
+                    for name, b in summary.buckets.items()},
+        "env_tasks": {task: {b: _rate_dict(SuccessRate.from_counts(*c)) for b, c in sorted(buckets.items())}
+                      for task, buckets in sorted(by_task_bucket.items())},
+        "tasks": {tid: {"env_task": t.env_task, "camera": list(t.camera), "bucket": t.bucket,
+                        **_rate_dict(t.success)} for tid, t in summary.tasks.items()},
+    }
+
+
+def summary_markdown(data: dict[str, Any]) -> str:
+    s = data["settings"]
+    mask = "none" if s["mask"] is None else f"{s['mask']} stream blanked, fill {s['fill']}"
+    lines = [
+        "# scvc eval summary", "",
+        f"- checkpoint: `{s['ckpt']}` (weights: {s['weights']})",
+        f"- mask: {mask}",
+        f"- protocol: {s['trials']} trial(s) per (task, camera) cell, base seed {s['seed']}, "
+        f"{s['tuples_per_bucket'] if s['tuples_per_bucket'] is not None else 'all'} official tuple(s) per bucket",
+        f"- step limits: {s['max_steps']}; open-loop steps per chunk: {s['num_execute_steps'] or 'full chunk'}",
+        f"- episodes: {data['num_episodes']}; success rates with Wilson 95% intervals (episodes pooled)", "",
+        "## Per bucket", "", "| bucket | tasks | success [95% CI] |", "|---|---:|---|",
+    ]
+    for name, b in data["buckets"].items():
+        lines.append(f"| {name} | {b['num_tasks']} | {_pct(SuccessRate(**{k: b[k] for k in _RATE_KEYS}))} |")
+    lines += ["", "## Per task and bucket", "", "| task | bucket | success [95% CI] |", "|---|---|---|"]
+    for task, buckets in data["env_tasks"].items():
+        for name, r in buckets.items():
+            lines.append(f"| {task} | {name} | {_pct(SuccessRate(**r))} |")
+    lines += ["", "## Per (task, camera) cell", "", "| task_id | bucket | success [95% CI] |", "|---|---|---|"]
+    for tid, t in data["tasks"].items():
+        lines.append(f"| {tid} | {t['bucket']} | {_pct(SuccessRate(**{k: t[k] for k in _RATE_KEYS}))} |")
+    return "\n".join(lines) + "\n"
+
+
+_RATE_KEYS = ("successes", "trials", "rate", "low", "high")
+
+
+def write_summary(out: Path, settings: dict[str, Any]) -> tuple[dict[str, Any], str]:
+    """Summarise ``out/episodes.jsonl`` into ``summary.json`` and ``summary.md``; returns both."""
+    data = summary_dict(summarise(read_records(out / RESULTS_FILENAME)), settings)
+    text = summary_markdown(data)
+    (out / SUMMARY_JSON).write_text(json.dumps(data, indent=1) + "\n")
+    (out / SUMMARY_MD).write_text(text)
+    return data, text
+
+
+def _run_cells(config: EvalConfig, settings: WorkerSettings, todo: list[EvalCell], videos: set[tuple[str, int]],
+               results_path: Path, show_progress: bool) -> None:
+    from tqdm import tqdm
+
+    done_successes, done_count = 0, 0
+    bar = tqdm(total=len(todo), unit="ep", desc="scvc eval", disable=not show_progress, file=sys.stderr)
+
+    def record_result(record_dict: dict) -> None:
+        nonlocal done_successes, done_count
+        from scvc_lightning.evaluation.records import EpisodeRecord
+
+        record = EpisodeRecord.from_dict(record_dict)
+        append_record(results_path, record)
+        done_count += 1
+        done_successes += int(record.success)
+        bar.update(1)
+        bar.set_postfix_str(f"success {done_successes}/{done_count}")
+
+    batches = batch_cells(todo, config.batch_size)
+    try:
+        if config.workers == 1 or len(batches) <= 1:
+            with _torch_threads(config.threads_per_worker):
+                evaluator = Evaluator(settings)
+                if config.batch_size == 1:
+                    for cell in todo:
+                        record, _ = evaluator.run(cell, cell.key in videos)
+                        record_result(record.to_dict())
+                else:
+                    for batch in batches:
+                        evaluator.run_batch(batch, [c.key in videos for c in batch],
+                                            on_done=lambda record, _: record_result(record.to_dict()))
+        else:
+            context = mp.get_context("spawn")
+            with context.Pool(min(config.workers, len(batches)), initializer=init_worker,
+                              initargs=(settings,)) as pool:
+                if config.batch_size == 1:
+                    for record_dict, _ in pool.imap_unordered(run_in_worker, [(c, c.key in videos) for c in todo]):
+                        record_result(record_dict)
+                else:
+                    jobs = [(batch, [c.key in videos for c in batch]) for batch in batches]
+                    for done in pool.imap_unordered(run_batch_in_worker, jobs):
+                        for record_dict, _ in done:
+                            record_result(record_dict)
+    finally:
+        bar.close()
+
+
+def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the evaluation of ``ckpt`` into ``out``; returns the summary dict."""
+    from scvc_lightning.evaluation.records import done_cells
+
+    ckpt, out = Path(ckpt), Path(out)
+    if not ckpt.is_file():
+        raise EvalConfigError(f"--ckpt {str(ckpt)!r} does not exist; pass the .ckpt written by `scvc fit`")
+    cameras = bucket_cameras(config.buckets, config.tuples_per_bucket, config.official_tasks, config.carve)
+    cells = plan_cells(config.tasks, cameras, config.trials, config.seed)
+    _check_fingerprint(out, fingerprint(config, ckpt))
+    results_path = out / RESULTS_FILENAME
+    start = time.perf_counter()
+    with _exclusive(out):
+        done = done_cells(results_path)
+        planned = {c.key for c in cells}
+        stray = sorted(done - planned)
+        if stray:
+            raise EvalConfigError(f"{results_path} holds cells this config does not plan, e.g. {stray[:3]}; it was "
+                                  "written by another evaluation: use another --out")
+        todo = [c for c in cells if c.key not in done]
+        videos = video_cells(cells, config.videos)
+        settings = WorkerSettings(
+            ckpt=str(ckpt), weights=config.weights, max_steps=dict(config.max_steps),
+            num_execute_steps=config.num_execute_steps, num_sample_steps=config.num_sample_steps,
+            chunk_size=config.chunk_size, mask=config.mask_spec, msaa=config.msaa, reflections=config.reflections,
+            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker)
+        if todo:
+            _run_cells(config, settings, todo, videos, results_path, show_progress)
+        records = read_records(results_path)
+    weights = sorted({r.extras.get("weights", config.weights) for r in records}) or [config.weights]
+    summary_settings = {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights),
+                        "num_planned_episodes": len(cells), "num_run_now": len(todo),
+                        "seconds_this_call": round(time.perf_counter() - start, 2)}
+    data, text = write_summary(out, summary_settings)
+    print(text)
+    return data
