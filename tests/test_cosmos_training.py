@@ -170,7 +170,7 @@ def test_checkpoint_loads_as_a_policy_with_weights_only_and_plans(wan_runs):
 def test_guard_and_ghosting_report_with_the_vae_codec(wan_runs, latent_shards, tmp_path):
     from PIL import Image
 
-    from scvc_lightning.report.cli import main as report_main
+    from scvc_lightning.commands.report import main as report_main
 
     for arm in ("selective", "wrong"):
         guard = wan_runs[arm]["guard"]

@@ -479,9 +479,10 @@ def _eval(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
 
 def _compare(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.commands.compare import main as compare_main
         from scvc_lightning.evaluation import compare
 
-        rc = compare.main([settings["control"], settings["method"], "--out", str(stage_dir),
+        rc = compare_main([settings["control"], settings["method"], "--out", str(stage_dir),
                            "--resamples", str(settings["resamples"]), "--seed", str(settings["seed"])])
         if rc != 0:
             raise ExperimentError(f"compare: `scvc compare` exited with {rc} (its message is above)")

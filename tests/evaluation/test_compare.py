@@ -17,6 +17,7 @@ from PIL import Image
 from scipy.stats import binomtest
 
 from scvc_lightning.cameras import CameraParams
+from scvc_lightning.commands import compare as compare_command
 from scvc_lightning.evaluation import compare
 from scvc_lightning.evaluation.records import (
     DuplicateCellError,
@@ -225,7 +226,7 @@ def runs(tmp_path):
 def test_compare_writes_table_ii(runs, tmp_path, capsys):
     control, method = runs
     out = tmp_path / "out"
-    assert compare.main([str(control), str(method), "--resamples", "4000", "--seed", "0", "--out", str(out)]) == 0
+    assert compare_command.main([str(control), str(method), "--resamples", "4000", "--seed", "0", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert printed == (out / "table.md").read_text()
 
@@ -264,7 +265,7 @@ def test_compare_is_deterministic_for_a_seed(runs, tmp_path):
     control, method = runs
     outputs = []
     for name, seed in (("a", "5"), ("b", "5")):
-        assert compare.main([str(control), str(method), "--resamples", "500", "--seed", seed,
+        assert compare_command.main([str(control), str(method), "--resamples", "500", "--seed", seed,
                              "--out", str(tmp_path / name)]) == 0
         outputs.append((tmp_path / name / "table.csv").read_text())
     assert outputs[0] == outputs[1]
@@ -283,7 +284,7 @@ def test_compare_refuses_mismatched_cells(tmp_path, capsys):
     missing = {("A_view_70_0_100_0_0", 3)}
     extra = [_rec("Z", [70, 0, 100, 0, 0], "c2_azimuth/extrap", t, True) for t in range(2)]
     method = _write_run(tmp_path / "method", 1, skip=missing, extra=extra)
-    assert compare.main([str(control), str(method), "--out", str(tmp_path / "out")]) == 2
+    assert compare_command.main([str(control), str(method), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "do not cover identical (task_id, trial) cells: 27 shared" in err
     assert "1 only in control, e.g. (A_view_70_0_100_0_0, trial 3)" in err
@@ -301,7 +302,7 @@ def test_compare_refuses_differently_bucketed_runs(tmp_path):
 
 def test_compare_reports_a_missing_run(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
-    assert compare.main([str(tmp_path / "empty"), str(tmp_path / "empty")]) == 2
+    assert compare_command.main([str(tmp_path / "empty"), str(tmp_path / "empty")]) == 2
     assert "episodes.jsonl" in capsys.readouterr().err
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from scvc_lightning.commands.report import curve as curve_command
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, wilson_interval
-from scvc_lightning.report import curve
 
 
 def _eval_dir(root: Path, step: int, outcomes: list[bool], bucket: str = "nominal") -> Path:
@@ -30,7 +30,7 @@ def test_points_sit_at_the_checkpoint_step_with_the_pooled_rate_and_wilson_bound
     late = _eval_dir(tmp_path, 2000, [True] * 41 + [False] * 9)
     early = _eval_dir(tmp_path, 500, [True] * 3 + [False] * 17)
     out = tmp_path / "fig" / "curve.png"
-    assert curve.main([str(late), str(early), "--out", str(out), "--target", "0.8"]) == 0
+    assert curve_command.main([str(late), str(early), "--out", str(out), "--target", "0.8"]) == 0
     assert out.stat().st_size > 10_000  # a rendered figure, not an empty canvas
     points = json.loads(out.with_suffix(".json").read_text())
     assert [p["step"] for p in points] == [500, 2000]  # sorted by step, whatever the argument order
@@ -43,10 +43,10 @@ def test_points_sit_at_the_checkpoint_step_with_the_pooled_rate_and_wilson_bound
 
 def test_a_directory_without_the_bucket_or_the_checkpoint_is_refused_by_name(tmp_path, capsys):
     other = _eval_dir(tmp_path, 100, [True], bucket="c2_azimuth/interp")
-    assert curve.main([str(other), "--out", str(tmp_path / "c.png")]) == 2
+    assert curve_command.main([str(other), "--out", str(tmp_path / "c.png")]) == 2
     assert "no episodes in bucket 'nominal'" in capsys.readouterr().err
     (tmp_path / "step=100.ckpt").unlink()
-    assert curve.main([str(other), "--out", str(tmp_path / "c.png"), "--bucket", "c2_azimuth/interp"]) == 2
+    assert curve_command.main([str(other), "--out", str(tmp_path / "c.png"), "--bucket", "c2_azimuth/interp"]) == 2
     assert "is gone" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        curve.main([str(other), "--out", str(tmp_path / "c.png"), "--target", "80"])
+        curve_command.main([str(other), "--out", str(tmp_path / "c.png"), "--target", "80"])

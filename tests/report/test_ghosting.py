@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from scvc_lightning.report import ghosting as Gh
-from scvc_lightning.report.cli import main as report_main
+from scvc_lightning.commands.report import main as report_main
 
 
 @pytest.fixture(scope="module")

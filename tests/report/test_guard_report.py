@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from scvc_lightning.report import guard as G
-from scvc_lightning.report.cli import main as report_main
+from scvc_lightning.commands.report import main as report_main
 
 
 def test_runs_are_found_under_a_parent_and_each_listed_once(tiny_runs):

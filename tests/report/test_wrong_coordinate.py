@@ -7,6 +7,7 @@ import json
 import pytest
 import yaml
 
+from scvc_lightning.commands.report import wrong_coordinate as wrong_coordinate_command
 from scvc_lightning.report import wrong_coordinate as W
 from scvc_lightning.report.guard import load_guard_runs
 
@@ -51,11 +52,11 @@ def test_plot_only_reads_the_recorded_runs(tiny_runs, tmp_path, capsys):
                for arm, name in (("method", "selective"), ("wrong_coordinate", "wrong"))]
     (tmp_path / "summary.json").write_text(json.dumps({"arms": entries}))
     figure = tmp_path / "guard.png"
-    rc = W.main(["--out-root", str(tmp_path), "--plot-only", "--figure", str(figure)])
+    rc = wrong_coordinate_command.main(["--out-root", str(tmp_path), "--plot-only", "--figure", str(figure)])
     assert rc in (0, 1) and figure.stat().st_size > 0
     summary = json.loads((tmp_path / "summary.json").read_text())["arms"]
     for entry, name in zip(summary, ("selective", "wrong")):
         (run,) = load_guard_runs([tiny_runs[name]["dir"] / "version_0"])
         assert entry["last_guard"] == pytest.approx(run.last) and entry["reference"] == pytest.approx(run.reference)
     assert ("AS PREDICTED" if rc == 0 else "NOT AS PREDICTED") in capsys.readouterr().out
-    assert W.main(["--out-root", str(tmp_path / "none"), "--plot-only"]) == 2
+    assert wrong_coordinate_command.main(["--out-root", str(tmp_path / "none"), "--plot-only"]) == 2

@@ -39,8 +39,8 @@ import yaml
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
 from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_record, read_records, summarise
-from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, EvalPlanError, Evaluator, WorkerSettings,
-                                               batch_cells, bucket_cameras, init_worker, plan_cells,
+from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, Evaluator, WorkerSettings, batch_cells,
+                                               bucket_cameras, init_worker, plan_cells,
                                                run_batch_in_worker, run_in_worker, video_cells)
 from scvc_lightning.runs import changed_keys, check_settings, sha256_file
 

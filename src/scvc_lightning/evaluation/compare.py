@@ -1,4 +1,4 @@
-"""``scvc compare CONTROL_DIR METHOD_DIR``: Table II from two evaluation runs (paper Sec. V-C, Sec. VI).
+"""Table II from two evaluation runs (paper Sec. V-C, Sec. VI); ``scvc compare CONTROL_DIR METHOD_DIR`` is its command.
 
 Each run directory holds the evaluator's ``episodes.jsonl`` (:data:`RESULTS_FILENAME`, format in
 :mod:`scvc_lightning.evaluation.records`); a path to a ``.jsonl`` file is accepted too. The two runs must cover
@@ -17,11 +17,8 @@ the settings). The markdown table is always printed.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
-import warnings
 import zlib
 from collections import defaultdict
 from collections.abc import Sequence
@@ -33,8 +30,6 @@ import numpy as np
 from scvc_lightning.evaluation.records import (
     NUM_EXAMPLES,
     EpisodeRecord,
-    RecordError,
-    TruncatedRecordWarning,
     read_records,
 )
 from scvc_lightning.report.tables import bucket_sort_key, csv_table, markdown_table
@@ -186,66 +181,3 @@ def write_outputs(rows: Sequence[BucketComparison], out: str | os.PathLike, sett
     payload = {"settings": settings, "rows": [asdict(row) for row in rows]}
     paths[COMPARISON_JSON].write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
     return paths
-
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="scvc compare",
-        description="Paired task bootstrap of two evaluation runs, per bucket (paper Table II). Each run is a "
-        f"directory holding {RESULTS_FILENAME} (or that file).",
-    )
-    parser.add_argument("control", help="control run (lambda_CV = 0): directory with episodes.jsonl")
-    parser.add_argument("method", help="method run (SCVC): directory with episodes.jsonl")
-    parser.add_argument("--resamples", type=int, default=DEFAULT_RESAMPLES,
-                        help=f"bootstrap resamples per bucket (default {DEFAULT_RESAMPLES:,}, as in the paper)")
-    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
-    parser.add_argument("--confidence", type=float, default=0.95, help="interval level (default 0.95)")
-    parser.add_argument("--out", default=None,
-                        help="directory for table.md, table.csv, forest.png, comparison.json (default: print only)")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    if args.resamples < 1:
-        print(f"scvc compare: error: --resamples must be >= 1, got {args.resamples}", file=sys.stderr)
-        return 2
-    if not 0.0 < args.confidence < 1.0:
-        print(f"scvc compare: error: --confidence must lie in (0, 1), got {args.confidence}", file=sys.stderr)
-        return 2
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", TruncatedRecordWarning)
-            control = load_run(args.control)
-            method = load_run(args.method)
-        for warning in caught:
-            print(f"scvc compare: warning: {warning.message}", file=sys.stderr)
-        rows = compare_runs(control, method, num_resamples=args.resamples, seed=args.seed,
-                            confidence=args.confidence)
-    except (FileNotFoundError, RecordError, CellMismatchError) as err:
-        print(f"scvc compare: error: {err}", file=sys.stderr)
-        return 2
-    num_seed_mismatches = count_seed_mismatches(control, method)
-    if num_seed_mismatches:
-        print(f"scvc compare: warning: {num_seed_mismatches} cells ran with different episode seeds in the two "
-              "runs; the comparison stays paired by task, but initial states may differ", file=sys.stderr)
-    print(markdown_table(rows, seed=args.seed), end="")
-    if args.out is None:
-        print(f"(pass --out DIR to write {TABLE_MD}, {TABLE_CSV}, {FOREST_PNG}, {COMPARISON_JSON})", file=sys.stderr)
-        return 0
-    settings = {
-        "control": str(results_path(args.control)),
-        "method": str(results_path(args.method)),
-        "num_resamples": args.resamples,
-        "seed": args.seed,
-        "confidence": args.confidence,
-        "num_episodes": len(control),
-        "num_seed_mismatches": num_seed_mismatches,
-    }
-    paths = write_outputs(rows, args.out, settings)
-    print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -14,10 +14,8 @@ JSON, so the figure in the docs can be checked against the numbers it shows.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -100,29 +98,3 @@ def draw_curve(points: Sequence[CurvePoint], out: Path, bucket: str, target: flo
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="scvc report curve", description=__doc__.split("\n\n")[0])
-    parser.add_argument("eval_dirs", nargs="+", help="directories written by `scvc eval --out`, one per checkpoint")
-    parser.add_argument("--out", required=True, type=Path, help="PNG to write (the table goes beside it as .json)")
-    parser.add_argument("--bucket", default="nominal", help="bucket whose pooled success is plotted")
-    parser.add_argument("--target", type=float, help="success rate to draw as the bar (a proportion, e.g. 0.8)")
-    parser.add_argument("--title", help="figure title")
-    args = parser.parse_args(argv)
-    if args.target is not None and not 0 < args.target <= 1:
-        parser.error(f"--target {args.target}: give a proportion in (0, 1], e.g. 0.8")
-    try:
-        points = sorted((curve_point(d, args.bucket) for d in args.eval_dirs), key=lambda p: (p.step, p.eval_dir))
-    except (CurveError, FileNotFoundError) as exc:
-        print(f"scvc report curve: {exc}", file=sys.stderr)
-        return 2
-    draw_curve(points, args.out, args.bucket, args.target, args.title)
-    args.out.with_suffix(".json").write_text(json.dumps([asdict(p) for p in points], indent=2) + "\n")
-    print(curve_table(points, args.bucket))
-    print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

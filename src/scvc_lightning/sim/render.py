@@ -40,7 +40,6 @@ from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.data import schema
 from scvc_lightning.runs import canonical, check_settings, first_difference, write_atomic
-from scvc_lightning.sim.backend import RenderBackendError
 
 CameraSource = Callable[[str, int, int], list[CameraParams]]  # (split, num, seed) -> perturbed cameras
 

@@ -6,7 +6,8 @@
     curve             closed-loop success against training step from several `scvc eval` runs
 
 Exit status: 0 on success, 1 when a check does not come out as predicted (wrong-coordinate), 2 for bad arguments
-or missing inputs. Each subcommand module owns its parser; this file only dispatches.
+or missing inputs. Each subcommand is a module of this package over its library module in
+:mod:`scvc_lightning.report`; this file only dispatches.
 """
 
 from __future__ import annotations
@@ -16,11 +17,11 @@ import sys
 from typing import Sequence
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "guard": ("scvc_lightning.report.guard", "guard ratio against step for several runs (PNG or HTML)"),
-    "ghosting": ("scvc_lightning.report.ghosting", "decoded future scenes of two checkpoints, both views"),
-    "wrong-coordinate": ("scvc_lightning.report.wrong_coordinate",
+    "guard": ("scvc_lightning.commands.report.guard", "guard ratio against step for several runs (PNG or HTML)"),
+    "ghosting": ("scvc_lightning.commands.report.ghosting", "decoded future scenes of two checkpoints, both views"),
+    "wrong-coordinate": ("scvc_lightning.commands.report.wrong_coordinate",
                          "train the three arms briefly and plot their held-out guard"),
-    "curve": ("scvc_lightning.report.curve", "closed-loop success against training step (Wilson intervals)"),
+    "curve": ("scvc_lightning.commands.report.curve", "closed-loop success against training step (Wilson intervals)"),
 }
 
 
@@ -42,6 +43,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
     return int(module.main(argv[1:]) or 0)
 
-
-if __name__ == "__main__":
-    sys.exit(main())
