@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import csv
+import importlib
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
 
-from scvc_lightning.cli import main
+from scvc_lightning.cli import TOOL_SUBCOMMANDS, main
 
 REPO = Path(__file__).resolve().parents[1]
 ARM_CONFIGS = ["method", "control", "wrong_coordinate", "independent_noise", "derangement"]
@@ -35,6 +36,29 @@ def overrides(tmp_path: Path, max_steps: int = 2, every: int = 1) -> list[str]:
     return ["--config", str(path), "--trainer.max_steps", str(max_steps), "--trainer.limit_val_batches", "1",
             "--trainer.val_check_interval", str(max_steps), "--trainer.log_every_n_steps", "1",
             "--data.num_workers", "0", "--data.batch_size", "4", "--data.shards", str(REPO / "shards")]
+
+
+def _help_text(argv: list[str], capsys) -> str:
+    try:
+        assert main(argv) == 0
+    except SystemExit as exit_:  # argparse's --help
+        assert exit_.code == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", sorted(set(TOOL_SUBCOMMANDS) - {"bench"}))
+def test_every_tool_is_a_command_module_with_build_parser_and_main(name, capsys):
+    module_name = TOOL_SUBCOMMANDS[name][0]
+    assert module_name == f"scvc_lightning.commands.{name}"
+    module = importlib.import_module(module_name)
+    if name == "report":  # a dispatcher over one command module per report
+        modules = [importlib.import_module(m) for m, _ in module.SUBCOMMANDS.values()]
+        for sub, m in zip(module.SUBCOMMANDS, modules):
+            assert callable(m.build_parser) and callable(m.main)
+            assert f"scvc report {sub}" in _help_text(["report", sub, "--help"], capsys)
+    else:
+        assert callable(module.build_parser) and callable(module.main)
+    assert f"scvc {name}" in _help_text([name, "--help"], capsys)
 
 
 def read_metrics(tmp_path: Path) -> list[dict]:

@@ -16,12 +16,12 @@ LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 # subcommand -> (module, one-line help)
 TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "render": ("scvc_lightning.commands.render", "render episodes and same-state pair shards from robosuite"),
-    "protocol": ("scvc_lightning.protocol.cli", "carve spec, official buckets, leak guard"),
+    "protocol": ("scvc_lightning.commands.protocol", "carve spec, official buckets, leak guard"),
     "eval": ("scvc_lightning.commands.eval", "closed-loop bucketed evaluation of a checkpoint"),
     "compare": ("scvc_lightning.commands.compare", "paired task bootstrap of two evaluation runs"),
     "report": ("scvc_lightning.commands.report", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
-    "verify": ("scvc_lightning.verify.cli", "runnable checks of the paper's claims"),
-    "liberoplus": ("scvc_lightning.sim.liberoplus.cli", "set up the LIBERO-Plus extra (config, assets link)"),
+    "verify": ("scvc_lightning.commands.verify", "runnable checks of the paper's claims"),
+    "liberoplus": ("scvc_lightning.commands.liberoplus", "set up the LIBERO-Plus extra (config, assets link)"),
     "bench": ("scvc_lightning.bench", "performance benchmarks"),
     "experiment": ("scvc_lightning.commands.experiment", "the held-out viewpoint experiment end to end"),
 }

@@ -9,7 +9,7 @@ import pytest
 from protocol_reference import PAPER_TABLE_SIZES, REPO_ROOT, TASK_JSON
 
 from scvc_lightning.cli import main as scvc_main
-from scvc_lightning.protocol.cli import main
+from scvc_lightning.commands.protocol import main
 from scvc_lightning.protocol.marginal import OfficialMarginal
 
 CARVE = REPO_ROOT / "configs" / "protocol" / "carve.yaml"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scvc_lightning.verify.action_frame import ActionFrameThresholds, fit_action_frame, load_rows, rotation_angle_deg
-from scvc_lightning.verify.cli import main
+from scvc_lightning.commands.verify import main
 
 GAIN = 86.0  # action units per metre (method-notes)
 

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from scvc_lightning.verify.cli import main
+from scvc_lightning.commands.verify import main
 from scvc_lightning.verify.laws import own_view_shrinkage, pointwise_shrinkage
 
 

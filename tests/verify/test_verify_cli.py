@@ -6,7 +6,7 @@ import pytest
 
 from scvc_lightning.cli import main as scvc_main
 from scvc_lightning.verify import shrinkage
-from scvc_lightning.verify.cli import main
+from scvc_lightning.commands.verify import main
 
 
 def test_tier1_json_and_table(capsys):

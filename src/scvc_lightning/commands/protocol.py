@@ -29,7 +29,7 @@ from scvc_lightning.protocol.tasks import TaskListError, load_official_tasks
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scvc protocol", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         carve = CarveSpec.from_yaml(args.carve) if args.carve is not None else CarveSpec.default()
         return {"buckets": _buckets, "check": _check, "fit-marginal": _fit_marginal, "sample": _sample}[
@@ -171,6 +171,3 @@ def _sample(args: argparse.Namespace, carve: CarveSpec) -> int:
     print(json.dumps(coverage_report(cameras, carve), indent=2))
     return EXIT_OK
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -10,10 +10,14 @@ import argparse
 import sys
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scvc liberoplus", description=__doc__.split("\n\n")[0])
     parser.add_argument("action", choices=("setup",), help="setup: write the config, link the assets, check wand")
-    parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    build_parser().parse_args(argv)
     from scvc_lightning.sim.liberoplus.installation import LiberoPlusMissingError, ensure_liberoplus
     from scvc_lightning.sim.liberoplus.tasks import catalogue
 
@@ -28,6 +32,3 @@ def main(argv: list[str] | None = None) -> int:
           f"tasks:      {len(cat.camera_tasks())} camera tasks over {len(cat.base_tasks())} base tasks")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

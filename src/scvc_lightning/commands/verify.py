@@ -14,7 +14,7 @@ from typing import Sequence
 FRAME_CHOICES = ("invariant", "covariant", "all")
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scvc verify", description=__doc__)
     sub = p.add_subparsers(dest="check", required=True)
 
@@ -227,10 +227,7 @@ def _action_frame(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     handlers = {"shrinkage": _shrinkage, "noise-pairing": _noise_pairing, "action-frame": _action_frame}
     return handlers[args.check](args)
 
-
-if __name__ == "__main__":
-    sys.exit(main())
