@@ -108,3 +108,12 @@ def test_karras_schedule_endpoints_and_monotonicity():
     assert bool((s[:-1] > s[1:]).all())
     # rho = 1 is uniform in sigma
     assert edm.karras_sigmas(4, 1.0, 4.0, rho=1.0).tolist() == pytest.approx([4.0, 3.0, 2.0, 1.0, 0.0])
+
+
+def test_expand_like_broadcasts_per_sample_and_per_frame_levels():
+    x = torch.zeros(2, 3, 4, 5, 6)  # (B, T, C, H, W)
+    per_sample, per_frame = torch.tensor([1.0, 2.0]), torch.arange(6.0).reshape(2, 3)
+    assert edm.expand_like(per_sample, x).shape == (2, 1, 1, 1, 1)
+    assert torch.equal((x + edm.expand_like(per_sample, x))[1], torch.full((3, 4, 5, 6), 2.0))
+    assert edm.expand_like(per_frame, x).shape == (2, 3, 1, 1, 1)
+    assert torch.equal((x + edm.expand_like(per_frame, x))[1, 2], torch.full((4, 5, 6), 5.0))

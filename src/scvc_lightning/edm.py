@@ -14,8 +14,9 @@ import math
 import torch
 
 
-def _expand(sigma: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """(B,) -> (B, 1, 1, ...) or (B, T) -> (B, T, 1, ...) to broadcast against ``like``."""
+def expand_like(sigma: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """(B,) -> (B, 1, 1, ...) or (B, T) -> (B, T, 1, ...) to broadcast against ``like``: the one per-sample
+    (or per-frame) noise-level reshape."""
     return sigma.reshape(*sigma.shape, *([1] * (like.dim() - sigma.dim())))
 
 
@@ -66,7 +67,7 @@ def precondition(network, x_sigma: torch.Tensor, sigma: torch.Tensor, sigma_data
 
     ``sigma`` (B,) or per frame (B, T); ``c_noise`` reaches the network in the same shape. A clean frame at its
     own small level enters as ``c_in(sigma_conditioning) x``, the same at every noise level of the sample."""
-    s = _expand(sigma, x_sigma)
+    s = expand_like(sigma, x_sigma)
     raw = network(c_in(s, sigma_data) * x_sigma, c_noise(sigma), **kwargs)
     return c_skip(s, sigma_data) * x_sigma + c_out(s, sigma_data) * raw
 

@@ -24,7 +24,7 @@ from scvc_lightning.consistency import SelectiveConsistency, check_invariant_tar
 from scvc_lightning.data import schema
 from scvc_lightning.denoisers.base import Conditioning
 from scvc_lightning.denoisers.reference import ReferenceDenoiser
-from scvc_lightning.edm import HybridSchedule, NoiseSchedule
+from scvc_lightning.edm import HybridSchedule, NoiseSchedule, expand_like
 from scvc_lightning.latents import LatentAssembler, SpaceToDepthCodec, VectorNormalizer
 from scvc_lightning.preconditioning import EDMPreconditioning
 from scvc_lightning.sampling import DEFAULT_SIGMA_CONDITIONING, denoise, sample
@@ -388,8 +388,8 @@ class SCVCModule(L.LightningModule):
         cond_rows = torch.cat([cond_0, cond_0[pair_rows]])  # pair rows are demos: the shared mask
         draw = self.objective.draw_noise(target_0, generator=generator)
         sigma_pp, noise_pp = draw.sigma_p[pair_rows], draw.noise_p[pair_rows]
-        x_sigma = torch.cat([target_0 + self.objective_sigma(draw.sigma_0, target_0) * draw.noise_0,
-                             target_pp + self.objective_sigma(sigma_pp, target_pp) * noise_pp])
+        x_sigma = torch.cat([target_0 + expand_like(draw.sigma_0, target_0) * draw.noise_0,
+                             target_pp + expand_like(sigma_pp, target_pp) * noise_pp])
         sigma = torch.cat([draw.sigma_0, sigma_pp])
         rows = torch.cat([all_rows, perm[pair_rows]])
         clean = torch.cat([target_0, target_pp])
@@ -408,10 +408,6 @@ class SCVCModule(L.LightningModule):
                                unsupervised=unsupervised if bool(unsupervised.any()) else None)
         return {"terms": terms, "is_pair": is_pair, "pair_rows": pair_rows, "denoised_0": denoised_0,
                 "denoised_p": denoised_p, "target_0": target_0, "target_p": target_p}
-
-    @staticmethod
-    def objective_sigma(sigma: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        return sigma.reshape(-1, *([1] * (like.dim() - 1)))
 
     def _total_steps(self) -> int | None:
         if self._trainer is None or not self.trainer.training:
@@ -525,7 +521,7 @@ class SCVCModule(L.LightningModule):
         rows = torch.arange(b, device=self.device)
         target_0 = asm.assemble(batch, torch.zeros(b, dtype=torch.long), rows)
         target_p = asm.assemble(batch, is_pair.long(), rows)
-        s = self.objective_sigma(sigma.to(self.device), target_0)
+        s = expand_like(sigma.to(self.device), target_0)
         noise = noise.to(self.device)
         clean = torch.cat([target_0, target_p])
         cond = self.conditioning(batch, torch.cat([rows, rows]))

@@ -58,7 +58,7 @@ class Preconditioning:
     def precondition(self, network, x_sigma: torch.Tensor, sigma: torch.Tensor, **kwargs) -> torch.Tensor:
         """``c_skip x + c_out F(c_in x, c_noise)`` for a raw network ``F(x_in, c_noise, **kwargs)``; ``sigma`` (B,)
         or (B, T), expanded against ``x_sigma`` (B, T, ...)."""
-        s = edm._expand(sigma, x_sigma)
+        s = edm.expand_like(sigma, x_sigma)
         raw = network(self.c_in(s) * x_sigma, self.c_noise(sigma), **kwargs)
         return self.c_skip(s) * x_sigma + self.c_out(s) * raw
 

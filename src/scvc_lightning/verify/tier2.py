@@ -148,7 +148,7 @@ class OwnViewDenoiser(nn.Module):
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         cond = self.conditioning_mask.reshape(1, -1, 1, 1, 1)
-        c_in = edm.c_in(sigma, self.sigma_data).reshape(-1, 1, 1, 1, 1)
+        c_in = edm.expand_like(edm.c_in(sigma, self.sigma_data), x_sigma)
         x_in = torch.where(cond, x_sigma, c_in * x_sigma).flatten(1)
         h = torch.cat([x_in, edm.c_noise(sigma)[:, None]], 1)
         x0 = (self.mlp(h) + self.skip(h)).reshape(x_sigma.shape)
@@ -168,7 +168,7 @@ class Tier2Run:
 
 def _noisy(target: torch.Tensor, sigma: torch.Tensor, noise: torch.Tensor, conditioning: torch.Tensor) -> torch.Tensor:
     # conditioning frames stay clean in the network input (frame replace)
-    x = target + sigma.reshape(-1, 1, 1, 1, 1) * noise
+    x = target + edm.expand_like(sigma, target) * noise
     return torch.where(conditioning.reshape(1, -1, 1, 1, 1), target, x)
 
 

@@ -28,6 +28,8 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+from scvc_lightning.runs import write_atomic
+
 INSTALL_FIX = ('pip install -e ".[liberoplus]"   (from a checkout; or pip install "scvc-lightning[liberoplus]")')
 WAND_FIX = "sudo apt-get install libmagickwand-6.q16-6   (Debian/Ubuntu: the ImageMagick library behind `wand`)"
 ASSET_SUBDIRS = ("scenes", "textures", "stable_scanned_objects", "turbosquid_objects", "articulated_objects",
@@ -114,22 +116,12 @@ def config_text(paths: LiberoPlusPaths) -> str:
                            "init_states": str(paths.init_states)}, sort_keys=True)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def ensure_config(paths: LiberoPlusPaths) -> Path:
     """Write ``config.yaml`` for this install if it is absent or differs; point ``LIBERO_CONFIG_PATH`` at it."""
     path = paths.config_dir / "config.yaml"
     text = config_text(paths)
     if not path.is_file() or path.read_text() != text:
-        _write_atomic(path, text)
+        write_atomic(path, text)
     os.environ[CONFIG_ENV] = str(paths.config_dir)
     loaded = sys.modules.get("liberoplus.liberoplus")
     if loaded is not None and Path(loaded.config_file).resolve() != path.resolve():
