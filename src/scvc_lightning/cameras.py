@@ -52,6 +52,7 @@ class CameraParams:
 
 
 NOMINAL = CameraParams()
+NOMINAL_BUCKET = "nominal"  # the evaluation bucket of the NOMINAL camera (in-distribution competence)
 
 
 def wrap_degrees(angle: float) -> float:

@@ -43,6 +43,8 @@ from typing import Any, Callable, Mapping
 
 import yaml
 
+from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.report.guard import GUARD_KEY, INVARIANT_PREFIX
 from scvc_lightning.runs import (canonical, first_difference, git_commit, machine_facts, sha256_file,
                                  write_json_atomic)
 
@@ -52,9 +54,6 @@ SETTINGS_FILENAME = "settings.json"
 DONE_FILENAME = "done.json"
 REPORT_FILENAME = "report.md"
 GUARD_PNG = "guard.png"
-NOMINAL_BUCKET = "nominal"
-GUARD_RATIO = "guard/covariant_ratio"  # logged by scvc_lightning.callbacks.CovariantGuard
-INVARIANT_PREFIX = "guard/invariant_disagreement/"
 
 
 class ExperimentError(ValueError):
@@ -514,7 +513,7 @@ def _guard(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
             log_dir = Path(settings[arm]["metrics"]).parent
             run = read_guard_run(log_dir, label=arm)
             if run is None:
-                raise ExperimentError(f"guard: {log_dir} has no {GUARD_RATIO} values; the {arm} run logged no "
+                raise ExperimentError(f"guard: {log_dir} has no {GUARD_KEY} values; the {arm} run logged no "
                                       "guard evaluation (train.val_every must fit into the step budget)")
             runs.append(run)
         path = plot_guard(runs, stage_dir / GUARD_PNG, per_sigma=True,

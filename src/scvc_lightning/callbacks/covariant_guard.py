@@ -29,6 +29,7 @@ from typing_extensions import override
 
 from scvc_lightning.callbacks.ema import averaged_weights
 from scvc_lightning.metrics import DEFAULT_SIGMAS, CovariantGuardRatio, InvariantDisagreement
+from scvc_lightning.report.guard import GUARD_KEY, INVARIANT_PREFIX, REFERENCE_KEY
 from scvc_lightning.seeding import derive_seed
 
 
@@ -99,7 +100,7 @@ class CovariantGuard(Callback):
                                "(configs/render.yaml, episodes.num_heldout) or remove the callback")
         with averaged_weights(trainer, pl_module, self):
             values = self.evaluate(pl_module, loader)
-        values["guard/reference"] = self.reference_level(pl_module)
+        values[REFERENCE_KEY] = self.reference_level(pl_module)
         self.last = {k: float(v) for k, v in values.items()}
         pl_module.log_dict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in values.items()},
                            on_step=False, on_epoch=True, sync_dist=False)
@@ -126,9 +127,9 @@ class CovariantGuard(Callback):
         finally:
             pl_module.train(was_training)
         ratios = guard.compute()
-        values = {"guard/covariant_ratio": float(ratios["pooled"])}
-        values.update({f"guard/covariant_ratio/{k}": float(v) for k, v in ratios.items() if k != "pooled"})
-        values.update({f"guard/invariant_disagreement/{k}": float(v) for k, v in disagreement.compute().items()})
+        values = {GUARD_KEY: float(ratios["pooled"])}
+        values.update({f"{GUARD_KEY}/{k}": float(v) for k, v in ratios.items() if k != "pooled"})
+        values.update({f"{INVARIANT_PREFIX}{k}": float(v) for k, v in disagreement.compute().items()})
         return values
 
     def _measure(self, pl_module: L.LightningModule, loader) -> tuple[CovariantGuardRatio, InvariantDisagreement]:

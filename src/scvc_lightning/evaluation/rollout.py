@@ -30,12 +30,11 @@ import numpy as np
 import torch
 
 from scvc_lightning.seeding import derive_seed
-from scvc_lightning.cameras import NOMINAL, CameraParams
+from scvc_lightning.cameras import NOMINAL, NOMINAL_BUCKET, CameraParams
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.policy import Observation, PolicyLane, SCVCPolicy
 from scvc_lightning.evaluation.records import EpisodeRecord, make_task_id
 
-NOMINAL_BUCKET = "nominal"
 _EVAL_STREAM = "scvc-eval-initial-state"  # keeps evaluation seeds apart from training-episode seeds
 VIDEO_SCALE = 4  # nearest-neighbour upscaling of the small renders in videos
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+from scvc_lightning.cameras import NOMINAL_BUCKET
 from scvc_lightning.evaluation.records import SuccessRate, read_records, summarise
 
 
@@ -44,7 +45,7 @@ def checkpoint_step(ckpt: Path) -> int:
     return int(checkpoint["global_step"])
 
 
-def curve_point(eval_dir: str | Path, bucket: str = "nominal") -> CurvePoint:
+def curve_point(eval_dir: str | Path, bucket: str = NOMINAL_BUCKET) -> CurvePoint:
     eval_dir = Path(eval_dir)
     fingerprint = eval_dir / "eval_config.json"
     if not fingerprint.is_file():

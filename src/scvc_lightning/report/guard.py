@@ -30,9 +30,11 @@ from typing import Sequence
 
 import numpy as np
 
+# the metric names CovariantGuard logs (scvc_lightning.callbacks.covariant_guard), spelled once
 GUARD_KEY = "guard/covariant_ratio"
-SIGMA_PREFIX = "guard/covariant_ratio/sigma_"
+SIGMA_PREFIX = f"{GUARD_KEY}/sigma_"
 REFERENCE_KEY = "guard/reference"
+INVARIANT_PREFIX = "guard/invariant_disagreement/"
 CSV_NAME = "metrics.csv"
 EVENTS_GLOB = "events.out.tfevents.*"
 CALLBACK_HINT = ("add `scvc_lightning.callbacks.CovariantGuard` to trainer.callbacks (as configs/method.yaml does) "

@@ -13,10 +13,11 @@ import io
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+from scvc_lightning.cameras import NOMINAL_BUCKET
+
 if TYPE_CHECKING:
     from scvc_lightning.evaluation.compare import BucketComparison
 
-NOMINAL_BUCKET = "nominal"
 NOMINAL_LABEL = "in-distribution preservation"
 
 # Display labels and paper order; buckets the protocol adds later still show up, after these, under their names.

@@ -9,6 +9,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
 
+from scvc_lightning.cameras import NOMINAL_BUCKET
 from scvc_lightning.report import curve
 from scvc_lightning.report.curve import CurveError, curve_point, curve_table, draw_curve
 
@@ -17,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scvc report curve", description=curve.__doc__.split("\n\n")[0])
     parser.add_argument("eval_dirs", nargs="+", help="directories written by `scvc eval --out`, one per checkpoint")
     parser.add_argument("--out", required=True, type=Path, help="PNG to write (the table goes beside it as .json)")
-    parser.add_argument("--bucket", default="nominal", help="bucket whose pooled success is plotted")
+    parser.add_argument("--bucket", default=NOMINAL_BUCKET, help="bucket whose pooled success is plotted")
     parser.add_argument("--target", type=float, help="success rate to draw as the bar (a proportion, e.g. 0.8)")
     parser.add_argument("--title", help="figure title")
     return parser
