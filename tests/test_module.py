@@ -1,11 +1,13 @@
 """SCVCModule wiring: one batched forward, camera parameters never reach the model, any denoiser plugs in."""
 
+import inspect
+
 import pytest
 import torch
 from torch import nn
 
 from scvc_testing import make_batch, make_stats
-from scvc_lightning.consistency import InvariantTargetMismatch
+from scvc_lightning.consistency import InvariantTargetMismatch, SelectiveConsistency
 from scvc_lightning.data import schema as S
 from scvc_lightning.denoisers import Conditioning, ReferenceDenoiser
 from scvc_lightning.module import NonFiniteError, SCVCModule
@@ -301,3 +303,16 @@ class _no_warning:
 
     def __exit__(self, *exc):
         return self._catch.__exit__(*exc)
+
+
+def test_objective_arguments_keep_the_objectives_defaults_and_types():
+    """The module's __init__ is its LightningCLI config, so it repeats the objective's arguments; keep them equal."""
+    module = inspect.signature(SCVCModule.__init__).parameters
+    objective = inspect.signature(SelectiveConsistency.__init__).parameters
+    shared = [n for n in objective if n in module and n != "self"]
+    assert shared == ["block_spec", "lambda_cv", "ramp_fraction", "frames", "noise", "pairing", "sigma_data",
+                      "noise_schedule"]
+    for name in shared:
+        assert module[name].default == objective[name].default, name
+        if name not in ("block_spec", "noise_schedule"):  # a preset name or mapping there; edm.NoiseSchedule both
+            assert module[name].annotation == objective[name].annotation, name
