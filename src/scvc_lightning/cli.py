@@ -1,9 +1,10 @@
 """The ``scvc`` command.
 
 ``scvc fit|validate|test|predict`` is Lightning's own ``LightningCLI`` over :class:`SCVCModule` and
-:class:`PairDataModule` (omegaconf parser mode, so configs can interpolate). Every other subcommand lives in the
-module that owns its concept and exposes ``main(argv: list[str] | None) -> int``; this file only dispatches, and
-imports each lazily so that ``scvc protocol buckets`` never imports robosuite or Lightning.
+:class:`PairDataModule` (omegaconf parser mode, so configs can interpolate). Every other subcommand is a module of
+:mod:`scvc_lightning.commands` (``scvc bench``: :mod:`scvc_lightning.bench`) with ``build_parser()`` and
+``main(argv: list[str] | None) -> int``, over the library module that owns its concept; this file only
+dispatches, and imports each lazily so that ``scvc protocol buckets`` never imports robosuite or Lightning.
 """
 
 from __future__ import annotations

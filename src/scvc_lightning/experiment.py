@@ -45,7 +45,7 @@ import yaml
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
 from scvc_lightning.report.guard import GUARD_KEY, INVARIANT_PREFIX
-from scvc_lightning.runs import (canonical, first_difference, git_commit, machine_facts, sha256_file,
+from scvc_lightning.runs import (canonical, first_difference, git_commit, machine_facts, sha256_file, write_atomic,
                                  write_json_atomic)
 
 STAGES = ("render", "reference", "control", "method", "eval_control", "eval_method", "compare", "guard", "report")
@@ -649,7 +649,7 @@ def run_experiment(config: ExperimentConfig, out: str | Path, command: str | Non
     def write_report(stage_dir: Path) -> dict[str, Any]:
         text = report_markdown(config, out, command, dones, timings, commit_label(), machine_facts())
         path = out / REPORT_FILENAME
-        path.write_text(text)
+        write_atomic(path, text)
         (stage_dir / "experiment.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         return {"report": str(path)}
 

@@ -42,7 +42,7 @@ from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_re
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, Evaluator, WorkerSettings, batch_cells,
                                                bucket_cameras, init_worker, plan_cells,
                                                run_batch_in_worker, run_in_worker, video_cells)
-from scvc_lightning.runs import changed_keys, check_settings, sha256_file
+from scvc_lightning.runs import changed_keys, check_settings, sha256_file, write_atomic
 
 FINGERPRINT_FILENAME = "eval_config.json"
 SUMMARY_MD = "summary.md"
@@ -275,8 +275,8 @@ def write_summary(out: Path, settings: dict[str, Any]) -> tuple[dict[str, Any], 
     """Summarise ``out/episodes.jsonl`` into ``summary.json`` and ``summary.md``; returns both."""
     data = summary_dict(summarise(read_records(out / RESULTS_FILENAME)), settings)
     text = summary_markdown(data)
-    (out / SUMMARY_JSON).write_text(json.dumps(data, indent=1) + "\n")
-    (out / SUMMARY_MD).write_text(text)
+    write_atomic(out / SUMMARY_JSON, json.dumps(data, indent=1) + "\n")
+    write_atomic(out / SUMMARY_MD, text)
     return data, text
 
 
