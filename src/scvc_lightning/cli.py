@@ -3,9 +3,10 @@
 ``scvc fit|validate|test|predict`` is Lightning's own ``LightningCLI`` over :class:`SCVCModule` and
 :class:`PairDataModule` in ``omegaconf+`` parser mode: configs can interpolate, and the interpolations resolve
 after every ``--config`` and dotted argument is merged, so the run name that ``configs/method.yaml`` builds from
-``${model.lambda_cv}`` follows an arm overlay such as ``configs/arms/control.yaml``. Every other subcommand lives
-in the module that owns its concept and exposes ``main(argv: list[str] | None) -> int``; this file only
-dispatches, and imports each lazily so that ``scvc protocol buckets`` never imports robosuite or Lightning.
+``${model.lambda_cv}`` follows an arm overlay such as ``configs/arms/control.yaml``. Every other subcommand is a
+module of :mod:`scvc_lightning.commands` with ``build_parser()`` and ``main(argv: list[str] | None) -> int``, over
+the library module that owns its concept; this file only dispatches, and imports each lazily so that
+``scvc protocol buckets`` never imports robosuite or Lightning.
 """
 
 from __future__ import annotations
@@ -17,15 +18,15 @@ LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
 # subcommand -> (module, one-line help)
 TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "render": ("scvc_lightning.sim.render", "render episodes and same-state pair shards from robosuite"),
-    "protocol": ("scvc_lightning.protocol.cli", "carve spec, official buckets, leak guard"),
-    "eval": ("scvc_lightning.evaluation.cli", "closed-loop bucketed evaluation of a checkpoint"),
-    "compare": ("scvc_lightning.evaluation.compare", "paired task bootstrap of two evaluation runs"),
-    "report": ("scvc_lightning.report.cli", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
-    "verify": ("scvc_lightning.verify.cli", "runnable checks of the paper's claims"),
-    "liberoplus": ("scvc_lightning.sim.liberoplus.cli", "set up the LIBERO-Plus extra (config, assets link)"),
+    "render": ("scvc_lightning.commands.render", "render episodes and same-state pair shards from robosuite"),
+    "protocol": ("scvc_lightning.commands.protocol", "carve spec, official buckets, leak guard"),
+    "eval": ("scvc_lightning.commands.eval", "closed-loop bucketed evaluation of a checkpoint"),
+    "compare": ("scvc_lightning.commands.compare", "paired task bootstrap of two evaluation runs"),
+    "report": ("scvc_lightning.commands.report", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
+    "verify": ("scvc_lightning.commands.verify", "runnable checks of the paper's claims"),
+    "liberoplus": ("scvc_lightning.commands.liberoplus", "set up the LIBERO-Plus extra (config, assets link)"),
     "bench": ("scvc_lightning.commands.bench", "performance benchmarks"),
-    "experiment": ("scvc_lightning.experiment", "the held-out viewpoint experiment end to end"),
+    "experiment": ("scvc_lightning.commands.experiment", "the held-out viewpoint experiment end to end"),
 }
 
 

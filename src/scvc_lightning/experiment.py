@@ -33,15 +33,9 @@ Paths inside an experiment YAML are relative to that YAML's directory.
 
 from __future__ import annotations
 
-import argparse
 import copy
-import hashlib
 import json
 import os
-import platform
-import shlex
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -50,15 +44,17 @@ from typing import Any, Callable, Mapping
 
 import yaml
 
+from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.report.guard import GUARD_KEY, INVARIANT_PREFIX
+from scvc_lightning.runs import (canonical, first_difference, git_commit, machine_facts, sha256_file, write_atomic,
+                                 write_json_atomic)
+
 STAGES = ("render", "reference", "control", "method", "eval_control", "eval_method", "compare", "guard", "report")
 ARMS = ("control", "method")
 SETTINGS_FILENAME = "settings.json"
 DONE_FILENAME = "done.json"
 REPORT_FILENAME = "report.md"
 GUARD_PNG = "guard.png"
-NOMINAL_BUCKET = "nominal"
-GUARD_RATIO = "guard/covariant_ratio"  # logged by scvc_lightning.callbacks.CovariantGuard
-INVARIANT_PREFIX = "guard/invariant_disagreement/"
 
 
 class ExperimentError(ValueError):
@@ -269,36 +265,9 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
 # Stage bookkeeping
 
 
-def sha256_file(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
-def _canonical(data: Any) -> Any:
-    return json.loads(json.dumps(data, sort_keys=True))
-
-
-def _first_difference(stored: Any, current: Any, where: str = "") -> str:
-    if isinstance(stored, dict) and isinstance(current, dict):
-        for key in sorted(set(stored) | set(current)):
-            if stored.get(key) != current.get(key):
-                return _first_difference(stored.get(key), current.get(key), f"{where}.{key}" if where else key)
-    return f"{where or '<all>'}: {stored!r} -> {current!r}"
-
-
 def check_stage(out: Path, stage: str, settings: Mapping[str, Any]) -> bool:
     """True when ``stage`` is finished with these settings (skip it); raises when it ran with other settings."""
-    settings = _canonical(settings)
+    settings = canonical(settings)
     for name in (DONE_FILENAME, SETTINGS_FILENAME):
         path = out / stage / name
         if path.is_file():
@@ -307,7 +276,7 @@ def check_stage(out: Path, stage: str, settings: Mapping[str, Any]) -> bool:
                 later = STAGES[STAGES.index(stage) + 1:]
                 raise ExperimentError(
                     f"stage {stage!r} in {out} {'finished' if name == DONE_FILENAME else 'started'} with other "
-                    f"settings ({_first_difference(stored, settings)}). Restore the old setting, use another --out, "
+                    f"settings ({first_difference(stored, settings)}). Restore the old setting, use another --out, "
                     f"or delete {out / stage}" + (f" and the stages after it ({', '.join(later)})" if later else "")
                     + " to rerun")
             if name == DONE_FILENAME:
@@ -326,14 +295,14 @@ def run_stage(out: Path, stage: str, settings: Mapping[str, Any], body: Callable
         timings[stage] = {"seconds": done["seconds"], "skipped": True, "git_commit": done.get("git_commit")}
         return done
     print(f"==> [{number}/{len(STAGES)}] {stage}: running", flush=True)
-    _write_json_atomic(stage_dir / SETTINGS_FILENAME, {"stage": stage, "settings": _canonical(settings)})
+    write_json_atomic(stage_dir / SETTINGS_FILENAME, {"stage": stage, "settings": canonical(settings)})
     start = time.perf_counter()
     outputs = body(stage_dir)
     seconds = time.perf_counter() - start
-    done = {"stage": stage, "settings": _canonical(settings), "seconds": round(seconds, 2),
+    done = {"stage": stage, "settings": canonical(settings), "seconds": round(seconds, 2),
             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "git_commit": git_commit(Path(__file__).parent), "outputs": outputs}
-    _write_json_atomic(stage_dir / DONE_FILENAME, done)
+            "git_commit": commit_label(), "outputs": outputs}
+    write_json_atomic(stage_dir / DONE_FILENAME, done)
     print(f"==> [{number}/{len(STAGES)}] {stage}: finished in {seconds:.1f} s", flush=True)
     timings[stage] = {"seconds": done["seconds"], "skipped": False, "git_commit": done["git_commit"]}
     return done
@@ -484,7 +453,7 @@ def eval_buckets(config: ExperimentConfig, requested: Any) -> list[str]:
 
 
 def eval_settings(config: ExperimentConfig, ckpt: str, ckpt_sha: str) -> dict[str, Any]:
-    from scvc_lightning.evaluation.cli import EvalConfig
+    from scvc_lightning.evaluation.bucketed import EvalConfig
 
     render = render_settings(config)["render"]
     carve = render.get("cameras", {}).get("carve")
@@ -505,7 +474,7 @@ def eval_settings(config: ExperimentConfig, ckpt: str, ckpt_sha: str) -> dict[st
 
 def _eval(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
-        from scvc_lightning.evaluation.cli import EvalConfig, evaluate
+        from scvc_lightning.evaluation.bucketed import EvalConfig, evaluate
 
         summary = evaluate(EvalConfig.from_dict(dict(settings["eval"]), "eval.settings"), settings["ckpt"],
                            stage_dir / "run")
@@ -519,9 +488,10 @@ def _eval(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
 
 def _compare(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
+        from scvc_lightning.commands.compare import main as compare_main
         from scvc_lightning.evaluation import compare
 
-        rc = compare.main([settings["control"], settings["method"], "--out", str(stage_dir),
+        rc = compare_main([settings["control"], settings["method"], "--out", str(stage_dir),
                            "--resamples", str(settings["resamples"]), "--seed", str(settings["seed"])])
         if rc != 0:
             raise ExperimentError(f"compare: `scvc compare` exited with {rc} (its message is above)")
@@ -553,7 +523,7 @@ def _guard(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
             log_dir = Path(settings[arm]["metrics"]).parent
             run = read_guard_run(log_dir, label=arm)
             if run is None:
-                raise ExperimentError(f"guard: {log_dir} has no {GUARD_RATIO} values; the {arm} run logged no "
+                raise ExperimentError(f"guard: {log_dir} has no {GUARD_KEY} values; the {arm} run logged no "
                                       "guard evaluation (train.val_every must fit into the step budget)")
             runs.append(run)
         path = plot_guard(runs, stage_dir / GUARD_PNG, per_sigma=True,
@@ -566,22 +536,10 @@ def _guard(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     return body
 
 
-def git_commit(where: Path) -> str:
-    """``git rev-parse HEAD`` of the checkout holding ``where`` (+ ``-dirty`` with uncommitted or untracked files)."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=where,
-                               capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown (not a git checkout)"
-    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-
-
-def machine_facts() -> dict[str, Any]:
-    import torch
-
-    return {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
-            "cpu_count": os.cpu_count(), "cuda": torch.cuda.is_available()}
+def commit_label() -> str:
+    """This checkout's commit as ``done.json`` and ``report.md`` record it (``<sha>[-dirty]``)."""
+    commit = git_commit(Path(__file__).parent)
+    return "unknown (not a git checkout)" if commit is None else str(commit)
 
 
 def report_markdown(config: ExperimentConfig, out: Path, command: str, dones: Mapping[str, Mapping[str, Any]],
@@ -701,48 +659,12 @@ def run_experiment(config: ExperimentConfig, out: str | Path, command: str | Non
     settings = {"experiment": config.to_dict(), "inputs": {s: dones[s]["settings"] for s in STAGES[:-1]}}
 
     def write_report(stage_dir: Path) -> dict[str, Any]:
-        text = report_markdown(config, out, command, dones, timings, git_commit(Path(__file__).parent),
-                               machine_facts())
+        text = report_markdown(config, out, command, dones, timings, commit_label(), machine_facts())
         path = out / REPORT_FILENAME
-        path.write_text(text)
+        write_atomic(path, text)
         (stage_dir / "experiment.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         return {"report": str(path)}
 
     run_stage(out, "report", settings, write_report, timings)
     print(f"==> experiment: {out / REPORT_FILENAME} ({time.perf_counter() - start:.1f} s this call)", flush=True)
     return out / REPORT_FILENAME
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# CLI
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scvc experiment", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="render, train reference + both arms, evaluate, compare, report")
-    run.add_argument("config", help="experiment YAML, e.g. configs/experiment/heldout.yaml")
-    run.add_argument("--out", required=True, help="experiment directory (one folder per stage + report.md)")
-    run.add_argument("--official-tasks", default=None,
-                     help="LIBERO-Plus task_classification.json (overrides the YAML's official_tasks)")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
-    from scvc_lightning.evaluation.cli import EvalConfigError
-    from scvc_lightning.sim.render import RenderConfigError
-
-    try:
-        config = load_experiment(args.config, args.official_tasks)
-        run_experiment(config, args.out, command="scvc experiment " + shlex.join(argv))
-    except (ExperimentError, EvalConfigError, RenderConfigError) as exc:
-        print(f"scvc experiment: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

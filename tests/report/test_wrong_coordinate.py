@@ -7,6 +7,7 @@ import json
 import pytest
 import yaml
 
+from scvc_lightning.commands.report import wrong_coordinate as wrong_coordinate_command
 from scvc_lightning.report import wrong_coordinate as W
 from scvc_lightning.report.guard import load_guard_runs
 
@@ -102,7 +103,7 @@ def recorded_arms(root, series: dict) -> None:
 def test_plot_only_exit_code_is_the_verdict_on_the_recorded_series(tmp_path, capsys, series, rc, message):
     recorded_arms(tmp_path, series)
     figure = tmp_path / "guard.png"
-    assert W.main(["--out-root", str(tmp_path), "--plot-only", "--figure", str(figure)]) == rc
+    assert wrong_coordinate_command.main(["--out-root", str(tmp_path), "--plot-only", "--figure", str(figure)]) == rc
     out = capsys.readouterr().out
     assert figure.stat().st_size > 0
     if message is None:
@@ -121,7 +122,7 @@ def test_plot_only_reads_the_recorded_runs(tiny_runs, tmp_path, capsys):
                for arm, name in (("method", "selective"), ("wrong_coordinate", "wrong"))]
     (tmp_path / "summary.json").write_text(json.dumps({"arms": entries}))
     figure = tmp_path / "guard.png"
-    rc = W.main(["--out-root", str(tmp_path), "--plot-only", "--figure", str(figure)])
+    rc = wrong_coordinate_command.main(["--out-root", str(tmp_path), "--plot-only", "--figure", str(figure)])
     assert figure.stat().st_size > 0
     (method,) = load_guard_runs([tiny_runs["selective"]["dir"] / "version_0"])
     (wrong,) = load_guard_runs([tiny_runs["wrong"]["dir"] / "version_0"])
@@ -133,4 +134,4 @@ def test_plot_only_reads_the_recorded_runs(tiny_runs, tmp_path, capsys):
     summary = json.loads((tmp_path / "summary.json").read_text())["arms"]
     for entry, run in zip(summary, (method, wrong)):
         assert entry["last_guard"] == pytest.approx(run.last) and entry["reference"] == pytest.approx(run.reference)
-    assert W.main(["--out-root", str(tmp_path / "none"), "--plot-only"]) == 2
+    assert wrong_coordinate_command.main(["--out-root", str(tmp_path / "none"), "--plot-only"]) == 2

@@ -1,1 +1,1 @@
-"""The ``scvc`` tool commands: each ``commands/<verb>.py`` parses, prints and sets the exit code (``main(argv)``)."""
+"""The ``scvc`` tools' commands: argparse, printing and exit codes over the library modules that do the work."""

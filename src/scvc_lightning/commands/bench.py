@@ -11,15 +11,21 @@ import sys
 from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scvc bench", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer rounds and episodes (about 2 to 3 minutes on 2 cores)")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer rounds and episodes (about 2 to 3 minutes on 2 cores)")
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
     parser.add_argument("--skip", default="",
                         help="comma-separated rows to skip: data, render, eval, large, liberoplus, cosmos")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
 
     from scvc_lightning.benchmarks.table import SKIP_NAMES, markdown, run, write_report

@@ -24,14 +24,11 @@ yields the same bytes. Once every planned shard is indexed, the manifest parts a
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import multiprocessing as mp
-import os
 import sys
 import time
-import uuid
 from collections import Counter
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -42,7 +39,7 @@ import numpy as np
 from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.data import schema
-from scvc_lightning.sim.backend import RenderBackendError
+from scvc_lightning.runs import canonical, check_settings, first_difference, write_atomic
 
 CameraSource = Callable[[str, int, int], list[CameraParams]]  # (split, num, seed) -> perturbed cameras
 
@@ -475,19 +472,6 @@ def shard_rows(config: RenderConfig, plan: ShardPlan, source: CameraSource | Non
     return episodes, plan_cameras(config, rows, source)
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def manifest_part_path(config: RenderConfig, plan: ShardPlan) -> Path:
     return Path(config.work_dir) / "manifest" / f"{Path(plan.name).stem}.jsonl"
 
@@ -517,7 +501,7 @@ def build_shard(config: RenderConfig, plan: ShardPlan, source: CameraSource | No
         return {"name": plan.name, "skipped": True, "num_samples": 0, "seconds": 0.0}
     start = time.perf_counter()
     episodes, rows = shard_rows(config, plan, source)
-    _write_text_atomic(manifest_part_path(config, plan), _rows_jsonl(rows, plan.name))
+    write_atomic(manifest_part_path(config, plan), _rows_jsonl(rows, plan.name))
     env = _env_for(config, plan.task)
     samples = []
     for row in rows:
@@ -540,19 +524,20 @@ def _worker_build(args: tuple[dict[str, Any], ShardPlan]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Orchestration and CLI
+# Orchestration
 
 
 def _check_fingerprint(config: RenderConfig) -> None:
     """Refuse to resume into an output dir rendered from a different config (it would mix two datasets)."""
     path = Path(config.output_dir) / "render_config.json"
-    current = json.dumps(config.fingerprint(), sort_keys=True, indent=1)
-    if path.is_file():
-        if json.loads(path.read_text()) != json.loads(current):
-            raise RenderConfigError(f"{path} was written by a different render config; delete {config.output_dir} "
-                                    f"(and {config.work_dir}) or choose another output_dir / work_dir")
-    else:
-        _write_text_atomic(path, current + "\n")
+    current = config.fingerprint()
+
+    def refuse(stored: dict[str, Any]) -> RenderConfigError:
+        return RenderConfigError(f"{path} was written by a different render config "
+                                 f"({first_difference(stored, canonical(current))}); delete {config.output_dir} "
+                                 f"(and {config.work_dir}) or choose another output_dir / work_dir")
+
+    check_settings(path, current, refuse)
 
 
 def merge_manifest(config: RenderConfig, plans: Sequence[ShardPlan], source: CameraSource | None = None) -> Path:
@@ -562,10 +547,10 @@ def merge_manifest(config: RenderConfig, plans: Sequence[ShardPlan], source: Cam
         part = manifest_part_path(config, plan)
         if not part.is_file():
             _, rows = shard_rows(config, plan, source)
-            _write_text_atomic(part, _rows_jsonl(rows, plan.name))
+            write_atomic(part, _rows_jsonl(rows, plan.name))
         parts.append(part.read_text())
     out = Path(config.output_dir) / "manifest.jsonl"
-    _write_text_atomic(out, "".join(parts))
+    write_atomic(out, "".join(parts))
     return out
 
 
@@ -625,46 +610,3 @@ def _success_rate(results: Sequence[Mapping[str, Any]]) -> dict[str, float]:
         for name, ok in r["episode_success"].items():
             by_kind.setdefault(name.split("-")[0], []).append(ok)
     return {kind: float(np.mean(v)) for kind, v in by_kind.items()}
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scvc render", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="configs/render.yaml", help="render YAML (default: %(default)s)")
-    parser.add_argument("--shard-index", type=int, default=0, help="this job-array task's index (default 0)")
-    parser.add_argument("--num-shards", type=int, default=1, help="number of job-array tasks (default 1)")
-    parser.add_argument("--workers", type=int, default=1, help="spawned render processes (default 1)")
-    parser.add_argument("--max-shards", type=int, default=None, help="build at most this many shards, then stop")
-    parser.add_argument("--output-dir", default=None, help="override output_dir of the config")
-    parser.add_argument("--work-dir", default=None, help="override work_dir (episodes, manifest parts)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--latents", default=None, metavar="CONFIG",
-                        help="also store each image's latent frame in the shards, encoded with the codec of CONFIG "
-                             "(a fit config's model.codec, e.g. configs/cosmos/tiny_wan.yaml, or a class_path / "
-                             "init_args YAML); already-rendered shards are only encoded (docs/cosmos.md)")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        config = load_config(args.config, {"output_dir": args.output_dir, "work_dir": args.work_dir})
-        if args.latents:  # build the codec first: a bad codec config fails before any rendering
-            from scvc_lightning.data.latent_shards import add_latents, build_codec
-
-            codec, spec = build_codec(args.latents)
-        summary = render_dataset(config, shard_index=args.shard_index, num_shards=args.num_shards,
-                                 workers=args.workers, max_shards=args.max_shards,
-                                 show_progress=not args.no_progress)
-        if args.latents:
-            summary["latents"] = {"config": args.latents, "codec": spec,
-                                  **add_latents(config.output_dir, codec, init=spec["init_args"])}
-    except (RenderConfigError, RenderBackendError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"scvc render: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary, indent=1, sort_keys=True))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

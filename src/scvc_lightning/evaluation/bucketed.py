@@ -1,9 +1,9 @@
-"""``scvc eval``: closed-loop bucketed evaluation of one checkpoint (paper Sec. V-C, Sec. VI).
+"""Closed-loop bucketed evaluation of one checkpoint (paper Sec. V-C, Sec. VI); ``scvc eval`` is its command.
 
     scvc eval --config configs/eval.yaml --ckpt runs/.../last.ckpt --out evals/method [--workers 2]
               [--official-tasks PATH] [--videos N] [--mask scene|wrist --fill black|gray|noise]
 
-Runs ``trials`` episodes for every (task, camera) cell: the nominal camera (bucket ``nominal``) and
+:func:`evaluate` runs ``trials`` episodes for every (task, camera) cell: the nominal camera (bucket ``nominal``) and
 ``tuples_per_bucket`` official LIBERO-Plus camera tuples of each listed bucket (see
 :mod:`scvc_lightning.evaluation.rollout` for the cells, seeds and the episode contract). Each finished episode is
 appended to ``OUT/episodes.jsonl`` at once (fsynced), so an interrupted run loses only the episodes in flight;
@@ -23,13 +23,11 @@ whole batch is done, so a killed run loses at most the batches in flight.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import fcntl
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -38,14 +36,13 @@ from typing import Any, Iterator
 
 import yaml
 
-from scvc_lightning.data.shards import sha256_file
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
-from scvc_lightning.evaluation.policy import CheckpointError
 from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_record, read_records, summarise
-from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, EvalPlanError, Evaluator, WorkerSettings,
-                                               batch_cells, bucket_cameras, init_worker, plan_cells,
+from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, Evaluator, WorkerSettings, batch_cells,
+                                               bucket_cameras, init_worker, plan_cells,
                                                run_batch_in_worker, run_in_worker, video_cells)
+from scvc_lightning.runs import changed_keys, check_settings, sha256_file, write_atomic
 
 FINGERPRINT_FILENAME = "eval_config.json"
 SUMMARY_MD = "summary.md"
@@ -175,22 +172,20 @@ def fingerprint(config: EvalConfig, ckpt: Path) -> dict[str, Any]:
     return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": sha256_file(ckpt)}}
 
 
+def _same_evaluation(stored: dict[str, Any], current: dict[str, Any]) -> bool:
+    """The checkpoint's hash and the result keys decide; a moved checkpoint file is the same evaluation."""
+    return stored["ckpt"]["sha256"] == current["ckpt"]["sha256"] and stored["config"] == current["config"]
+
+
 def _check_fingerprint(out: Path, current: dict[str, Any]) -> None:
-    path = out / FINGERPRINT_FILENAME
-    if path.is_file():
-        stored = json.loads(path.read_text())
-        if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"] or stored["config"] != current["config"]:
-            diff = sorted(k for k in set(stored["config"]) | set(current["config"])
-                          if stored["config"].get(k) != current["config"].get(k))
-            if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"]:
-                diff.append("ckpt")
-            raise EvalConfigError(f"{out} holds an evaluation with different settings ({', '.join(diff)}); resuming "
-                                  "would mix two evaluations in one file. Use another --out, or delete it")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(current, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, path)
+    def refuse(stored: dict[str, Any]) -> EvalConfigError:
+        diff = changed_keys(stored["config"], current["config"])
+        if stored["ckpt"]["sha256"] != current["ckpt"]["sha256"]:
+            diff.append("ckpt")
+        return EvalConfigError(f"{out} holds an evaluation with different settings ({', '.join(diff)}); resuming "
+                               "would mix two evaluations in one file. Use another --out, or delete it")
+
+    check_settings(out / FINGERPRINT_FILENAME, current, refuse, same=_same_evaluation)
 
 
 @contextlib.contextmanager
@@ -281,8 +276,8 @@ def write_summary(out: Path, settings: dict[str, Any]) -> tuple[dict[str, Any], 
     """Summarise ``out/episodes.jsonl`` into ``summary.json`` and ``summary.md``; returns both."""
     data = summary_dict(summarise(read_records(out / RESULTS_FILENAME)), settings)
     text = summary_markdown(data)
-    (out / SUMMARY_JSON).write_text(json.dumps(data, indent=1) + "\n")
-    (out / SUMMARY_MD).write_text(text)
+    write_atomic(out / SUMMARY_JSON, json.dumps(data, indent=1) + "\n")
+    write_atomic(out / SUMMARY_MD, text)
     return data, text
 
 
@@ -369,75 +364,3 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progres
     data, text = write_summary(out, summary_settings)
     print(text)
     return data
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scvc eval", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="configs/eval.yaml", help="eval YAML (default: %(default)s)")
-    parser.add_argument("--ckpt", required=True, help="checkpoint written by `scvc fit`")
-    parser.add_argument("--out", required=True, help="run directory (episodes.jsonl, summaries, videos)")
-    parser.add_argument("--workers", type=int, help="evaluation processes (overrides the config)")
-    parser.add_argument("--batch-size", type=int, help="episodes per worker in lock-step (overrides the config)")
-    parser.add_argument("--official-tasks", help="LIBERO-Plus task_classification.json (overrides the config)")
-    parser.add_argument("--tasks", nargs="+", help="override tasks")
-    parser.add_argument("--buckets", nargs="+", help="override buckets")
-    parser.add_argument("--trials", type=int, help="override trials per cell")
-    parser.add_argument("--tuples-per-bucket", type=int, help="override tuples_per_bucket")
-    parser.add_argument("--max-steps", type=int, help="one step limit for every task (overrides max_steps)")
-    parser.add_argument("--num-sample-steps", type=int, help="override num_sample_steps")
-    parser.add_argument("--seed", type=int, help="override the base seed")
-    parser.add_argument("--weights", choices=("ema", "current"), help="override weights")
-    parser.add_argument("--mask", choices=(*MASK_TARGETS, "none"), help="masking audit: blank this stream")
-    parser.add_argument("--fill", choices=FILLS, help="fill of the masked stream (default black)")
-    parser.add_argument("--videos", type=int, help="episodes that get a GIF + PNG strip")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
-    benchmark.add_argument("--suites", nargs="+", help="override suites")
-    benchmark.add_argument("--shard-index", type=int, help="this job-array part (with --num-shards)")
-    benchmark.add_argument("--num-shards", type=int, help="number of job-array parts")
-    benchmark.add_argument("--merge", action="store_true", help="merge the --num-shards parts into --out")
-    return parser
-
-
-def config_from_args(args: argparse.Namespace) -> EvalConfig:
-    data = EvalConfig.from_yaml(args.config).to_dict()
-    simple = {"workers": args.workers, "batch_size": args.batch_size, "official_tasks": args.official_tasks,
-              "tasks": args.tasks,
-              "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
-              "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos}
-    data.update({k: v for k, v in simple.items() if v is not None})
-    if args.mask is not None:
-        data["mask"] = None if args.mask == "none" else args.mask
-    if args.max_steps is not None:
-        data["max_steps"] = {task: args.max_steps for task in data["tasks"]}
-    return EvalConfig.from_dict(data, "command line")
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    from scvc_lightning.evaluation import liberoplus
-
-    if liberoplus.is_liberoplus_config(args.config):
-        if args.batch_size not in (None, 1):
-            print("scvc eval: --batch-size is for the robosuite tasks; LIBERO-Plus episodes run one at a time",
-                  file=sys.stderr)
-            return 2
-        return liberoplus.main_from_args(args)
-    if args.suites or args.shard_index is not None or args.num_shards is not None or args.merge:
-        print("scvc eval: --suites, --shard-index, --num-shards and --merge are for LIBERO-Plus configs "
-              "(benchmark: liberoplus, e.g. configs/eval_liberoplus.yaml)", file=sys.stderr)
-        return 2
-    from scvc_lightning.sim.backend import RenderBackendError
-
-    try:
-        evaluate(config_from_args(args), args.ckpt, args.out, show_progress=not args.no_progress)
-    except (EvalConfigError, EvalPlanError, CheckpointError, RenderBackendError, FileNotFoundError) as exc:
-        print(f"scvc eval: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
