@@ -1,7 +1,7 @@
 # The positive-control dataset (docs/results.md, "Positive control"): 200 scripted Lift demos with DART noise
 # (each executed arm action perturbed, N(0, 0.1^2) per dimension, the intended action kept as the label), 20
-# held-out demos and 20 noisy-expert rollouts, 64 px. About 9,300 training rows and 800 held-out pairs, ~270 MB;
-# rendering takes about 25 minutes with 2 workers on 2 CPU cores.
+# held-out demos and 20 noisy-expert rollouts, 64 px: 8,465 training rows and 836 held-out pairs, 263 MB, rendered
+# in 16 minutes with 2 workers on 2 (shared) CPU cores (docs/results.md).
 #   scvc render --config configs/lift/render_dart.yaml --workers 2
 seed: 0
 tasks: [Lift]
