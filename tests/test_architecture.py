@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "scvc_lightning"
-MATHS = ("batch_keys", "blocks", "edm", "preconditioning", "consistency", "latents", "sampling", "guard", "metrics",
+MATHS = ("batch_keys", "blocks", "edm", "preconditioning", "consistency", "latents", "sampling", "metric_keys", "metrics",
          "stats", "cameras", "seeding")
 # what a maths module may import from the package besides the maths: the Denoiser protocol (sampling types with it)
 ALLOWED_OUTSIDE_MATHS = ("scvc_lightning.denoisers.base",)

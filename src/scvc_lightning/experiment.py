@@ -45,7 +45,7 @@ from typing import Any, Callable, Mapping
 import yaml
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
-from scvc_lightning.report.guard import GUARD_KEY, INVARIANT_PREFIX
+from scvc_lightning.metric_keys import GUARD_KEY, INVARIANT_PREFIX
 from scvc_lightning.runs import (canonical, first_difference, git_commit, machine_facts, sha256_file, write_atomic,
                                  write_json_atomic)
 
@@ -516,7 +516,7 @@ def final_invariant_disagreement(metrics_csv: str | Path) -> dict[str, float]:
 
 def _guard(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
-        from scvc_lightning.report.guard import plot_guard, read_guard_run
+        from scvc_lightning.report.guard_dashboard import plot_guard, read_guard_run
 
         runs = []
         for arm in ARMS:

@@ -1,4 +1,8 @@
-"""Held-out guard metrics as torchmetrics: the covariant guard ratio per sigma and the invariant disagreement.
+"""The guard's maths and its held-out metrics: the covariant guard ratio per sigma and the invariant disagreement.
+
+The pure functions :func:`guard_sums` and :func:`pooled_ratio` reduce one batch (the training monitor
+``train/covariant_guard`` and the verifiers use them); the torchmetrics classes accumulate them over held-out
+batches and ranks.
 
 ``CovariantGuardRatio`` (method-notes, "The covariant guard"): on held-out pairs, at each sigma of a fixed grid,
 
@@ -25,9 +29,28 @@ import torch
 from torchmetrics import Metric
 
 from scvc_lightning.blocks import BlockSpec, FrameRole
-from scvc_lightning.guard import guard_sums
 
 DEFAULT_SIGMAS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+
+
+def guard_sums(
+    denoised_0: torch.Tensor, denoised_p: torch.Tensor, target_0: torch.Tensor, target_p: torch.Tensor,
+    covariant_mask: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pair squared norms (B,): ||Pi_C(D0 - Dp)||^2 and ||Pi_C(x0 - xp)||^2 over the covariant frames."""
+    mask = covariant_mask.to(denoised_0.device)
+    num = (denoised_0[:, mask] - denoised_p[:, mask]).pow(2).flatten(1).sum(-1)
+    den = (target_0[:, mask] - target_p[:, mask]).pow(2).flatten(1).sum(-1)
+    return num, den
+
+
+def pooled_ratio(num_sq: torch.Tensor, den_sq: torch.Tensor) -> torch.Tensor:
+    """sqrt(sum num^2 / sum den^2); NaN when no pair has a true view difference."""
+    total = den_sq.sum()
+    if float(total) == 0.0:
+        return torch.tensor(float("nan"), dtype=num_sq.dtype, device=num_sq.device)
+    return (num_sq.sum() / total).sqrt()
+
 
 
 def freeze_floor(den_sq: torch.Tensor, quantile: float = 0.05) -> float:

@@ -18,7 +18,7 @@ from torch import nn
 
 from torchmetrics import MeanMetric
 
-from scvc_lightning import guard
+from scvc_lightning.metrics import guard_sums, pooled_ratio
 from scvc_lightning.blocks import SOURCES, BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, check_invariant_targets
 from scvc_lightning.data import schema
@@ -445,9 +445,9 @@ class SCVCModule(L.LightningModule):
         # show different states and under independent noise different noise, so it would measure something else.
         comparable = self.objective.pairing == "matched" and self.objective.noise == "shared"
         if pr.numel() and comparable:
-            num, den = guard.guard_sums(out["denoised_0"][pr], out["denoised_p"][pr], out["target_0"][pr],
+            num, den = guard_sums(out["denoised_0"][pr], out["denoised_p"][pr], out["target_0"][pr],
                                         out["target_p"][pr], self.objective.covariant_mask)
-            ratio = guard.pooled_ratio(num.detach(), den)
+            ratio = pooled_ratio(num.detach(), den)
             if bool(torch.isfinite(ratio)):
                 self.log(f"{stage}/covariant_guard", ratio, **log)
         return loss

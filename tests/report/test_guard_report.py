@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from scvc_lightning.report import guard as G
+from scvc_lightning.report import guard_dashboard as G
 from scvc_lightning.commands.report import main as report_main
 
 

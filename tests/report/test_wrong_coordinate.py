@@ -9,7 +9,7 @@ import yaml
 
 from scvc_lightning.commands.report import wrong_coordinate as wrong_coordinate_command
 from scvc_lightning.report import wrong_coordinate as W
-from scvc_lightning.report.guard import load_guard_runs
+from scvc_lightning.report.guard_dashboard import load_guard_runs
 
 
 def test_each_arm_is_the_method_config_then_its_overlay(repo_root):

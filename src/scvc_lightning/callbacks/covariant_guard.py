@@ -29,7 +29,7 @@ from typing_extensions import override
 
 from scvc_lightning.callbacks.ema import averaged_weights
 from scvc_lightning.metrics import DEFAULT_SIGMAS, CovariantGuardRatio, InvariantDisagreement
-from scvc_lightning.report.guard import GUARD_KEY, INVARIANT_PREFIX, REFERENCE_KEY
+from scvc_lightning.metric_keys import GUARD_KEY, INVARIANT_PREFIX, REFERENCE_KEY
 from scvc_lightning.seeding import derive_seed
 
 

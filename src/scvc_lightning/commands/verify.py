@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="1: exact pointwise minimisers (1e-9); 2: a trained own-view MLP (5 %%)")
     s.add_argument("--quick", action="store_true",
                    help="tier 2 only: a few seconds of training per cell; checks direction and order of magnitude "
-                        "(tolerance QUICK_TOLERANCE in verify/tier2.py)")
+                        "(tolerance QUICK_TOLERANCE in verify/trained_shrinkage.py)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--preconditioning", choices=("edm", "rectified_flow"), default="edm",
                    help="tier 1 only: the parameterisation whose loss weight the objective uses (EDM, or "
@@ -88,7 +88,7 @@ def _shrinkage(args: argparse.Namespace) -> int:
             return 2
         import dataclasses
 
-        from scvc_lightning.verify.tier2 import QUICK_TOLERANCE, Tier2Config, run_tier2
+        from scvc_lightning.verify.trained_shrinkage import QUICK_TOLERANCE, Tier2Config, run_tier2
 
         config = Tier2Config.quick() if args.quick else Tier2Config()
         config = dataclasses.replace(config, seed=args.seed)

@@ -2,7 +2,7 @@
 
 It trains three arms briefly on the same shards, each with its shipped config (``configs/method.yaml`` and the
 arm's overlay) and the ``CovariantGuard`` callback, and plots their held-out covariant guard with
-:mod:`scvc_lightning.report.guard`:
+:mod:`scvc_lightning.report.guard_dashboard`:
 
     method            method.yaml                              consistency on the invariant block only (Eq. (1))
     control           method.yaml + arms/control.yaml          lambda 0: both branches supervised, no consistency

@@ -8,7 +8,7 @@ would follow 1 / (1 + 4 c lambda) for some c != 1 and miss the law by far more t
 The objective is quadratic in the free predictions (the supervised frames of D0 and Dp; conditioning frames are
 frame-replaced by their targets), so one Newton step with the exact Hessian (autograd, float64) lands on the
 minimiser; a second step confirms it. Tier 2 (a trained own-view network) lives in
-:mod:`scvc_lightning.verify.tier2`.
+:mod:`scvc_lightning.verify.trained_shrinkage`.
 
 The check runs under either parameterisation (:mod:`scvc_lightning.preconditioning`): the loss weight w(sigma) of
 EDM or of Predict2's rectified flow multiplies a pair's supervised and consistency sums alike, so the minimiser
@@ -24,10 +24,10 @@ import torch
 
 from scvc_lightning.blocks import BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, selective_consistency_loss
-from scvc_lightning.guard import guard_sums, pooled_ratio
+from scvc_lightning.metrics import guard_sums, pooled_ratio
 from scvc_lightning.preconditioning import Preconditioning, by_name
 from scvc_lightning.verify.laws import ShrinkageCell, pointwise_shrinkage
-from scvc_lightning.verify.threads import single_thread
+from scvc_lightning.verify import single_thread
 
 TIER1_LAMBDAS = (0.0, 0.1, 0.5, 2.0)
 TIER1_RHOS = (0.0, -1.0)

@@ -1,4 +1,4 @@
-"""``scvc report guard``: parse, print, exit code over :mod:`scvc_lightning.report.guard`."""
+"""``scvc report guard``: parse, print, exit code over :mod:`scvc_lightning.report.guard_dashboard`."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from scvc_lightning.report import guard
-from scvc_lightning.report.guard import GUARD_KEY, GuardLogError, last_values_table, load_guard_runs, plot_guard
+from scvc_lightning.report import guard_dashboard as guard
+from scvc_lightning.report.guard_dashboard import GUARD_KEY, GuardLogError, last_values_table, load_guard_runs, plot_guard
 
 
 def build_parser() -> argparse.ArgumentParser:

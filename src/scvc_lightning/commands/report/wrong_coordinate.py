@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"scvc report wrong-coordinate: {exc}", file=sys.stderr)
                 return 2
             summary_path.write_text(json.dumps({"arms": entries}, indent=2))
-    from scvc_lightning.report.guard import GuardLogError, load_guard_runs, plot_guard
+    from scvc_lightning.report.guard_dashboard import GuardLogError, load_guard_runs, plot_guard
 
     figure = Path(args.figure) if args.figure else out_root / "guard.png"
     labelled = []

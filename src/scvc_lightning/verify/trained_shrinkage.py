@@ -36,9 +36,9 @@ from scvc_lightning import edm
 from scvc_lightning.edm import LogNormalSchedule
 from scvc_lightning.blocks import BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, selective_consistency_loss
-from scvc_lightning.guard import guard_sums, pooled_ratio
+from scvc_lightning.metrics import guard_sums, pooled_ratio
 from scvc_lightning.verify.laws import ShrinkageCell, own_view_shrinkage
-from scvc_lightning.verify.threads import single_thread
+from scvc_lightning.verify import single_thread
 
 TIER2_LAMBDAS = (0.1, 0.5, 2.0)
 TIER2_RHOS = (0.0, -1.0)

@@ -30,11 +30,9 @@ from typing import Sequence
 
 import numpy as np
 
-# the metric names CovariantGuard logs (scvc_lightning.callbacks.covariant_guard), spelled once
-GUARD_KEY = "guard/covariant_ratio"
-SIGMA_PREFIX = f"{GUARD_KEY}/sigma_"
-REFERENCE_KEY = "guard/reference"
-INVARIANT_PREFIX = "guard/invariant_disagreement/"
+# the metric names CovariantGuard logs, spelled once in scvc_lightning.metric_keys
+from scvc_lightning.metric_keys import GUARD_KEY, INVARIANT_PREFIX, REFERENCE_KEY, SIGMA_PREFIX  # noqa: F401
+
 CSV_NAME = "metrics.csv"
 EVENTS_GLOB = "events.out.tfevents.*"
 CALLBACK_HINT = ("add `scvc_lightning.callbacks.CovariantGuard` to trainer.callbacks (as configs/method.yaml does) "
