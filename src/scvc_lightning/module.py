@@ -18,6 +18,7 @@ from torch import nn
 
 from torchmetrics import MeanMetric
 
+from scvc_lightning.metric_keys import ACTION_MAE_KEY, ACTION_MAE_PERTURBED_KEY, VS_MEAN_SUFFIX
 from scvc_lightning.metrics import guard_sums, pooled_ratio
 from scvc_lightning.blocks import SOURCES, BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, check_invariant_targets
@@ -498,14 +499,14 @@ class SCVCModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         metrics = self.action_metrics
-        names = {"nominal": "val/action_mae", "perturbed": "val/action_mae_perturbed"}
+        names = {"nominal": ACTION_MAE_KEY, "perturbed": ACTION_MAE_PERTURBED_KEY}
         for view, key in names.items():
             if metrics[view].update_count == 0:
                 continue
             value = metrics[view].compute()
             self.log(key, value, sync_dist=False)
             if metrics[f"{view}_mean"].update_count:
-                self.log(f"{key}_vs_mean", value / metrics[f"{view}_mean"].compute(), sync_dist=False)
+                self.log(key + VS_MEAN_SUFFIX, value / metrics[f"{view}_mean"].compute(), sync_dist=False)
         for metric in metrics.values():
             metric.reset()
 

@@ -52,7 +52,9 @@ def test_figure_draws_each_runs_reference_line(tiny_runs):
     assert flat == pytest.approx([1 / 9, 1 / 3])
     series = [line for line in main_axes.lines if line.get_linestyle() == "-"]
     np.testing.assert_allclose(series[0].get_ydata(), runs[0].values)
-    assert sum(ax.get_visible() for ax in fig.axes) == 1 + len(runs)  # main panel + one per-sigma panel per run
+    with_action = any(G.ACTION_VS_MEAN_KEY in run.action for run in runs)
+    # main panel, the action panel when the runs logged the validation action metric, one per-sigma panel per run
+    assert sum(ax.get_visible() for ax in fig.axes) == 1 + int(with_action) + len(runs)
 
 
 def test_cli_writes_png_and_self_contained_html(tiny_runs, tmp_path, capsys):
@@ -70,6 +72,30 @@ def test_cli_writes_png_and_self_contained_html(tiny_runs, tmp_path, capsys):
     for run in runs:
         assert f"{run.last:.4f}" in text and f"{run.reference:.4f}" in text
     assert "wrong/version_0" in capsys.readouterr().out
+
+
+def test_the_action_panel_draws_the_logged_ratio_against_the_mean_predictors_level(tmp_path):
+    run_dir = tmp_path / "run" / "version_0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "metrics.csv").write_text(
+        "epoch,guard/covariant_ratio,guard/reference,step,val/action_mae,val/action_mae_vs_mean\n"
+        "0,0.9,0.111,9,0.30,1.20\n0,0.8,0.111,19,0.10,0.40\n")
+    (run,) = G.load_guard_runs([tmp_path])
+    steps, values = run.action[G.ACTION_VS_MEAN_KEY]
+    assert steps.tolist() == [9, 19] and values.tolist() == [1.2, 0.4]
+    assert run.action[G.ACTION_MAE_KEY][1].tolist() == [0.3, 0.1]
+    fig = G.guard_figure([run])
+    action_axes = fig.axes[1]
+    assert "action" in action_axes.get_title() and sum(ax.get_visible() for ax in fig.axes) == 2
+    drawn = [line for line in action_axes.lines if line.get_linestyle() == "-"]
+    np.testing.assert_allclose(drawn[0].get_ydata(), [1.2, 0.4])
+    assert [line.get_ydata()[0] for line in action_axes.lines if line.get_linestyle() == "--"] == [1.0]
+    (row,) = G.last_values_table([run])
+    assert row["last val/action_mae_vs_mean"] == "0.4000" and row["last val/action_mae"] == "0.1000"
+    # a log without the action metric keeps the one-panel figure
+    (run_dir / "metrics.csv").write_text("epoch,guard/covariant_ratio,step\n0,0.9,9\n")
+    (bare,) = G.load_guard_runs([tmp_path])
+    assert bare.action == {} and sum(ax.get_visible() for ax in G.guard_figure([bare]).axes) == 1
 
 
 def test_reference_falls_back_to_lambda_in_hparams(tmp_path):

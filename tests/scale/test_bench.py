@@ -114,3 +114,12 @@ def test_the_benchmarks_live_in_the_package_and_nothing_edits_sys_path() -> None
                  if p != Path(__file__).resolve()
                  and any(f"sys.path.{verb}(" in p.read_text() for verb in ("insert", "append", "extend"))]
     assert offenders == []
+
+
+def test_the_liberoplus_rows_run_official_camera_tasks() -> None:
+    """The bench's LIBERO-Plus tasks are names of the packaged official classification (a typo is refused there)."""
+    from scvc_lightning.benchmarks.liberoplus import TASKS
+    from scvc_lightning.protocol.tasks import load_official_tasks, packaged_classification
+
+    official = {task.name for task in load_official_tasks(packaged_classification()).tasks}
+    assert len(TASKS) == 2 and set(TASKS) <= official

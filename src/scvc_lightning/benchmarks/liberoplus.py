@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 TASKS = ["put_the_bowl_on_top_of_the_cabinet_view_0_0_100_10_6_initstate_0",
-         "put_the_bowl_on_top_of_the_cabinet_view_30_0_100_0_0_initstate_0"]
+         "put_the_bowl_on_top_of_the_cabinet_view_61_0_100_0_0_initstate_0"]  # official camera tasks (a test checks)
 
 
 def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list:

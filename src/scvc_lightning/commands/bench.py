@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     rows, facts = run(args.quick, args.shards, skip, args.device)
     load = os.getloadavg()[0]
     shared = None
-    if float(facts["load average at start (1/5/15 min)"].split()[0]) > 0.5 * (os.cpu_count() or 1) or load > 1:
+    # the 1-minute load at the start measures the other jobs; the load at the end includes this run's own work
+    if float(facts["load average at start (1/5/15 min)"].split()[0]) > 0.5 * (os.cpu_count() or 1):
         shared = (f"Note: the machine was shared (load average {facts['load average at start (1/5/15 min)']} at "
                   f"start, {load:.2f} at the end on {os.cpu_count()} cores); absolute times are inflated, the "
                   "interleaved ratios much less so.")

@@ -31,7 +31,8 @@ from typing import Sequence
 import numpy as np
 
 # the metric names CovariantGuard logs, spelled once in scvc_lightning.metric_keys
-from scvc_lightning.metric_keys import GUARD_KEY, INVARIANT_PREFIX, REFERENCE_KEY, SIGMA_PREFIX  # noqa: F401
+from scvc_lightning.metric_keys import (ACTION_MAE_KEY, ACTION_VS_MEAN_KEY, GUARD_KEY, INVARIANT_PREFIX,  # noqa: F401
+                                        REFERENCE_KEY, SIGMA_PREFIX)
 
 CSV_NAME = "metrics.csv"
 EVENTS_GLOB = "events.out.tfevents.*"
@@ -60,6 +61,8 @@ class GuardRun:
     reference_source: str
     lambda_cv: float | None = None
     also_logged_in: list[Path] = field(default_factory=list)
+    # the validation action metric of the same run, when it was logged: key -> (steps, values)
+    action: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @property
     def last(self) -> float:
@@ -79,8 +82,13 @@ def find_log_dirs(path: Path) -> list[Path]:
     return sorted(found)
 
 
+def _wanted(tag: str) -> bool:
+    """The tags the dashboard reads: every ``guard/*`` metric and the validation action metric."""
+    return tag.startswith("guard/") or tag in (ACTION_MAE_KEY, ACTION_VS_MEAN_KEY)
+
+
 def read_csv_scalars(path: Path) -> dict[str, list[tuple[int, float]]]:
-    """tag -> [(step, value)] for every non-empty ``guard/*`` cell of a CSVLogger ``metrics.csv``."""
+    """tag -> [(step, value)] for every non-empty ``guard/*`` (and action metric) cell of a CSVLogger file."""
     out: dict[str, list[tuple[int, float]]] = {}
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
@@ -88,19 +96,19 @@ def read_csv_scalars(path: Path) -> dict[str, list[tuple[int, float]]]:
             raise GuardLogError(f"{path} has no 'step' column: it is not a Lightning CSVLogger metrics file")
         for row in reader:
             for key, cell in row.items():
-                if key and key.startswith("guard/") and cell not in (None, ""):
+                if key and _wanted(key) and cell not in (None, ""):
                     out.setdefault(key, []).append((int(float(row["step"])), float(cell)))
     return out
 
 
 def read_tensorboard_scalars(log_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    """tag -> [(step, value)] for every ``guard/*`` scalar in the event files of ``log_dir``."""
+    """tag -> [(step, value)] for every ``guard/*`` (and action metric) scalar in the event files of ``log_dir``."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(log_dir), size_guidance={"scalars": 0})  # 0: keep every event, not a reservoir
     acc.Reload()
     return {tag: [(int(e.step), float(e.value)) for e in acc.Scalars(tag)]
-            for tag in acc.Tags().get("scalars", []) if tag.startswith("guard/")}
+            for tag in acc.Tags().get("scalars", []) if _wanted(tag)}
 
 
 def _series(points: list[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray]:
@@ -146,9 +154,10 @@ def read_guard_run(log_dir: Path, label: str | None = None) -> GuardRun | None:
         reference, ref_source = 1.0 / (1.0 + 4.0 * lam), lam_source
     else:
         reference, ref_source = None, lam_source
+    action = {key: _series(scalars[key]) for key in (ACTION_MAE_KEY, ACTION_VS_MEAN_KEY) if key in scalars}
     return GuardRun(label=label or f"{log_dir.parent.name}/{log_dir.name}", log_dir=log_dir, source=source,
                     steps=steps, values=values, per_sigma=per_sigma, reference=reference,
-                    reference_source=ref_source, lambda_cv=lam)
+                    reference_source=ref_source, lambda_cv=lam, action=action)
 
 
 def _same_series(a: GuardRun, b: GuardRun) -> bool:
@@ -202,7 +211,9 @@ def _ylim(runs: Sequence[GuardRun], series: Sequence[np.ndarray]) -> tuple[float
 def guard_figure(runs: Sequence[GuardRun], per_sigma: bool = False, title: str | None = None):
     """The guard against step, one colour per run, its 1/(1+4 lambda) dashed in the same colour.
 
-    ``per_sigma`` adds one panel per run with the ratio at each grid sigma."""
+    ``per_sigma`` adds one panel per run with the ratio at each grid sigma. When the runs logged the validation
+    action metric, a panel shows ``val/action_mae_vs_mean`` against step with the mean-action predictor's level 1:
+    a run whose sampled actions stay above it will not drive the robot, whatever its guard."""
     from matplotlib import colormaps
     from matplotlib.figure import Figure
 
@@ -210,7 +221,8 @@ def guard_figure(runs: Sequence[GuardRun], per_sigma: bool = False, title: str |
         raise ValueError("no guard runs to plot")
     if per_sigma and not any(r.per_sigma for r in runs):
         raise GuardLogError("--per-sigma: no guard/covariant_ratio/sigma_<s> metric in these logs")
-    num_panels = 1 + (len(runs) if per_sigma else 0)
+    with_action = any(ACTION_VS_MEAN_KEY in r.action for r in runs)
+    num_panels = 1 + int(with_action) + (len(runs) if per_sigma else 0)
     num_cols = min(num_panels, 3)
     num_rows = math.ceil(num_panels / num_cols)
     fig = Figure(figsize=(5.2 * num_cols, 3.8 * num_rows), dpi=100, layout="constrained")
@@ -229,9 +241,24 @@ def guard_figure(runs: Sequence[GuardRun], per_sigma: bool = False, title: str |
     ax.set_title(title or "covariant guard (pooled over the sigma grid)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    if per_sigma:
+    if with_action:
+        aax = axes[1]
         for i, run in enumerate(runs):
-            pax = axes[1 + i]
+            if ACTION_VS_MEAN_KEY in run.action:
+                steps, values = run.action[ACTION_VS_MEAN_KEY]
+                aax.plot(steps, values, "s-", color=colours(i % 10), label=f"{run.label} (last {values[-1]:.3f})")
+        aax.axhline(1.0, color="k", ls="--", lw=1.0, label="mean-action predictor")
+        aax.set_ylim(0.0, max(1.1, *(float(np.nanmax(r.action[ACTION_VS_MEAN_KEY][1])) * 1.05 for r in runs
+                                     if ACTION_VS_MEAN_KEY in r.action)))
+        aax.set_xlabel("optimizer step")
+        aax.set_ylabel("sampled action MAE / mean predictor's")
+        aax.set_title("validation action metric (val/action_mae_vs_mean)", fontsize=9)
+        aax.grid(alpha=0.3)
+        aax.legend(fontsize=7, loc="best")
+    if per_sigma:
+        first = 1 + int(with_action)
+        for i, run in enumerate(runs):
+            pax = axes[first + i]
             shades = colormaps["viridis"]
             num_sigmas = max(len(run.per_sigma), 1)
             for j, (sigma, (steps, values)) in enumerate(run.per_sigma.items()):
@@ -267,6 +294,7 @@ def last_values_table(runs: Sequence[GuardRun]) -> list[dict[str, str]]:
             "1/(1+4 lambda)": "unknown" if run.reference is None else f"{run.reference:.4f}",
             "reference from": run.reference_source,
             **{f"sigma {s}": f"{v[-1]:.4f}" for s, (_, v) in run.per_sigma.items()},
+            **{f"last {key}": f"{v[-1]:.4f}" for key, (_, v) in run.action.items()},
             "log dir": str(run.log_dir) + "".join(f" (also {p.name}, tensorboard)" for p in run.also_logged_in),
         })
     return rows
