@@ -36,6 +36,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -488,15 +489,20 @@ def _eval(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
 
 def _compare(settings: Mapping[str, Any]) -> Callable[[Path], dict[str, Any]]:
     def body(stage_dir: Path) -> dict[str, Any]:
-        from scvc_lightning.commands.compare import main as compare_main
-        from scvc_lightning.evaluation import compare
+        from scvc_lightning.evaluation.compare import CellMismatchError, compare_dirs
+        from scvc_lightning.evaluation.records import RecordError
+        from scvc_lightning.report.tables import markdown_table
 
-        rc = compare_main([settings["control"], settings["method"], "--out", str(stage_dir),
-                           "--resamples", str(settings["resamples"]), "--seed", str(settings["seed"])])
-        if rc != 0:
-            raise ExperimentError(f"compare: `scvc compare` exited with {rc} (its message is above)")
-        return {name: str(stage_dir / name) for name in
-                (compare.TABLE_MD, compare.TABLE_CSV, compare.FOREST_PNG, compare.COMPARISON_JSON)}
+        try:
+            rows, paths, mismatches = compare_dirs(settings["control"], settings["method"], stage_dir,
+                                                   num_resamples=settings["resamples"], seed=settings["seed"])
+        except (FileNotFoundError, RecordError, CellMismatchError) as err:
+            raise ExperimentError(f"compare: {err}") from err
+        if mismatches:
+            print(f"compare: warning: {mismatches} cells ran with different episode seeds in the two arms; the "
+                  "comparison stays paired by task, but initial states may differ", file=sys.stderr)
+        print(markdown_table(rows, seed=settings["seed"]), end="")
+        return {name: str(path) for name, path in paths.items()}
 
     return body
 

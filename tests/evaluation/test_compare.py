@@ -330,3 +330,19 @@ def test_seed_mismatches_are_counted(tmp_path):
     control = compare.load_run(_write_run(tmp_path / "control", 0))
     method = [EpisodeRecord(**(r.to_dict() | {"seed": r.seed + (r.trial == 0)})) for r in control]
     assert compare.count_seed_mismatches(control, method) == 7  # one trial-0 cell per task
+
+
+def test_compare_dirs_is_the_library_behind_the_command(runs, tmp_path):
+    """The experiment's compare stage and `scvc compare` share compare_dirs: same rows, same files."""
+    before = sorted(tmp_path.rglob("*"))
+    rows, paths, mismatches = compare.compare_dirs(runs[0], runs[1], None, num_resamples=300, seed=3)
+    direct = compare.compare_runs(compare.load_run(runs[0]), compare.load_run(runs[1]), num_resamples=300, seed=3)
+    assert paths == {} and mismatches == 0 and sorted(tmp_path.rglob("*")) == before  # nothing written
+    assert [(r.bucket, r.bootstrap.delta, r.bootstrap.low, r.bootstrap.high) for r in rows] == \
+        [(r.bucket, r.bootstrap.delta, r.bootstrap.low, r.bootstrap.high) for r in direct]
+    _, paths, _ = compare.compare_dirs(runs[0], runs[1], tmp_path / "out", num_resamples=300, seed=3)
+    assert sorted(p.name for p in paths.values()) == sorted(
+        [compare.TABLE_MD, compare.TABLE_CSV, compare.FOREST_PNG, compare.COMPARISON_JSON])
+    saved = json.loads(paths[compare.COMPARISON_JSON].read_text())
+    assert saved["settings"]["seed"] == 3 and saved["settings"]["num_resamples"] == 300
+    assert len(saved["rows"]) == len(rows)

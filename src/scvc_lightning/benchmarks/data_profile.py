@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = profile(args.shards, args.repeats)
     load = os.getloadavg()
     print(f"us per sample, one process, best of {args.repeats}, {args.shards} (load {load[0]:.2f} / {load[1]:.2f})")
-    print(f"| stage | before issue 14 | now |\n|---|---:|---:|")
+    print("| stage | before issue 14 | now |\n|---|---:|---:|")
     for name, ref, fast in rows:
         print(f"| {name} | {ref:.0f} | {fast:.0f} |")
     print(f"| total | {sum(r for _, r, _ in rows):.0f} | {sum(f for _, _, f in rows):.0f} |")

@@ -7,8 +7,7 @@ import sys
 import warnings
 
 from scvc_lightning.evaluation.compare import (COMPARISON_JSON, DEFAULT_RESAMPLES, FOREST_PNG, RESULTS_FILENAME,
-                                               TABLE_CSV, TABLE_MD, CellMismatchError, compare_runs,
-                                               count_seed_mismatches, load_run, results_path, write_outputs)
+                                               TABLE_CSV, TABLE_MD, CellMismatchError, compare_dirs)
 from scvc_lightning.evaluation.records import RecordError, TruncatedRecordWarning
 from scvc_lightning.report.tables import markdown_table
 
@@ -41,16 +40,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TruncatedRecordWarning)
-            control = load_run(args.control)
-            method = load_run(args.method)
-        for warning in caught:
-            print(f"scvc compare: warning: {warning.message}", file=sys.stderr)
-        rows = compare_runs(control, method, num_resamples=args.resamples, seed=args.seed,
-                            confidence=args.confidence)
+            try:
+                rows, paths, num_seed_mismatches = compare_dirs(args.control, args.method, args.out,
+                                                                num_resamples=args.resamples, seed=args.seed,
+                                                                confidence=args.confidence)
+            finally:  # a truncated last record is worth knowing even when the pairing then fails
+                for warning in caught:
+                    print(f"scvc compare: warning: {warning.message}", file=sys.stderr)
     except (FileNotFoundError, RecordError, CellMismatchError) as err:
         print(f"scvc compare: error: {err}", file=sys.stderr)
         return 2
-    num_seed_mismatches = count_seed_mismatches(control, method)
     if num_seed_mismatches:
         print(f"scvc compare: warning: {num_seed_mismatches} cells ran with different episode seeds in the two "
               "runs; the comparison stays paired by task, but initial states may differ", file=sys.stderr)
@@ -58,15 +57,5 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:
         print(f"(pass --out DIR to write {TABLE_MD}, {TABLE_CSV}, {FOREST_PNG}, {COMPARISON_JSON})", file=sys.stderr)
         return 0
-    settings = {
-        "control": str(results_path(args.control)),
-        "method": str(results_path(args.method)),
-        "num_resamples": args.resamples,
-        "seed": args.seed,
-        "confidence": args.confidence,
-        "num_episodes": len(control),
-        "num_seed_mismatches": num_seed_mismatches,
-    }
-    paths = write_outputs(rows, args.out, settings)
     print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0

@@ -33,6 +33,7 @@ from scvc_lightning.evaluation.records import (
     read_records,
 )
 from scvc_lightning.report.tables import bucket_sort_key, csv_table, markdown_table
+from scvc_lightning.runs import write_atomic
 from scvc_lightning.stats import BootstrapResult, paired_task_bootstrap
 
 RESULTS_FILENAME = "episodes.jsonl"
@@ -175,9 +176,28 @@ def write_outputs(rows: Sequence[BucketComparison], out: str | os.PathLike, sett
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in (TABLE_MD, TABLE_CSV, FOREST_PNG, COMPARISON_JSON)}
-    paths[TABLE_MD].write_text(markdown_table(rows, seed=settings.get("seed")), encoding="utf-8")
-    paths[TABLE_CSV].write_text(csv_table(rows), encoding="utf-8")
+    write_atomic(paths[TABLE_MD], markdown_table(rows, seed=settings.get("seed")))
+    write_atomic(paths[TABLE_CSV], csv_table(rows))
     write_forest_plot(rows, paths[FOREST_PNG])
     payload = {"settings": settings, "rows": [asdict(row) for row in rows]}
-    paths[COMPARISON_JSON].write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    write_atomic(paths[COMPARISON_JSON], json.dumps(payload, indent=2) + "\n")
     return paths
+
+
+def compare_dirs(control_dir: str | os.PathLike, method_dir: str | os.PathLike, out: str | os.PathLike | None, *,
+                 num_resamples: int = DEFAULT_RESAMPLES, seed: int = 0, confidence: float = 0.95,
+                 ) -> tuple[list[BucketComparison], dict[str, Path], int]:
+    """The paired comparison of two ``scvc eval`` run directories, written under ``out`` when given.
+
+    Returns the rows, the written paths ({} without ``out``) and the number of cells whose episode seeds differ
+    between the runs (the comparison stays paired by task; their initial states may differ). Raises what
+    :func:`load_run` and :func:`compare_runs` raise on records that cannot be paired."""
+    control, method = load_run(control_dir), load_run(method_dir)
+    rows = compare_runs(control, method, num_resamples=num_resamples, seed=seed, confidence=confidence)
+    num_seed_mismatches = count_seed_mismatches(control, method)
+    if out is None:
+        return rows, {}, num_seed_mismatches
+    settings = {"control": str(results_path(control_dir)), "method": str(results_path(method_dir)),
+                "num_resamples": num_resamples, "seed": seed, "confidence": confidence,
+                "num_episodes": len(control), "num_seed_mismatches": num_seed_mismatches}
+    return rows, write_outputs(rows, out, settings), num_seed_mismatches

@@ -23,8 +23,6 @@ does not (the figures are written either way), 2 for bad arguments or a failed f
 
 from __future__ import annotations
 
-import json
-import sys
 import time
 from pathlib import Path
 from typing import Any

@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 
-from scvc_lightning.cameras import CameraParams
 from scvc_lightning.sim.env import AGENTVIEW, RenderSettings, SimEnv, _close_live_envs, _LIVE_ENVS, _seeded_global_numpy
 from scvc_lightning.sim.liberoplus.installation import ensure_liberoplus
 from scvc_lightning.sim.liberoplus.tasks import BenchmarkTask, resolve_task
