@@ -10,8 +10,6 @@ peak memory). Needs the cosmos extra; without it the rows say "not measured" and
 
 from __future__ import annotations
 
-import contextlib
-import io
 import statistics
 from typing import Any, Callable
 
@@ -33,18 +31,9 @@ def build_cosmos_module(lambda_cv: float, device: torch.device):
 
 
 def _peak(run: Callable[[], Any], device: torch.device) -> float:
-    from scvc_lightning.benchmarks.step import profiled_peak
+    from scvc_lightning.benchmarks.step import peak_of
 
-    run()  # warm-up
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-        torch.cuda.reset_peak_memory_stats(device)
-        base = torch.cuda.memory_allocated(device)
-        run()
-        torch.cuda.synchronize(device)
-        return float(torch.cuda.max_memory_allocated(device) - base)
-    with contextlib.redirect_stderr(io.StringIO()):
-        return profiled_peak(run)
+    return peak_of(run, device)
 
 
 def _branch_pass(module, batch: dict[str, Any], batched: bool) -> Callable[[], None]:

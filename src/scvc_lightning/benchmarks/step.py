@@ -189,7 +189,11 @@ def profiled_peak(run: Callable[[], Any]) -> float:
 
 
 def peak_memory(device: torch.device, batch_size: int, batched: bool, denoiser: dict[str, int] | None = None) -> float:
-    run = make_branch_pass(*_branch_inputs(device, batch_size, denoiser), batched=batched)
+    return peak_of(make_branch_pass(*_branch_inputs(device, batch_size, denoiser), batched=batched), device)
+
+
+def peak_of(run: Callable[[], Any], device: torch.device) -> float:
+    """Bytes above the inputs that one call of ``run`` peaks at: CUDA's counters, or the CPU profiler's events."""
     run()  # warm-up: lazily created state (optimizer-free here, but autograd and allocator caches)
     if device.type == "cuda":
         torch.cuda.synchronize(device)

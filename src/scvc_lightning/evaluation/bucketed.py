@@ -32,7 +32,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import yaml
 
@@ -53,6 +53,21 @@ VIDEO_DIRNAME = "videos"
 
 class EvalConfigError(ValueError):
     """A config value that cannot run; the message names the key, the value and the fix."""
+
+
+def check_policy_settings(config: Any, need: Callable[[bool, str, str], None]) -> None:
+    """The checks :class:`EvalConfig` and the LIBERO-Plus config share: how the policy runs (chunk, sampler,
+    weights, masking audit) and how the work is spread (workers, threads); ``need(ok, key, fix)`` raises."""
+    need(config.chunk_size is None or config.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
+    need(config.num_execute_steps is None or (config.num_execute_steps >= 1 and (
+        config.chunk_size is None or config.num_execute_steps <= config.chunk_size)), "num_execute_steps",
+         f"use 1..chunk_size ({config.chunk_size or 'the checkpoint K'}) or null")
+    need(config.num_sample_steps is None or config.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
+    need(config.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
+    need(config.mask is None or config.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
+    need(config.fill in FILLS, "fill", f"use one of {FILLS}")
+    need(config.workers >= 1, "workers", "use >= 1")
+    need(config.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
 
 
 @dataclass
@@ -124,16 +139,7 @@ class EvalConfig:
              "max_steps", "map each task to a positive step limit, e.g. {Lift: 150}")
         missing = [t for t in self.tasks if t not in self.max_steps]
         need(not missing, "max_steps", f"add a step limit for {missing}")
-        need(self.chunk_size is None or self.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
-        need(self.num_execute_steps is None or (self.num_execute_steps >= 1 and (
-            self.chunk_size is None or self.num_execute_steps <= self.chunk_size)), "num_execute_steps",
-             f"use 1..chunk_size ({self.chunk_size or 'the checkpoint K'}) or null")
-        need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
-        need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
-        need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
-        need(self.fill in FILLS, "fill", f"use one of {FILLS}")
-        need(self.workers >= 1, "workers", "use >= 1")
-        need(self.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
+        check_policy_settings(self, need)
         need(isinstance(self.batch_size, int) and self.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
         need(self.videos >= 0, "videos", "use >= 0")
 

@@ -38,9 +38,10 @@ import yaml
 
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.evaluation.bucketed import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError,
-                                                _check_fingerprint, _exclusive, _torch_threads, write_summary)
+                                                _check_fingerprint, _exclusive, _torch_threads,
+                                                check_policy_settings, write_summary)
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
-from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec, ObservationMask
+from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EvalPlanError, _video_frame,
                                                episode_seed, observe, select_tuples, write_video)
@@ -113,16 +114,7 @@ class LiberoEvalConfig:
         need(isinstance(self.max_steps, dict) and all(self.max_steps.get(s, 0) >= 1 for s in self.suites),
              "max_steps", "map every suite to a positive step limit, e.g. {libero_goal: 300}")
         need(self.num_wait_steps >= 0, "num_wait_steps", "use >= 0")
-        need(self.chunk_size is None or self.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
-        need(self.num_execute_steps is None or (self.num_execute_steps >= 1 and (
-            self.chunk_size is None or self.num_execute_steps <= self.chunk_size)), "num_execute_steps",
-             f"use 1..chunk_size ({self.chunk_size or 'the checkpoint K'}) or null")
-        need(self.num_sample_steps is None or self.num_sample_steps >= 1, "num_sample_steps", "use >= 1 or null")
-        need(self.weights in ("ema", "current"), "weights", "use 'ema' or 'current'")
-        need(self.mask is None or self.mask in MASK_TARGETS, "mask", f"use one of {MASK_TARGETS} or null")
-        need(self.fill in FILLS, "fill", f"use one of {FILLS}")
-        need(self.workers >= 1, "workers", "use >= 1")
-        need(self.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
+        check_policy_settings(self, need)
         need(self.videos >= 0, "videos", "use >= 0")
 
     @classmethod
