@@ -36,7 +36,8 @@ def test_points_sit_at_the_checkpoint_step_with_the_pooled_rate_and_wilson_bound
     assert [p["step"] for p in points] == [500, 2000]  # sorted by step, whatever the argument order
     low, high = wilson_interval(41, 50)
     assert points[1]["success"] == {"successes": 41, "trials": 50, "rate": 0.82, "low": low, "high": high}
-    assert 0.69 < low < 0.82 < high < 0.91  # the 95% Wilson interval of 41/50
+    # by hand: z = 1.96, centre (0.82 + z^2/100) / (1 + z^2/50) = 0.7972, half-width 0.1051
+    assert (low, high) == (pytest.approx(0.6921, abs=2e-4), pytest.approx(0.9023, abs=2e-4))
     table = capsys.readouterr().out
     assert "| 2000 | 41/50 (82%) |" in table and "| 500 | 3/20 (15%) |" in table
 

@@ -38,22 +38,9 @@ def _peak(run: Callable[[], Any], device: torch.device) -> float:
 
 def _branch_pass(module, batch: dict[str, Any], batched: bool) -> Callable[[], None]:
     """Forward + backward of both branches of every pair, in one call of 2B rows or two calls of B rows."""
-    from scvc_lightning.benchmarks.step import make_branch_pass
+    from scvc_lightning.benchmarks.step import branch_inputs_of, make_branch_pass
 
-    device = module.device
-    b = batch["actions"].shape[0]
-    asm = module.assembler(batch)
-    rows = torch.arange(b, device=device)
-    target_0 = asm.assemble(batch, torch.zeros(b, dtype=torch.long), rows)
-    target_p = asm.assemble(batch, torch.ones(b, dtype=torch.long), rows)
-    g = torch.Generator(device=device).manual_seed(0)
-    sigma = torch.rand(b, generator=g, device=device) * 2 + 0.1
-    noise = torch.randn(target_0.shape, generator=g, device=device)
-    s = sigma.reshape(-1, 1, 1, 1, 1)
-    x_sigma = torch.cat([target_0 + s * noise, target_p + s * noise])
-    cond = module.conditioning(batch, torch.cat([rows, rows]))
-    return make_branch_pass(module, x_sigma, torch.cat([sigma, sigma]), torch.cat([target_0, target_p]), cond,
-                            batched=batched)
+    return make_branch_pass(module, *branch_inputs_of(module, batch), batched=batched)
 
 
 def bench_cosmos(device: torch.device, batch_size: int, num_rounds: int) -> list:

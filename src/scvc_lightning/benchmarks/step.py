@@ -128,19 +128,27 @@ def bench_train_step(device: torch.device, batch_size: int, num_rounds: int,
 def _branch_inputs(device: torch.device, batch_size: int, denoiser: dict[str, int] | None = None):
     """(denoiser, x_sigma (2B, T, C, H, W), sigma (2B,), clean (2B, ...), cond) of a method batch."""
     module, _ = build_module(2.0, device, denoiser)
-    batch = _to(synthetic_batch(batch_size), device)
+    return (module, *branch_inputs_of(module, _to(synthetic_batch(batch_size), device)))
+
+
+def branch_inputs_of(module, batch: dict[str, Any]):
+    """(x_sigma (2B, T, C, H, W), sigma (2B,), clean (2B, ...), cond) of both views of ``batch`` for ``module``:
+    one seeded noise draw (sigma in [0.1, 2.1)) shared by the two views, as the method's objective draws it."""
+    from scvc_lightning.edm import expand_like
+
+    device = module.device
+    b = batch["actions"].shape[0]
     asm = module.assembler(batch)
-    rows = torch.arange(batch_size, device=device)
-    target_0 = asm.assemble(batch, torch.zeros(batch_size, dtype=torch.long), rows)
-    target_p = asm.assemble(batch, torch.ones(batch_size, dtype=torch.long), rows)
+    rows = torch.arange(b, device=device)
+    target_0 = asm.assemble(batch, torch.zeros(b, dtype=torch.long), rows)
+    target_p = asm.assemble(batch, torch.ones(b, dtype=torch.long), rows)
     g = torch.Generator(device=device).manual_seed(0)
-    sigma = torch.rand(batch_size, generator=g, device=device) * 2 + 0.1
+    sigma = torch.rand(b, generator=g, device=device) * 2 + 0.1
     noise = torch.randn(target_0.shape, generator=g, device=device)
-    s = sigma.reshape(-1, 1, 1, 1, 1)
+    s = expand_like(sigma, target_0)
     x_sigma = torch.cat([target_0 + s * noise, target_p + s * noise])
-    clean = torch.cat([target_0, target_p])
     cond = module.conditioning(batch, torch.cat([rows, rows]))
-    return module, x_sigma, torch.cat([sigma, sigma]), clean, cond
+    return x_sigma, torch.cat([sigma, sigma]), torch.cat([target_0, target_p]), cond
 
 
 def make_branch_pass(module, x_sigma, sigma, clean, cond, batched: bool) -> Callable[[], None]:

@@ -44,7 +44,7 @@ from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EvalPlanError, _video_frame,
-                                               episode_seed, observe, select_tuples, write_video)
+                                               episode_seed, finish_episode, observe, select_tuples)
 from scvc_lightning.runs import sha256_file, write_atomic
 
 BENCHMARK = "liberoplus"
@@ -305,16 +305,9 @@ class LiberoEvaluator:
                                         max_steps=self.settings.max_steps[cell.suite],
                                         num_wait_steps=self.settings.num_wait_steps, mask=self.mask,
                                         record_video=record_video)
-        videos: list[str] = []
-        if record_video and self.settings.video_dir is not None:
-            stem = Path(self.settings.video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
-            videos = [str(p) for p in write_video(stem, result.frames)]
-        extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "num_plans": result.num_plans,
-                  "benchmark": BENCHMARK, "suite": cell.suite, "official_name": cell.name, "init_state": cell.trial}
-        record = EpisodeRecord(task_id=cell.task_id, env_task=cell.base_task, camera=cell.camera.as_list(),
-                               bucket=cell.bucket, trial=cell.trial, seed=cell.seed, success=result.success,
-                               steps=result.steps, extras=extras)
-        return record, videos
+        extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "benchmark": BENCHMARK,
+                  "suite": cell.suite, "official_name": cell.name, "init_state": cell.trial}
+        return finish_episode(cell, cell.base_task, result, self.settings.video_dir if record_video else None, extras)
 
 
 _WORKER: LiberoEvaluator | None = None

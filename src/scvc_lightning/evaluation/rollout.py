@@ -411,15 +411,24 @@ class Evaluator:
 
     def _finish(self, cell: EvalCell, result: EpisodeResult, record_video: bool) -> tuple[EpisodeRecord, list[str]]:
         """The episode's record, and its video written when asked."""
-        videos: list[str] = []
-        if record_video and self.settings.video_dir is not None:
-            stem = Path(self.settings.video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
-            videos = [str(p) for p in write_video(stem, result.frames)]
-        extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "num_plans": result.num_plans}
-        record = EpisodeRecord(task_id=cell.task_id, env_task=cell.env_task, camera=cell.camera.as_list(),
-                               bucket=cell.bucket, trial=cell.trial, seed=cell.seed, success=result.success,
-                               steps=result.steps, extras=extras)
-        return record, videos
+        return finish_episode(cell, cell.env_task, result, self.settings.video_dir if record_video else None,
+                              {**self.settings.mask.extras(), "weights": self.policy.weights})
+
+
+def finish_episode(cell: Any, env_task: str, result: EpisodeResult, video_dir: str | Path | None,
+                   extras: dict[str, Any]) -> tuple[EpisodeRecord, list[str]]:
+    """An episode's record (``extras`` plus its number of plans) and, with a ``video_dir``, its GIF and strip.
+
+    ``cell`` is any evaluation cell with ``task_id``, ``camera``, ``bucket``, ``trial`` and ``seed`` (this module's
+    :class:`EvalCell`, the LIBERO-Plus cell); ``env_task`` is the simulator task it ran."""
+    videos: list[str] = []
+    if video_dir is not None:
+        stem = Path(video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
+        videos = [str(p) for p in write_video(stem, result.frames)]
+    record = EpisodeRecord(task_id=cell.task_id, env_task=env_task, camera=cell.camera.as_list(), bucket=cell.bucket,
+                           trial=cell.trial, seed=cell.seed, success=result.success, steps=result.steps,
+                           extras={**extras, "num_plans": result.num_plans})
+    return record, videos
 
 
 _WORKER: Evaluator | None = None
