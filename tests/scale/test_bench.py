@@ -123,3 +123,12 @@ def test_the_liberoplus_rows_run_official_camera_tasks() -> None:
 
     official = {task.name for task in load_official_tasks(packaged_classification()).tasks}
     assert len(TASKS) == 2 and set(TASKS) <= official
+
+
+@pytest.mark.sim
+def test_the_env_step_row_times_two_steps_that_end_in_one_state() -> None:
+    from scvc_lightning.benchmarks.evaluation import bench_env_step
+
+    (row,) = bench_env_step(quick=True)
+    assert row.measured.endswith("ms / step") and row.reference.endswith("ms / step"), row
+    assert float(row.ratio) > 0 and "the same MuJoCo state after every step" in row.note

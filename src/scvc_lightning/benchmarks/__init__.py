@@ -16,9 +16,11 @@ Rows (each measured on the current machine in this run; a row that cannot run sa
 - PairDataModule samples/s (after the epoch that starts its persistent workers) against raw tar reading of the
   same shards (goal >= 0.5) and against the training consumption (batch size / method step time; goal >= 10).
 - pair rendering pairs/s against the raw render bound (:mod:`.render`), 1 and N processes.
+- the Lift env step: the lean step of lock-step lanes (:mod:`scvc_lightning.sim.lean_step`) against robosuite's
+  ``env.step``, the same actions from the same state.
 - closed-loop evaluation episodes/min, lock-step batches against one episode at a time for the same episodes,
-  with 1 worker (steady state, in this process) and N workers (spawned, start-up included); untrained policy, so
-  every episode runs to the step limit. Goal >= 2.
+  with 1 worker (steady state, in this process) and N workers (spawned; the rate from the extra episodes of a run
+  twice as long, so start-up cancels); untrained policy, so every episode runs to the step limit. Goal >= 2.
 - the paired task bootstrap: 10,000 resamples over 1,599 tasks.
 - on CUDA also: bf16-mixed step time and peak memory against float32.
 - the tiny Cosmos-Predict2 denoiser (configs/cosmos/tiny.yaml, the cosmos extra): method/control step time,

@@ -3,8 +3,9 @@
 Usage: ``python -m scvc_lightning.benchmarks.eval_profile [--ckpt PATH] [--episodes 8] [--max-steps 40] [--batch-size 8]``.
 Without ``--ckpt`` it trains the config-size model for one step on the shipped shards (as ``scvc bench`` does).
 Runs the same Lift episodes (nominal camera, untrained policy: every episode runs to the limit) in this process,
-first one at a time (``run_episode``) and then in lock-step batches (``run_episodes``), after a warm-up that builds
-the envs, and prints milliseconds per episode spent planning, stepping the envs and observing (render + proprio).
+first one at a time (``run_episode``, robosuite's ``env.step``) and then in lock-step batches (``run_episodes``, lanes
+stepped with ``SimEnv.lean_step``), after a warm-up that builds the envs, and prints milliseconds per episode spent
+planning, stepping the envs and observing (render + proprio).
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int) -> d
     SPENT.clear()
     start = time.perf_counter()
     with timing(SCVCPolicy, "plan", "plan"), timing(SCVCPolicy, "plan_batch", "plan"), \
-            timing(sim_env.SimEnv, "step", "env step"), timing(rollout, "observe", "observe"):
+            timing(sim_env.SimEnv, "step", "env step"), timing(sim_env.SimEnv, "lean_step", "env step"), \
+            timing(rollout, "observe", "observe"):
         if batch_size == 1:
             env = rollout.env_for("Lift", policy.image_size[0])
             for seed in seeds:

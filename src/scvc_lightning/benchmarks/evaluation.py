@@ -10,7 +10,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from scvc_lightning.benchmarks.common import EVAL_BATCH_SIZE, GOAL_EVAL_SPEEDUP, Row, not_measured
+import torch
+
+from scvc_lightning.benchmarks.common import (EVAL_BATCH_SIZE, GOAL_EVAL_SPEEDUP, Row, interleaved_times,
+                                             not_measured, paired_ratio)
 
 
 def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
@@ -44,11 +47,48 @@ def _timed_eval(ckpt: Path, out: Path, *, episodes: int, max_steps: int, workers
     return time.perf_counter() - start
 
 
-def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: int = EVAL_BATCH_SIZE) -> list[Row]:
-    """Lock-step batches of ``batch_size`` against one episode at a time, the same episodes side by side.
+def bench_env_step(quick: bool) -> list[Row]:
+    """robosuite's ``env.step`` against the lean step the lock-step lanes use, the same actions from the same state
+    (the two give the same state bit for bit, ``tests/sim/test_lean_step.py``), interleaved rounds."""
+    figure = "Lift env step (OSC_POSE, 25 physics substeps), lean / robosuite's env.step"
+    try:
+        import numpy as np
 
-    One worker: in this process, after a warm-up that loads the policy and builds the envs both arms reuse (the
-    steady state of a long evaluation), arms in ABBA order. N workers: spawned processes, start-up included.
+        from scvc_lightning.sim.env import make_env
+
+        envs = {name: make_env("Lift", 64, render=False) for name in ("robosuite", "lean")}
+    except Exception as exc:
+        return [not_measured(figure, f"{type(exc).__name__}: {exc}"[:200])]
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, (40, 7))
+
+    def episode(name: str) -> None:
+        env = envs[name]
+        env.reset(1)
+        step = env.step if name == "robosuite" else env.lean_step
+        for action in actions:
+            step(action)
+
+    times = interleaved_times({name: (lambda n=name: episode(n)) for name in envs}, 6 if quick else 12, 1,
+                              torch.device("cpu"))
+    per_step = {name: statistics.median(t) / len(actions) for name, t in times.items()}
+    states = [np.concatenate([env.sim.data.qpos, env.sim.data.qvel, env.sim.data.ctrl]) for env in envs.values()]
+    if not np.array_equal(*states):
+        return [not_measured(figure, "the two steps ended in different states; run tests/sim/test_lean_step.py")]
+    return [Row(figure, f"{per_step['lean'] * 1e3:.2f} ms / step", f"{per_step['robosuite'] * 1e3:.2f} ms / step",
+                f"{paired_ratio(times['lean'], times['robosuite']):.2f}", "",
+                f"{len(actions)} random actions from a reset, one process, {len(times['lean'])} interleaved rounds; "
+                "the same MuJoCo state after every step")]
+
+
+def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: int = EVAL_BATCH_SIZE) -> list[Row]:
+    """Lock-step batches of ``batch_size`` (lean-stepped lanes) against one episode at a time (robosuite's step,
+    the path before batching), the same episodes side by side, as ``scvc eval`` runs them.
+
+    Each arm runs ``E`` and then ``2 E`` episodes, and its rate is ``E / (T(2E) - T(E))``: what both runs pay once
+    (loading the policy, writing the summary; with spawned workers also their imports and env construction)
+    cancels, leaving the steady state of a long evaluation; that fixed cost is reported beside it. One worker: in
+    this process, after a warm-up of both arms (it builds the envs they reuse), two rounds in ABBA order. N workers:
+    spawned processes, one round (two without ``quick``).
     """
     figure = "closed-loop evaluation episodes/min"
     try:
@@ -70,26 +110,35 @@ def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: i
 
         for n in sorted({1, num_workers}):
             episodes = batch_size * n * (1 if quick else 2)
+            arms = (1, batch_size)
             try:
-                if n == 1:
-                    timed(episodes=batch_size, workers=1, batch_size=batch_size)  # warm-up: policy, envs, lanes
-                    order = [1, batch_size, batch_size, 1]
-                else:
-                    order = [1, batch_size]
-                seconds: dict[int, list[float]] = {1: [], batch_size: []}
-                for b in order:
-                    seconds[b].append(timed(episodes=episodes, workers=n, batch_size=b))
+                if n == 1:  # envs, lanes and the sampler's first call at each batch shape happen once per process
+                    for b in arms:
+                        timed(episodes=batch_size, workers=1, batch_size=b)
+                seconds: dict[tuple[int, int], list[float]] = {(b, e): [] for b in arms for e in (1, 2)}
+                order = [(1, 1), (batch_size, 1), (batch_size, 2), (1, 2)]
+                for r in range(2 if n == 1 or not quick else 1):
+                    for b, e in (order if r % 2 == 0 else order[::-1]):
+                        seconds[b, e].append(timed(episodes=e * episodes, workers=n, batch_size=b))
+                mean = {key: statistics.mean(value) for key, value in seconds.items()}
+                marginal = {b: mean[b, 2] - mean[b, 1] for b in arms}
+                if min(marginal.values()) <= 0:
+                    raise RuntimeError(f"the {2 * episodes}-episode runs were not slower than the {episodes}-episode "
+                                       f"ones ({mean}); the machine is too noisy to measure")
             except Exception as exc:
                 rows.append(not_measured(f"{figure}, {n} worker(s)", f"{type(exc).__name__}: {exc}"[:200]))
                 continue
-            one, batched = (episodes / (statistics.mean(seconds[b]) / 60) for b in (1, batch_size))
-            how = ("in this process, policy and envs built beforehand, ABBA" if n == 1
-                   else f"{n} spawned workers, start-up (imports, checkpoint, envs) included")
+            batched, one = (episodes / (marginal[b] / 60) for b in (batch_size, 1))
+            fixed = " / ".join(f"{mean[b, 1] - marginal[b]:.1f} s" for b in (batch_size, 1))
+            how = ("in this process, envs built beforehand" if n == 1 else f"{n} spawned workers")
             speedup = batched / one
             rows.append(Row(f"{figure}, {n} worker(s), lock-step batch {batch_size} / one at a time",
                             f"{batched:.1f} episodes/min", f"{one:.1f} episodes/min", f"{speedup:.2f}",
                             f">= {GOAL_EVAL_SPEEDUP:g}",
-                            f"Lift, nominal camera, the same {episodes} episodes of {max_steps} steps (untrained "
-                            f"policy runs to the limit), config-size model, 8 sampler steps per chunk; {how}"
+                            f"Lift, nominal camera, episodes of {max_steps} steps (untrained policy runs to the "
+                            f"limit), config-size model, 8 sampler steps per chunk; lanes lean-stepped, one at a "
+                            f"time robosuite's env.step; {how}; rate from the extra {episodes} episodes of "
+                            f"{2 * episodes}-episode runs over {episodes}-episode ones, so fixed costs cancel "
+                            f"(fixed cost per run, batched / one at a time: {fixed})"
                             + ("" if speedup >= GOAL_EVAL_SPEEDUP else "; GOAL MISSED")))
     return rows

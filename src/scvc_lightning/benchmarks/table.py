@@ -10,7 +10,7 @@ import torch
 from scvc_lightning.benchmarks.bootstrap import bench_bootstrap
 from scvc_lightning.benchmarks.common import Row, machine_facts, not_measured
 from scvc_lightning.benchmarks.data import bench_data
-from scvc_lightning.benchmarks.evaluation import bench_eval
+from scvc_lightning.benchmarks.evaluation import bench_env_step, bench_eval
 from scvc_lightning.benchmarks.render import bench_render
 from scvc_lightning.benchmarks.step import LARGER_DENOISER, bench_bf16, bench_branches, bench_train_step
 
@@ -43,8 +43,10 @@ READING_NOTES = """## Reading the table
   on a machine whose other processes leave one core free the ratio falls to about the ratio of CPU per sample
   (`python -m scvc_lightning.benchmarks.data` prints both).
 - Evaluation: the same episodes in lock-step batches and one at a time. The 1-worker row is the steady state of
-  a long evaluation (policy and envs built beforehand); the N-worker row includes every spawned worker's start-up,
-  which dominates short runs. Batching shortens only the sampler's share of an episode ("Where the time goes").
+  a long evaluation (policy and envs built beforehand); the N-worker row is the steady state of N spawned workers,
+  from the extra episodes of a run twice as long (the workers' start-up cancels and is reported beside it).
+  Two things make the batched path faster: one sampler call per replanning step for the whole batch, and lanes
+  stepped with the lean step, which gives robosuite's state bit for bit (the env-step row; "Where the time goes").
 - Rows marked `not measured` say why (no CUDA device, no OpenGL backend, an optional extra not installed)."""
 
 
@@ -79,7 +81,7 @@ def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str
         rows += bench_data(shards, batch_size, num_workers=2, repeats=1 if quick else 3, method_step_s=method_step)
     rows += (bench_render(num_procs, quick) if "render" not in skip
              else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
-    rows += (bench_eval(num_procs, quick, shards) if "eval" not in skip
+    rows += (bench_env_step(quick) + bench_eval(num_procs, quick, shards) if "eval" not in skip
              else [not_measured("closed-loop evaluation episodes/min", "skipped with --skip eval")])
     if "liberoplus" not in skip:
         from scvc_lightning.benchmarks.liberoplus import bench_liberoplus

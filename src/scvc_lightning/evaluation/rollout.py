@@ -18,6 +18,8 @@ Lock-step batches (:func:`run_episodes`, what a worker runs with ``batch_size > 
 follow the contract above in their own env, and at every control step the ones that need a plan are planned in
 one batched sampler call, as vectorised environments do in LeRobot's evaluation; an episode leaves the batch when
 it ends. Per-row noise generators make each episode's chunks those of the one-at-a-time run up to float rounding.
+The lanes step with ``SimEnv.lean_step`` (robosuite's step without its bookkeeping, the same state bit for bit:
+:mod:`scvc_lightning.sim.lean_step`); one episode at a time keeps robosuite's own ``env.step``, the reference.
 """
 
 from __future__ import annotations
@@ -285,7 +287,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
             if r.spec.record_video:
                 r.frames.append(_video_frame(seen[r.index].scene, r.lane.last_plan.future_scene))
             r.actions.append(r.lane.next_action())
-            _, r.success = r.spec.env.step(r.actions[-1])
+            _, r.success = r.spec.env.lean_step(r.actions[-1])  # env.step's state, bit for bit, faster
             r.steps += 1
             if not (r.success or r.steps >= r.spec.max_steps):
                 still_running.append(r)

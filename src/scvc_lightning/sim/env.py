@@ -16,7 +16,7 @@ import atexit
 import contextlib
 import math
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Iterator
 
 import numpy as np
@@ -68,6 +68,7 @@ class SimEnv:
     canonical_agentview: tuple[np.ndarray, np.ndarray]
     agentview_id: int
     orientation: str = "upright"  # or "libero": rotated 180 degrees from the GL read-out (see render)
+    _lean: Any = field(default=None, init=False, repr=False)  # the LeanStepper, built at the first lean_step
 
     @property
     def sim(self) -> Any:
@@ -90,6 +91,18 @@ class SimEnv:
             raise ValueError(f"actions are 7-d OSC_POSE deltas (dx, dy, dz, dax, day, daz, gripper), got {action.shape}")
         _, reward, _, _ = self.raw.step(action)
         return float(reward), bool(self.raw._check_success())
+
+    def lean_step(self, action: np.ndarray) -> tuple[float, bool]:
+        """:meth:`step` without robosuite's per-substep bookkeeping: the same state bit for bit, in less than half
+        the time (:mod:`scvc_lightning.sim.lean_step`); what lock-step evaluation batches step their envs with."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (7,):
+            raise ValueError(f"actions are 7-d OSC_POSE deltas (dx, dy, dz, dax, day, daz, gripper), got {action.shape}")
+        if self._lean is None:
+            from scvc_lightning.sim.lean_step import LeanStepper
+
+            self._lean = LeanStepper(self.raw)
+        return self._lean.step(action)
 
     def success(self) -> bool:
         return bool(self.raw._check_success())
