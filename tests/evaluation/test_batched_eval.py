@@ -84,7 +84,7 @@ def test_lock_step_episodes_equal_one_at_a_time_episodes(ckpt):
              (CameraParams(azimuth=-25.0, elevation=10.0), 12, 17, False)]
     for mask_spec, chosen in ((MaskSpec(), cases), (MaskSpec("scene", "noise"), cases[:2])):
         reference = [run_episode(env_for("Lift", IMAGE_SIZE), policy, camera=camera, seed=seed, max_steps=limit,
-                                 mask=ObservationMask(mask_spec), record_video=video)
+                                 mask=ObservationMask(mask_spec), record_video=video, env_step="robosuite")
                      for camera, seed, limit, video in chosen]
         finished: list[int] = []
         specs = [EpisodeSpec(env=env_for("Lift", IMAGE_SIZE, lane=i), camera=camera, seed=seed, max_steps=limit,
@@ -119,14 +119,20 @@ def test_batches_group_consecutive_cells_of_one_task():
         batch_cells(cells, 0)
     with pytest.raises(EvalConfigError, match="batch_size=0"):
         EvalConfig(batch_size=0)
+    with pytest.raises(EvalConfigError, match="env_step='fast' is invalid; use one of \\('lean', 'robosuite'\\)"):
+        EvalConfig(env_step="fast")
+    assert "env_step" in EvalConfig.NON_RESULT_KEYS  # the same results either way
     assert EvalConfig.from_yaml(CONFIG).batch_size == 8
     assert "batch_size" in EvalConfig.NON_RESULT_KEYS  # a rerun with another batch size resumes the same run
 
 
 @pytest.mark.sim
 def test_eval_records_do_not_depend_on_the_batch_size(ckpt, tmp_path):
-    one = tmp_path / "one"
-    assert main(eval_args(ckpt, one, "--batch-size", "1", "--videos", "1")) == 0
+    one = tmp_path / "one"  # the path before batching: one at a time, robosuite's own env.step
+    assert main(eval_args(ckpt, one, "--batch-size", "1", "--videos", "1", "--env-step", "robosuite")) == 0
+    lean = tmp_path / "lean"  # one at a time with the lean step: the same MuJoCo states, so the same records
+    assert main(eval_args(ckpt, lean, "--batch-size", "1")) == 0
+    assert (lean / "episodes.jsonl").read_bytes() == (one / "episodes.jsonl").read_bytes()
     three = tmp_path / "three"  # four cells: a batch of three, then one
     assert main(eval_args(ckpt, three, "--batch-size", "3", "--videos", "1")) == 0
     assert (three / "episodes.jsonl").read_bytes() == (one / "episodes.jsonl").read_bytes()  # same order, too

@@ -2,10 +2,10 @@
 
 Usage: ``python -m scvc_lightning.benchmarks.eval_profile [--ckpt PATH] [--episodes 8] [--max-steps 40] [--batch-size 8]``.
 Without ``--ckpt`` it trains the config-size model for one step on the shipped shards (as ``scvc bench`` does).
-Runs the same Lift episodes (nominal camera, untrained policy: every episode runs to the limit) in this process,
-first one at a time (``run_episode``, robosuite's ``env.step``) and then in lock-step batches (``run_episodes``, lanes
-stepped with ``SimEnv.lean_step``), after a warm-up that builds the envs, and prints milliseconds per episode spent
-planning, stepping the envs and observing (render + proprio).
+Runs the same Lift episodes (nominal camera, untrained policy: every episode runs to the limit) in this process in
+three arms: one at a time with robosuite's ``env.step`` (the evaluation before issue 14), one at a time with
+``SimEnv.lean_step``, and in lock-step batches with the lean step (the default), after a warm-up that builds the
+envs; prints milliseconds per episode spent planning, stepping the envs and observing (render + proprio).
 """
 
 from __future__ import annotations
@@ -51,8 +51,9 @@ def timing(owner: Any, name: str, label: str):
         setattr(owner, name, original)
 
 
-def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int) -> dict[str, float]:
-    """Milliseconds per episode by component (and in total) for ``batch_size`` 1 (run_episode) or more."""
+def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int, env_step: str = "lean") -> dict[str, float]:
+    """Milliseconds per episode by component (and in total) for ``batch_size`` 1 (run_episode) or more, the envs
+    stepped with ``env_step`` (``rollout.ENV_STEPS``)."""
     seeds = [rollout.episode_seed(0, "Lift", t) for t in range(episodes)]
     SPENT.clear()
     start = time.perf_counter()
@@ -63,7 +64,7 @@ def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int) -> d
             env = rollout.env_for("Lift", policy.image_size[0])
             for seed in seeds:
                 rollout.run_episode(env, policy, camera=NOMINAL, seed=seed, max_steps=max_steps,
-                                    mask=ObservationMask(MaskSpec()))
+                                    mask=ObservationMask(MaskSpec()), env_step=env_step)
         else:
             renderer = rollout.env_for("Lift", policy.image_size[0])
             for first in range(0, episodes, batch_size):
@@ -71,7 +72,7 @@ def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int) -> d
                 rollout.run_episodes(policy, [
                     rollout.EpisodeSpec(env=rollout.env_for("Lift", policy.image_size[0], lane=i), camera=NOMINAL,
                                         seed=seed, max_steps=max_steps, mask=ObservationMask(MaskSpec()),
-                                        renderer=renderer) for i, seed in enumerate(chunk)])
+                                        renderer=renderer, env_step=env_step) for i, seed in enumerate(chunk)])
     total = time.perf_counter() - start
     out = {k: 1e3 * v / episodes for k, v in SPENT.items()}
     out["other"] = 1e3 * total / episodes - sum(out.values())
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--max-steps", type=int, default=40)
     parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--rounds", type=int, default=2, help="ABBA rounds; the median per component is printed")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds, arms in alternating order; the median per component is printed")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # scvc eval's default threads_per_worker
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,20 +112,24 @@ def main(argv: list[str] | None = None) -> int:
 
             ckpt = _eval_checkpoint(Path(tmp), args.shards)
         policy = SCVCPolicy.from_checkpoint(ckpt)
-    run(policy, args.batch_size, 2, args.batch_size)  # warm-up: the rendering env and every lane's env
-    arms = (1, args.batch_size)
-    measured: dict[int, list[dict[str, float]]] = {b: [] for b in arms}
+    arms = {"one at a time, robosuite's env.step": (1, "robosuite"), "one at a time, lean step": (1, "lean"),
+            f"lock-step batch {args.batch_size}, lean step": (args.batch_size, "lean")}
+    for b, env_step in arms.values():  # warm-up: the rendering env, every lane's env, each batch shape once
+        run(policy, args.batch_size, 2, b, env_step)
+    measured: dict[str, list[dict[str, float]]] = {name: [] for name in arms}
     for r in range(args.rounds):
-        for b in (arms if r % 2 == 0 else arms[::-1]):
-            measured[b].append(run(policy, args.episodes, args.max_steps, b))
-    results = {b: {k: statistics.median(m.get(k, 0.0) for m in measured[b]) for k in measured[b][0]} for b in arms}
+        for name in (list(arms) if r % 2 == 0 else list(arms)[::-1]):
+            measured[name].append(run(policy, args.episodes, args.max_steps, *arms[name]))
+    results = {name: {k: statistics.median(m.get(k, 0.0) for m in runs) for k in runs[0]}
+               for name, runs in measured.items()}
     load = os.getloadavg()
     print(f"ms per episode: {args.episodes} Lift episodes of {args.max_steps} steps, config-size model, 1 torch "
-          f"thread, median of {args.rounds} ABBA rounds (load {load[0]:.2f} / {load[1]:.2f})")
-    print(f"| component | one at a time | lock-step batch {args.batch_size} |\n|---|---:|---:|")
+          f"thread, median of {args.rounds} rounds, arms in alternating order (load {load[0]:.2f} / {load[1]:.2f})")
+    print("| component | " + " | ".join(arms) + " |\n|---|" + "---:|" * len(arms))
     for key in ("plan", "env step", "observe", "other", "total"):
-        print(f"| {key} | {results[1].get(key, 0.0):.0f} | {results[args.batch_size].get(key, 0.0):.0f} |")
-    print(f"speed-up: {results[1]['total'] / results[args.batch_size]['total']:.2f}")
+        print(f"| {key} | " + " | ".join(f"{results[name].get(key, 0.0):.0f}" for name in arms) + " |")
+    first = results[next(iter(arms))]["total"]
+    print("speed-up over the first column: " + ", ".join(f"{first / results[name]['total']:.2f}" for name in arms))
     print("\n| env construction (Lift, 64 px) | CPU s per env | MiB per env |\n|---|---:|---:|")
     for name, (cpu, mib) in construction().items():
         print(f"| {name} | {cpu:.2f} | {mib:.0f} |")

@@ -36,11 +36,12 @@ def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
 
 
 def _timed_eval(ckpt: Path, out: Path, *, episodes: int, max_steps: int, workers: int, batch_size: int) -> float:
-    """Seconds for ``scvc eval`` of ``episodes`` Lift episodes under the nominal camera."""
+    """Seconds for ``scvc eval`` of ``episodes`` Lift episodes under the nominal camera; one at a time with
+    robosuite's own step (the evaluation before issue 14), in lock-step batches with the lean step (the default)."""
     from scvc_lightning.evaluation.bucketed import EvalConfig, evaluate
 
     config = EvalConfig(tasks=["Lift"], buckets=["nominal"], trials=episodes, max_steps={"Lift": max_steps},
-                        workers=workers, batch_size=batch_size)
+                        workers=workers, batch_size=batch_size, env_step="robosuite" if batch_size == 1 else "lean")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
         evaluate(config, ckpt, out, show_progress=False)
@@ -109,7 +110,7 @@ def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: i
             return _timed_eval(ckpt, root / f"eval{next(runs)}", max_steps=max_steps, **kwargs)
 
         for n in sorted({1, num_workers}):
-            episodes = batch_size * n * (1 if quick else 2)
+            episodes = batch_size * n * (1 if quick and n > 1 else 2)  # in-process runs are short: two batches
             arms = (1, batch_size)
             try:
                 if n == 1:  # envs, lanes and the sampler's first call at each batch shape happen once per process

@@ -1,7 +1,7 @@
-"""The LIBERO-Plus rows of ``scvc bench``: episodes per minute with 1 and N workers, and the raw env step rate.
+"""The LIBERO-Plus rows of ``scvc bench``: episodes per minute with 1 and N workers, and the raw env step rates.
 
-Measured in one run on the same machine: the raw rate is ``env.step`` of one built camera task with zero actions
-(no rendering, no policy); the episode rate is ``scvc eval`` on official camera tasks with a config-size
+Measured in one run on the same machine: the raw rates are robosuite's ``env.step`` and ``SimEnv.lean_step`` of one
+built camera task with zero actions (no rendering, no policy); the episode rate is ``scvc eval`` on official camera tasks with a config-size
 checkpoint, including env construction (seconds per task), the init state, LIBERO's 10 wait steps, renders and
 the policy. Needs the liberoplus extra; without it the rows say "not measured" and why.
 """
@@ -34,16 +34,22 @@ def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list
         return [not_measured(figure, f"liberoplus extra unavailable ({type(exc).__name__}: {exc})"[:200])]
     num_steps = 100 if quick else 400
     env = make_liberoplus_env(TASKS[0], image_size=64)
+    seconds = {"robosuite": 0.0, "lean": 0.0}
     try:
-        env.set_init_state(0)
-        start = time.perf_counter()
-        for _ in range(num_steps):
-            env.step(np.zeros(7))
-        raw_rate = num_steps / (time.perf_counter() - start)
+        for name in ("robosuite", "lean", "lean", "robosuite"):  # ABBA, each from the initial state
+            env.set_init_state(0)
+            step = env.step if name == "robosuite" else env.lean_step
+            start = time.perf_counter()
+            for _ in range(num_steps // 2):
+                step(np.zeros(7))
+            seconds[name] += time.perf_counter() - start
     finally:
         env.close()
-    rows = [Row("LIBERO-Plus raw env steps/s", f"{raw_rate:.1f} steps/s",
-                note=f"{TASKS[0]}, {num_steps} zero actions, no rendering, no policy")]
+    raw_rate, lean_rate = (2 * (num_steps // 2) / seconds[name] for name in ("robosuite", "lean"))
+    rows = [Row("LIBERO-Plus raw env steps/s, lean step / robosuite's env.step", f"{lean_rate:.1f} steps/s",
+                f"{raw_rate:.1f} steps/s", f"{raw_rate / lean_rate:.2f}",
+                note=f"{TASKS[0]}, {num_steps} zero actions per arm (ABBA), no rendering, no policy; the ratio "
+                     "is of times per step; the same MuJoCo state (tests/sim/liberoplus)")]
     max_steps = 20 if quick else 60
     with tempfile.TemporaryDirectory() as tmp:
         try:
@@ -65,5 +71,6 @@ def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list
             rows.append(Row(f"{figure}, {n} worker(s)", f"{episodes / minutes:.1f} episodes/min",
                             reference=rows[0].measured,
                             note=f"{len(TASKS)} camera tasks x {trials} init states, {max_steps} policy steps + 10 "
-                                 "wait steps each (untrained policy), incl. env construction per task and worker"))
+                                 "wait steps each (untrained policy), lean-stepped, one at a time, incl. env "
+                                 "construction per task and worker"))
     return rows

@@ -14,7 +14,7 @@ from scvc_lightning.evaluation.bucketed import EvalConfig, EvalConfigError, eval
 from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS
 from scvc_lightning.evaluation.policy import CheckpointError
-from scvc_lightning.evaluation.rollout import EvalPlanError
+from scvc_lightning.evaluation.rollout import ENV_STEPS, EvalPlanError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--mask", choices=(*MASK_TARGETS, "none"), help="masking audit: blank this stream")
     parser.add_argument("--fill", choices=FILLS, help="fill of the masked stream (default black)")
     parser.add_argument("--videos", type=int, help="episodes that get a GIF + PNG strip")
+    parser.add_argument("--env-step", choices=ENV_STEPS,
+                        help="lean (default): robosuite's step without its bookkeeping, the same state bit for bit; "
+                             "robosuite: robosuite's own env.step")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
     benchmark.add_argument("--suites", nargs="+", help="override suites")
@@ -52,7 +55,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
               "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos}
+              "fill": args.fill, "videos": args.videos, "env_step": args.env_step}
     data.update({k: v for k, v in simple.items() if v is not None})
     if args.mask is not None:
         data["mask"] = None if args.mask == "none" else args.mask
@@ -67,7 +70,7 @@ def liberoplus_config_from_args(args: argparse.Namespace) -> LiberoEvalConfig:
     simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos, "suites": args.suites}
+              "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step}
     data.update({k: v for k, v in simple.items() if v is not None})
     if data.get("buckets") == [liberoplus.ALL_BUCKETS]:
         data["buckets"] = liberoplus.ALL_BUCKETS

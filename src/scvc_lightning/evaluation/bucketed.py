@@ -39,7 +39,8 @@ import yaml
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
 from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_record, read_records, summarise
-from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, Evaluator, WorkerSettings, batch_cells,
+from scvc_lightning.evaluation.rollout import (ENV_STEPS, NOMINAL_BUCKET, EvalCell, Evaluator, WorkerSettings,
+                                               batch_cells,
                                                bucket_cameras, init_worker, plan_cells,
                                                run_batch_in_worker, run_in_worker, video_cells)
 from scvc_lightning.runs import changed_keys, check_settings, sha256_file, write_atomic
@@ -68,6 +69,7 @@ def check_policy_settings(config: Any, need: Callable[[bool, str, str], None]) -
     need(config.fill in FILLS, "fill", f"use one of {FILLS}")
     need(config.workers >= 1, "workers", "use >= 1")
     need(config.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
+    need(config.env_step in ENV_STEPS, "env_step", f"use one of {ENV_STEPS} (the same results; lean is faster)")
 
 
 @dataclass
@@ -100,6 +102,10 @@ class EvalConfig:
         episodes that end early.
         A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
     videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
+    env_step: ``lean`` (default): envs step with ``SimEnv.lean_step``, robosuite's OSC_POSE step without its
+        per-substep bookkeeping, the same MuJoCo state bit for bit at about 0.4 of the time
+        (``scvc_lightning.sim.lean_step``); ``robosuite``: robosuite's own ``env.step``, for an env the lean step
+        refuses. The results are the same either way.
     """
 
     tasks: list[str] = field(default_factory=lambda: ["Lift"])
@@ -122,9 +128,10 @@ class EvalConfig:
     threads_per_worker: int = 1
     batch_size: int = 8
     videos: int = 0
+    env_step: str = "lean"
 
     # settings that do not change any episode's result: excluded from the resume fingerprint
-    NON_RESULT_KEYS = ("workers", "threads_per_worker", "batch_size", "videos")
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "batch_size", "videos", "env_step")
 
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, what: str) -> None:
@@ -359,7 +366,7 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progres
             ckpt=str(ckpt), weights=config.weights, max_steps=dict(config.max_steps),
             num_execute_steps=config.num_execute_steps, num_sample_steps=config.num_sample_steps,
             chunk_size=config.chunk_size, mask=config.mask_spec, msaa=config.msaa, reflections=config.reflections,
-            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker)
+            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker, env_step=config.env_step)
         if todo:
             _run_cells(config, settings, todo, videos, results_path, show_progress)
         records = read_records(results_path)

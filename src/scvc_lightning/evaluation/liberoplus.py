@@ -44,7 +44,7 @@ from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EvalPlanError, _video_frame,
-                                               episode_seed, finish_episode, observe, select_tuples)
+                                               env_stepper, episode_seed, finish_episode, observe, select_tuples)
 from scvc_lightning.runs import sha256_file, write_atomic
 
 BENCHMARK = "liberoplus"
@@ -66,6 +66,8 @@ class LiberoEvalConfig:
     trials: initial states per task (trial k = the benchmark's state k); 1 as LIBERO-Plus asks.
     max_steps: policy steps per suite after the wait (the LIBERO evaluation scripts' limits).
     num_wait_steps: no-op steps after each initial state while objects settle (LIBERO: 10).
+    env_step: ``lean`` (default) or ``robosuite``, as in ``EvalConfig``; the lean step reproduces the benchmark's
+        envs bit for bit too (their ``_post_action`` housekeeping runs as in robosuite's step).
     """
 
     benchmark: str = BENCHMARK
@@ -92,8 +94,9 @@ class LiberoEvalConfig:
     workers: int = 1
     threads_per_worker: int = 1
     videos: int = 0
+    env_step: str = "lean"
 
-    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos")
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos", "env_step")
 
     def __post_init__(self) -> None:
         from scvc_lightning.sim.liberoplus.tasks import SUITES
@@ -226,9 +229,11 @@ def part_dir(out: Path, shard_index: int, num_shards: int) -> Path:
 
 
 def run_liberoplus_episode(env: Any, policy: Any, *, init_state: int, seed: int, max_steps: int,
-                           num_wait_steps: int, mask: ObservationMask, record_video: bool = False) -> EpisodeResult:
+                           num_wait_steps: int, mask: ObservationMask, record_video: bool = False,
+                           env_step: str = "lean") -> EpisodeResult:
     """Initial state ``init_state`` and the wait, then the closed loop of ``rollout.run_episode``."""
-    success = env.set_init_state(init_state, num_wait_steps)
+    step = env_stepper(env, env_step)
+    success = env.set_init_state(init_state, num_wait_steps, lean_step=env_step == "lean")
     policy.reset(seed)
     mask.reset(seed)
     frames: list[np.ndarray] = []
@@ -240,7 +245,7 @@ def run_liberoplus_episode(env: Any, policy: Any, *, init_state: int, seed: int,
                 policy.plan(seen)
             if record_video:
                 frames.append(_video_frame(seen.scene, policy.last_plan.future_scene))
-        _, success = env.step(policy.next_action())
+        _, success = step(policy.next_action())
         steps += 1
     if record_video:
         last = policy.last_plan.future_scene if policy.last_plan is not None else None
@@ -263,6 +268,7 @@ class LiberoWorkerSettings:
     official_tasks: str | None = None
     video_dir: str | None = None
     num_threads: int = 1
+    env_step: str = "lean"
 
 
 class LiberoEvaluator:
@@ -304,7 +310,7 @@ class LiberoEvaluator:
         result = run_liberoplus_episode(env, self.policy, init_state=cell.trial, seed=cell.seed,
                                         max_steps=self.settings.max_steps[cell.suite],
                                         num_wait_steps=self.settings.num_wait_steps, mask=self.mask,
-                                        record_video=record_video)
+                                        record_video=record_video, env_step=self.settings.env_step)
         extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "benchmark": BENCHMARK,
                   "suite": cell.suite, "official_name": cell.name, "init_state": cell.trial}
         return finish_episode(cell, cell.base_task, result, self.settings.video_dir if record_video else None, extras)
@@ -420,7 +426,7 @@ def evaluate(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, *, sha
             num_wait_steps=config.num_wait_steps, num_execute_steps=config.num_execute_steps,
             num_sample_steps=config.num_sample_steps, chunk_size=config.chunk_size, mask=config.mask_spec,
             msaa=config.msaa, reflections=config.reflections, official_tasks=config.official_tasks,
-            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker)
+            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker, env_step=config.env_step)
         if todo:
             _run(config, settings, todo, _video_keys(cells, config.videos), results, show_progress)
         records = read_records(results)

@@ -18,8 +18,8 @@ Lock-step batches (:func:`run_episodes`, what a worker runs with ``batch_size > 
 follow the contract above in their own env, and at every control step the ones that need a plan are planned in
 one batched sampler call, as vectorised environments do in LeRobot's evaluation; an episode leaves the batch when
 it ends. Per-row noise generators make each episode's chunks those of the one-at-a-time run up to float rounding.
-The lanes step with ``SimEnv.lean_step`` (robosuite's step without its bookkeeping, the same state bit for bit:
-:mod:`scvc_lightning.sim.lean_step`); one episode at a time keeps robosuite's own ``env.step``, the reference.
+Envs step with ``SimEnv.lean_step`` by default (``env_step="lean"``: robosuite's step without its bookkeeping, the
+same state bit for bit, :mod:`scvc_lightning.sim.lean_step`); ``env_step="robosuite"`` takes robosuite's own step.
 """
 
 from __future__ import annotations
@@ -39,6 +39,9 @@ from scvc_lightning.evaluation.records import EpisodeRecord, make_task_id
 
 _EVAL_STREAM = "scvc-eval-initial-state"  # keeps evaluation seeds apart from training-episode seeds
 VIDEO_SCALE = 4  # nearest-neighbour upscaling of the small renders in videos
+# How episodes step their envs: "lean" is SimEnv.lean_step (robosuite's OSC_POSE step without its per-substep
+# bookkeeping, the same MuJoCo state bit for bit, sim/lean_step.py); "robosuite" is robosuite's own env.step.
+ENV_STEPS = ("lean", "robosuite")
 
 
 class EvalPlanError(ValueError):
@@ -186,13 +189,22 @@ def _video_frame(seen: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
     return frame.repeat(VIDEO_SCALE, axis=0).repeat(VIDEO_SCALE, axis=1)
 
 
+def env_stepper(env: Any, env_step: str) -> Callable[[np.ndarray], tuple[float, bool]]:
+    """``env``'s step function for ``env_step`` (one of :data:`ENV_STEPS`)."""
+    if env_step not in ENV_STEPS:
+        raise EvalPlanError(f"env_step={env_step!r}; use one of {ENV_STEPS}")
+    return env.lean_step if env_step == "lean" else env.step
+
+
 def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int, max_steps: int,
-                mask: ObservationMask | None = None, record_video: bool = False) -> EpisodeResult:
+                mask: ObservationMask | None = None, record_video: bool = False,
+                env_step: str = "lean") -> EpisodeResult:
     """One closed-loop episode under ``camera`` (contract in the module docstring)."""
     from scvc_lightning.sim.env import set_agentview
 
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    step = env_stepper(env, env_step)
     env.reset(seed)
     set_agentview(env, camera)
     policy.reset(seed)
@@ -210,7 +222,7 @@ def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int
             if record_video:
                 frames.append(_video_frame(seen.scene, policy.last_plan.future_scene))
         actions.append(policy.next_action())
-        _, success = env.step(actions[-1])
+        _, success = step(actions[-1])
         steps += 1
         if success:
             break
@@ -231,6 +243,7 @@ class EpisodeSpec:
     mask: ObservationMask
     record_video: bool = False
     renderer: Any | None = None  # an env of the same task that renders this one (None: the env renders itself)
+    env_step: str = "lean"  # one of ENV_STEPS
 
 
 @dataclass
@@ -238,6 +251,7 @@ class _Running:
     spec: EpisodeSpec
     lane: PolicyLane
     index: int
+    step: Callable[[np.ndarray], tuple[float, bool]]
     steps: int = 0
     success: bool = False
     frames: list[np.ndarray] = field(default_factory=list)
@@ -271,7 +285,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
         spec.env.reset(spec.seed)
         set_agentview(spec.env, spec.camera)
         spec.mask.reset(spec.seed)
-        running.append(_Running(spec, policy.lane(spec.seed), index))
+        running.append(_Running(spec, policy.lane(spec.seed), index, step=env_stepper(spec.env, spec.env_step)))
     while running:
         seen: dict[int, Any] = {}
         for r in running:
@@ -287,7 +301,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
             if r.spec.record_video:
                 r.frames.append(_video_frame(seen[r.index].scene, r.lane.last_plan.future_scene))
             r.actions.append(r.lane.next_action())
-            _, r.success = r.spec.env.lean_step(r.actions[-1])  # env.step's state, bit for bit, faster
+            _, r.success = r.step(r.actions[-1])
             r.steps += 1
             if not (r.success or r.steps >= r.spec.max_steps):
                 still_running.append(r)
@@ -339,6 +353,7 @@ class WorkerSettings:
     reflections: bool = False
     video_dir: str | None = None
     num_threads: int = 1
+    env_step: str = "lean"
 
 
 _ENVS: dict[tuple, Any] = {}  # envs per (task, render settings, lane) and process: construction costs seconds
@@ -382,7 +397,7 @@ class Evaluator:
         max_steps = self._max_steps(cell)
         env = env_for(cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
         result = run_episode(env, self.policy, camera=cell.camera, seed=cell.seed, max_steps=max_steps,
-                             mask=self.mask, record_video=record_video)
+                             mask=self.mask, record_video=record_video, env_step=self.settings.env_step)
         return self._finish(cell, result, record_video)
 
     def run_batch(self, cells: Sequence[EvalCell], record_video: Sequence[bool],
@@ -400,7 +415,7 @@ class Evaluator:
             look = (cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
             specs.append(EpisodeSpec(env=env_for(*look, lane=lane), camera=cell.camera, seed=cell.seed,
                                      max_steps=self._max_steps(cell), mask=ObservationMask(self.settings.mask),
-                                     record_video=video, renderer=env_for(*look)))
+                                     record_video=video, renderer=env_for(*look), env_step=self.settings.env_step))
         done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(cells)
 
         def finish(index: int, result: EpisodeResult) -> None:

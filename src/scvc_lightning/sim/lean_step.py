@@ -16,6 +16,10 @@ per-substep Python bookkeeping.
 after every step (``mjSTATE_INTEGRATION``: time, qpos, qvel, warm start, ctrl, ...), the reward and the success
 flag are bitwise those of ``env.step`` (``tests/sim/test_lean_step.py``, all three tasks).
 
+The env's own ``_post_action`` runs after the substeps, as in robosuite's step (the reward, the done flag, and
+whatever a subclass adds: LIBERO's BDDL envs update their tracked object states there, which their success
+predicates read), so the lean step also reproduces LIBERO-Plus tasks (``tests/sim/liberoplus/``).
+
 What it leaves out, because nothing in this package reads it (renders and proprio are read from the sim after
 ``sim.forward()``, :mod:`scvc_lightning.sim.env`): robosuite's observables (sensor buffers refreshed every
 substep), the robot's ``recent_*`` history buffers and the observation dict. What it keeps in robosuite's objects,
@@ -41,12 +45,23 @@ class LeanStepUnsupported(ValueError):
     """The env's robot, controller or integrator is outside what :class:`LeanStepper` reproduces bit for bit."""
 
 
+# What the env's class may resolve these methods to: robosuite's own, or LIBERO's, which add nothing to a 7-d
+# OSC_POSE step (its step converts 4-d OSC_POSITION actions and returns success as done; its _pre_action only calls
+# robosuite's). An env that overrides them otherwise does work in its step that the lean step would not do.
+KNOWN_OVERRIDES = {"step": ("MujocoEnv.step", "BDDLBaseDomain.step"),
+                   "_pre_action": ("RobotEnv._pre_action", "BDDLBaseDomain._pre_action")}
+
+
 def _check_supported(raw: Any) -> None:
     import mujoco
     from robosuite.controllers.osc import OperationalSpaceController
 
     where = f"{type(raw).__name__}: "
-    fix = "; step it with env.step, robosuite's own step (in scvc eval: batch_size 1)"
+    fix = "; step it with env.step, robosuite's own step (in scvc eval: env_step: robosuite)"
+    for name, known in KNOWN_OVERRIDES.items():
+        resolved = getattr(type(raw), name).__qualname__
+        if resolved not in known:
+            raise LeanStepUnsupported(f"{where}{name} is {resolved}, whose work the lean step does not know{fix}")
     if len(raw.robots) != 1:
         raise LeanStepUnsupported(f"{where}{len(raw.robots)} robots; the lean step drives one arm{fix}")
     robot = raw.robots[0]
@@ -190,6 +205,5 @@ class LeanStepper:
             mujoco.mj_step2(model, data)
         controller.torques, controller.new_update, robot.torques = torques, True, clipped
         raw.cur_time += raw.control_timestep
-        reward = raw.reward(action)
-        raw.done = (raw.timestep >= raw.horizon) and not raw.ignore_done
+        reward, _, _ = raw._post_action(action)  # the env's own housekeeping (LIBERO updates its object states here)
         return float(reward), bool(raw._check_success())

@@ -138,3 +138,27 @@ def test_setup_is_idempotent_and_writes_only_its_own_config(liberoplus_paths, tm
     mtime = config.stat().st_mtime_ns
     installation.ensure_config(paths)
     assert config.stat().st_mtime_ns == mtime  # unchanged content is not rewritten
+
+
+def test_the_lean_step_reproduces_the_benchmarks_step_bitwise(built_tasks):
+    """One task per suite: initial state, LIBERO's wait, then random OSC_POSE actions, once with robosuite's step
+    and once with the lean one: the same MuJoCo state (mjSTATE_INTEGRATION) and success after every step. The
+    benchmark's envs add housekeeping in _post_action (tracked object states), which the lean step runs too."""
+    import mujoco
+
+    def state(env) -> np.ndarray:
+        model, data = env.sim.model._model, env.sim.data._data
+        out = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(model, data, out, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return out
+
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, (20, 7))
+    for suite, env in built_tasks.items():
+        runs = []
+        for lean in (False, True):
+            trace = [(env.set_init_state(2, num_wait_steps=5, lean_step=lean), state(env))]
+            step = env.lean_step if lean else env.step
+            trace += [(step(a)[1], state(env)) for a in actions]
+            runs.append(trace)
+        for k, ((success_a, state_a), (success_b, state_b)) in enumerate(zip(*runs)):
+            assert success_a == success_b and np.array_equal(state_a, state_b), f"{suite}: differs at step {k}"

@@ -100,9 +100,10 @@ class LiberoEnv(SimEnv):
             self.benchmark_env.reset()
         self.sim.forward()
 
-    def set_init_state(self, index: int, num_wait_steps: int = NUM_WAIT_STEPS) -> bool:
+    def set_init_state(self, index: int, num_wait_steps: int = NUM_WAIT_STEPS, lean_step: bool = True) -> bool:
         """Start an episode as LIBERO's evaluation does: reset, load initial state ``index`` of the benchmark's
-        file for this task, then ``num_wait_steps`` no-op steps. Returns the success predicate afterwards."""
+        file for this task, then ``num_wait_steps`` no-op steps (with :meth:`lean_step`, or robosuite's own step
+        when ``lean_step`` is False: the same state). Returns the success predicate afterwards."""
         if not 0 <= index < self.num_init_states:
             raise LiberoPlusEnvError(f"{self.benchmark_task.name}: initial state {index} does not exist; the "
                                      f"benchmark ships {self.num_init_states} for {self.task} (trials 0.."
@@ -110,8 +111,9 @@ class LiberoEnv(SimEnv):
         self.reset(index)
         self.benchmark_env.set_init_state(self.init_states[index])
         success = self.success()
+        step = self.lean_step if lean_step else self.step
         for _ in range(num_wait_steps):
-            _, success = self.step(np.asarray(DUMMY_ACTION))
+            _, success = step(np.asarray(DUMMY_ACTION))
         return success
 
 
