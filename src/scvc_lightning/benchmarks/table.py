@@ -23,7 +23,7 @@ def markdown(rows: list[Row], facts: dict[str, str], command: str, shared_note: 
         lines.append(f"| {r.figure} | {r.measured} | {r.reference} | {r.ratio} | {r.goal} | {r.note} |")
     head = ["# Benchmarks", "",
             "Written by `scvc bench` (`python -m scvc_lightning.benchmarks`); every figure below was measured in one "
-            "run on the machine described here. Rerun the command to regenerate this file; `--quick` takes about 2 to 3 minutes on 2 cores. "
+            "run on the machine described here. Rerun the command to regenerate this file; `--quick` takes about 3 to 4 minutes on 2 cores. "
             "What each row measures is in the docstring of `scvc_lightning.benchmarks`.", "",
             f"Command: `{command}`", ""] + [f"- {k}: {v}" for k, v in facts.items()]
     if shared_note:
@@ -37,7 +37,10 @@ READING_NOTES = """## Reading the table
   floor of the step-time ratio on this machine at this load. A method/control ratio within it is a tie.
 - The batched two-branch pass and the two sequential passes compute the same gradients (tested in
   `tests/scale/test_bench.py`); the memory row is the allocator high-water mark of one forward + backward, so
-  the batched pass's larger single-op transients show there while the saved activations are the same.
+  the batched pass's larger single-op transients show there while the saved activations are the same. What
+  batching saves is the cost of a call, not of a row (the difference of the two columns, about the same at both
+  denoiser sizes); on CPU that is a smaller share of the larger denoiser's pass, which is why its ratio stays
+  above the config size's. On a GPU a call's fixed cost is its kernel launches, and the share is larger.
 - The data rows are measured after the epoch that starts the loader's persistent workers (the first epoch's
   rate is in the note). The raw reader is one process; PairDataModule runs two workers and the main process, so
   on a machine whose other processes leave one core free the ratio falls to about the ratio of CPU per sample

@@ -14,7 +14,7 @@ from pathlib import Path
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scvc bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true",
-                        help="fewer rounds and episodes (about 2 to 3 minutes on 2 cores)")
+                        help="fewer rounds and episodes (about 3 to 4 minutes on 2 cores)")
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
