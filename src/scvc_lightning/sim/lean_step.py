@@ -110,8 +110,9 @@ class LeanStepper:
         controller = robot.controller
         nv = self._model.nv
         self._site = model.site_name2id(controller.eef_name)
-        self._qpos_index = list(controller.qpos_index)
-        self._qvel_index = list(controller.qvel_index)
+        # index arrays, not lists: the same gathers (and result layouts) without converting a list at every use
+        self._qpos_index = np.asarray(controller.qpos_index, dtype=np.intp)
+        self._qvel_index = np.asarray(controller.qvel_index, dtype=np.intp)
         self._joint_actuators = _as_slice(robot._ref_joint_actuator_indexes)
         self._gripper_actuators = _as_slice([model.actuator_name2id(a) for a in robot.gripper.actuators])
         self._torque_low, self._torque_high = (np.array(x) for x in robot.torque_limits)
