@@ -160,3 +160,64 @@ def test_batched_workers_give_the_same_records(ckpt, tmp_path):
     assert record_set(pooled) == record_set(one)
     assert len(read_records(pooled / "episodes.jsonl")) == 4
     assert TASK_JSON.is_file()
+
+
+# ---- LIBERO-Plus -----------------------------------------------------------------------------------------------------
+
+LIBERO_TASKS = ["put_the_bowl_on_top_of_the_cabinet_view_0_0_100_10_6_initstate_0",  # libero_goal
+                "put_the_bowl_on_top_of_the_cabinet_view_61_0_100_0_0_initstate_0",
+                "pick_up_the_alphabet_soup_and_place_it_in_the_basket_view_0_0_100_2_350_initstate_0"]  # libero_object
+
+
+def test_liberoplus_lane_batches_keep_one_task_per_lane():
+    from scvc_lightning.evaluation.liberoplus import LiberoCell, lane_batches
+
+    cells = [LiberoCell(name, "libero_goal", "base", NOMINAL, "nominal", trial, trial)
+             for name, trials in (("a", 3), ("b", 1), ("c", 2), ("d", 2)) for trial in range(trials)]
+    groups = lane_batches(cells, 2)
+    as_names = [[[(c.name, c.trial) for c in batch] for batch in group] for group in groups]
+    assert as_names == [[[("a", 0), ("b", 0)], [("a", 1)], [("a", 2)]],  # lane 0 keeps a, lane 1 keeps b
+                        [[("c", 0), ("d", 0)], [("c", 1), ("d", 1)]]]
+    flat = [c for g in groups for b in g for c in b]
+    assert len(flat) == len(cells) and set(flat) == set(cells)  # every cell once
+    assert [len(g) for g in lane_batches(cells, 1)] == [3, 1, 2, 2]
+    with pytest.raises(EvalPlanError, match="batch_size must be >= 1"):
+        lane_batches(cells, 0)
+
+
+@pytest.mark.sim
+def test_liberoplus_lock_step_records_equal_one_at_a_time_records(ckpt, tmp_path, monkeypatch):
+    """Three official tasks (two suites, so two scenes) x two trials: lock-step lanes of two tasks with the lean
+    step give the records of one-at-a-time episodes with robosuite's step, and the same videos; so do two
+    spawned workers."""
+    import os
+
+    from scvc_lightning.sim.liberoplus.installation import LiberoPlusMissingError, ensure_liberoplus
+
+    try:
+        ensure_liberoplus()
+    except LiberoPlusMissingError as exc:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must install the liberoplus extra: {exc}")
+        pytest.skip(f"the liberoplus extra is not installed here: {exc}")
+    config = Path(__file__).resolve().parents[2] / "configs" / "eval_liberoplus.yaml"
+    args = ["eval", "--config", str(config), "--ckpt", str(ckpt), "--tasks", *LIBERO_TASKS, "--trials", "2",
+            "--max-steps", "12", "--videos", "2", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "one"), "--env-step", "robosuite"]) == 0
+    import scvc_lightning.sim.liberoplus.env as libero_env
+
+    built = []
+    make = libero_env.make_liberoplus_env
+    monkeypatch.setattr(libero_env, "make_liberoplus_env", lambda name, **kw: built.append(name) or make(name, **kw))
+    assert main([*args, "--out", str(tmp_path / "lanes"), "--batch-size", "2"]) == 0
+    assert sorted(built) == sorted(LIBERO_TASKS)  # one env per task, kept by its lane for both trials
+    monkeypatch.undo()
+    one, lanes = record_set(tmp_path / "one"), record_set(tmp_path / "lanes")
+    assert len(one) == 6 and lanes == one
+    # two spawned workers, one group of lanes each (tasks 1-2 and task 3)
+    assert main([*args, "--out", str(tmp_path / "workers"), "--batch-size", "2", "--workers", "2"]) == 0
+    assert record_set(tmp_path / "workers") == one
+    videos = {p: sorted(x.name for x in (tmp_path / p / "videos").iterdir()) for p in ("one", "lanes")}
+    assert videos["one"] == videos["lanes"] and len(videos["one"]) == 4  # a GIF and a strip per video
+    summary = json.loads((tmp_path / "lanes" / "summary.json").read_text())
+    assert summary["settings"]["batch_size"] == 2 and summary["num_episodes"] == 6

@@ -80,10 +80,38 @@ def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int, env_
     return out
 
 
+def rss_mib() -> float:
+    return int(Path(f"/proc/{os.getpid()}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+
+def liberoplus_construction(image_size: int = 128) -> list[tuple[str, float, float]]:
+    """(task, CPU seconds, MiB of resident memory) per LIBERO-Plus env built and rendered once, after a first env
+    (once-per-process costs); what each lane of a LIBERO-Plus lock-step batch holds. Empty without the extra."""
+    from scvc_lightning.benchmarks.liberoplus import TASKS
+    from scvc_lightning.sim.liberoplus import ensure_liberoplus, make_liberoplus_env
+
+    try:
+        ensure_liberoplus()
+    except Exception:
+        return []
+    first = make_liberoplus_env(TASKS[0], image_size)
+    sim_env.render(first)
+    out, envs = [], [first]
+    for name in TASKS[1:] + [PICK_SOUP]:
+        mem, cpu = rss_mib(), time.process_time()
+        envs.append(make_liberoplus_env(name, image_size))
+        sim_env.render(envs[-1])
+        out.append((name, time.process_time() - cpu, rss_mib() - mem))
+    for env in envs:
+        env.close()
+    return out
+
+
+PICK_SOUP = "pick_up_the_alphabet_soup_and_place_it_in_the_basket_view_0_0_100_2_350_initstate_0"  # libero_object
+
+
 def construction(num: int = 3) -> dict[str, tuple[float, float]]:
     """(CPU seconds, MiB of resident memory) per env built, for a rendering env and a lane env (no context)."""
-    def rss_mib() -> float:
-        return int(Path(f"/proc/{os.getpid()}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
     sim_env.make_env("Lift", 64)  # once-per-process costs first (robosuite's numba cache, imports)
     out = {}
@@ -133,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| env construction (Lift, 64 px) | CPU s per env | MiB per env |\n|---|---:|---:|")
     for name, (cpu, mib) in construction().items():
         print(f"| {name} | {cpu:.2f} | {mib:.0f} |")
+    built = liberoplus_construction()
+    if built:
+        print("\n| LIBERO-Plus env (128 px, rendered once) | CPU s | MiB |\n|---|---:|---:|")
+        for name, cpu, mib in built:
+            print(f"| {name} | {cpu:.2f} | {mib:.0f} |")
     return 0
 
 

@@ -1,9 +1,10 @@
-"""The LIBERO-Plus rows of ``scvc bench``: episodes per minute with 1 and N workers, and the raw env step rates.
+"""The LIBERO-Plus rows of ``scvc bench``: episodes per minute, and the raw env step rates.
 
 Measured in one run on the same machine: the raw rates are robosuite's ``env.step`` and ``SimEnv.lean_step`` of one
 built camera task with zero actions (no rendering, no policy); the episode rate is ``scvc eval`` on official camera tasks with a config-size
 checkpoint, including env construction (seconds per task), the init state, LIBERO's 10 wait steps, renders and
-the policy. Needs the liberoplus extra; without it the rows say "not measured" and why.
+the policy: one worker one at a time with robosuite's step (the evaluation before issue 14) and with the lean step,
+one worker in lock-step batches of the tasks, and N workers; the later rows are compared with the first. Needs the liberoplus extra; without it the rows say "not measured" and why.
 """
 
 from __future__ import annotations
@@ -56,21 +57,31 @@ def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list
             ckpt = _eval_checkpoint(Path(tmp), shards)
         except Exception as exc:
             return rows + [not_measured(figure, f"no checkpoint ({type(exc).__name__}: {exc})"[:200])]
-        for n in sorted({1, num_workers}):
-            trials = 2 if quick else 4
+        trials = 2 if quick else 4
+        episodes = trials * len(TASKS)
+        what = (f"{len(TASKS)} camera tasks x {trials} init states, {max_steps} policy steps + 10 wait steps each "
+                "(untrained policy), incl. the policy load and env construction per task and worker")
+        # (workers, batch_size, env_step): the evaluation before issue 14 first, then what changed, then N workers
+        arms = [(1, 1, "robosuite"), (1, 1, "lean"), (1, len(TASKS), "lean")]
+        arms += [(num_workers, 1, "lean")] if num_workers > 1 else []
+        rates = {}
+        for n, batch, env_step in arms:
             config = LiberoEvalConfig(tasks=TASKS, trials=trials, max_steps={s: max_steps for s in
-                                                                             LiberoEvalConfig().suites}, workers=n)
+                                                                             LiberoEvalConfig().suites},
+                                      workers=n, batch_size=batch, env_step=env_step)
             start = time.perf_counter()
             try:
                 with contextlib.redirect_stdout(io.StringIO()):
-                    evaluate(config, ckpt, Path(tmp) / f"eval{n}", show_progress=False)
+                    evaluate(config, ckpt, Path(tmp) / f"eval{n}_{batch}_{env_step}", show_progress=False)
             except Exception as exc:
-                return rows + [not_measured(f"{figure}, {n} worker(s)", f"{type(exc).__name__}: {exc}"[:200])]
-            minutes = (time.perf_counter() - start) / 60
-            episodes = trials * len(TASKS)
-            rows.append(Row(f"{figure}, {n} worker(s)", f"{episodes / minutes:.1f} episodes/min",
-                            reference=rows[0].measured,
-                            note=f"{len(TASKS)} camera tasks x {trials} init states, {max_steps} policy steps + 10 "
-                                 "wait steps each (untrained policy), lean-stepped, one at a time, incl. env "
-                                 "construction per task and worker"))
+                rows.append(not_measured(f"{figure}, {n} worker(s)", f"{type(exc).__name__}: {exc}"[:200]))
+                continue
+            rates[n, batch, env_step] = episodes / ((time.perf_counter() - start) / 60)
+        before = rates.get((1, 1, "robosuite"))
+        for (n, batch, env_step), rate in rates.items():
+            how = "one at a time" if batch == 1 else f"lock-step batch of {batch} tasks"
+            label = f"{figure}, {n} worker(s), {how}, {'lean step' if env_step == 'lean' else 'robosuite step'}"
+            rows.append(Row(label, f"{rate:.1f} episodes/min", *(
+                ("", "") if before is None or (n, batch, env_step) == (1, 1, "robosuite")
+                else (f"{before:.1f} episodes/min", f"{rate / before:.2f}")), note=what))
     return rows

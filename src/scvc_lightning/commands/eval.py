@@ -24,7 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ckpt", required=True, help="checkpoint written by `scvc fit`")
     parser.add_argument("--out", required=True, help="run directory (episodes.jsonl, summaries, videos)")
     parser.add_argument("--workers", type=int, help="evaluation processes (overrides the config)")
-    parser.add_argument("--batch-size", type=int, help="episodes per worker in lock-step (overrides the config)")
+    parser.add_argument("--batch-size", type=int, help="episodes per worker in lock-step (overrides the config; "
+                                                       "LIBERO-Plus: tasks per worker in lock-step)")
     parser.add_argument("--official-tasks", help="LIBERO-Plus task_classification.json (overrides the config)")
     parser.add_argument("--tasks", nargs="+", help="override tasks")
     parser.add_argument("--buckets", nargs="+", help="override buckets")
@@ -70,7 +71,8 @@ def liberoplus_config_from_args(args: argparse.Namespace) -> LiberoEvalConfig:
     simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step}
+              "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step,
+              "batch_size": args.batch_size}
     data.update({k: v for k, v in simple.items() if v is not None})
     if data.get("buckets") == [liberoplus.ALL_BUCKETS]:
         data["buckets"] = liberoplus.ALL_BUCKETS
@@ -107,10 +109,6 @@ def _main_liberoplus(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if liberoplus.is_liberoplus_config(args.config):
-        if args.batch_size not in (None, 1):
-            print("scvc eval: --batch-size is for the robosuite tasks; LIBERO-Plus episodes run one at a time",
-                  file=sys.stderr)
-            return 2
         return _main_liberoplus(args)
     if args.suites or args.shard_index is not None or args.num_shards is not None or args.merge:
         print("scvc eval: --suites, --shard-index, --num-shards and --merge are for LIBERO-Plus configs "

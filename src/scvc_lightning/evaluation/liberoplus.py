@@ -25,13 +25,14 @@ arguments checks that every part holds exactly its cells under the same settings
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import yaml
@@ -43,8 +44,9 @@ from scvc_lightning.evaluation.bucketed import (FINGERPRINT_FILENAME, VIDEO_DIRN
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
-from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EvalPlanError, _video_frame,
-                                               env_stepper, episode_seed, finish_episode, observe, select_tuples)
+from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EpisodeSpec, EvalPlanError,
+                                               _video_frame, env_stepper, episode_seed, finish_episode, observe,
+                                               run_episodes, select_tuples)
 from scvc_lightning.runs import sha256_file, write_atomic
 
 BENCHMARK = "liberoplus"
@@ -68,6 +70,12 @@ class LiberoEvalConfig:
     num_wait_steps: no-op steps after each initial state while objects settle (LIBERO: 10).
     env_step: ``lean`` (default) or ``robosuite``, as in ``EvalConfig``; the lean step reproduces the benchmark's
         envs bit for bit too (their ``_post_action`` housekeeping runs as in robosuite's step).
+    batch_size: tasks each worker runs in lock-step (:func:`lane_batches`), each in an env of its own, with one
+        batched sampler call per replanning step; 1 runs episodes one at a time. Every lane builds its task's env
+        once, as one-at-a-time evaluation does, so batching adds no construction, but every lane holds its scene
+        and render context: on CPU about 0.8 to 1.1 GB and 2 to 3.5 CPU s per env at 128 px (``python -m
+        scvc_lightning.benchmarks.eval_profile``), so batches of 8 take about 8 GB per worker. Default 1; larger
+        batches pay where the sampler's share of an episode is large (a GPU, long episodes).
     """
 
     benchmark: str = BENCHMARK
@@ -95,8 +103,9 @@ class LiberoEvalConfig:
     threads_per_worker: int = 1
     videos: int = 0
     env_step: str = "lean"
+    batch_size: int = 1
 
-    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos", "env_step")
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos", "env_step", "batch_size")
 
     def __post_init__(self) -> None:
         from scvc_lightning.sim.liberoplus.tasks import SUITES
@@ -118,6 +127,7 @@ class LiberoEvalConfig:
              "max_steps", "map every suite to a positive step limit, e.g. {libero_goal: 300}")
         need(self.num_wait_steps >= 0, "num_wait_steps", "use >= 0")
         check_policy_settings(self, need)
+        need(isinstance(self.batch_size, int) and self.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
         need(self.videos >= 0, "videos", "use >= 0")
 
     @classmethod
@@ -288,22 +298,25 @@ class LiberoEvaluator:
         if height != width:
             raise EvalPlanError(f"the checkpoint's images are {height}x{width}; the simulator renders square images")
         self.mask = ObservationMask(settings.mask)
-        self._env: Any = None
+        self._envs: dict[int, Any] = {}  # lane -> the env of the task it last ran (one-at-a-time: lane 0)
 
-    def env_for(self, name: str) -> Any:
+    def env_for(self, name: str, lane: int = 0) -> Any:
+        """The env of task ``name`` for ``lane``: kept while the lane's task stays, rebuilt when it changes."""
         from scvc_lightning.sim.liberoplus.env import make_liberoplus_env
 
-        if self._env is None or self._env.benchmark_task.name != name:
-            self.close()
-            self._env = make_liberoplus_env(name, image_size=self.policy.image_size[0], msaa=self.settings.msaa,
-                                            reflections=self.settings.reflections,
-                                            classification=self.settings.official_tasks)
-        return self._env
+        env = self._envs.get(lane)
+        if env is None or env.benchmark_task.name != name:
+            if env is not None:
+                env.close()
+            env = self._envs[lane] = make_liberoplus_env(
+                name, image_size=self.policy.image_size[0], msaa=self.settings.msaa,
+                reflections=self.settings.reflections, classification=self.settings.official_tasks)
+        return env
 
     def close(self) -> None:
-        if self._env is not None:
-            self._env.close()
-            self._env = None
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
 
     def run(self, cell: LiberoCell, record_video: bool = False) -> tuple[EpisodeRecord, list[str]]:
         env = self.env_for(cell.name)
@@ -311,9 +324,67 @@ class LiberoEvaluator:
                                         max_steps=self.settings.max_steps[cell.suite],
                                         num_wait_steps=self.settings.num_wait_steps, mask=self.mask,
                                         record_video=record_video, env_step=self.settings.env_step)
+        return self._finish(cell, result, record_video)
+
+    def run_batch(self, cells: Sequence[LiberoCell], record_video: Sequence[bool],
+                  on_done: Callable[[EpisodeRecord, list[str]], None] | None = None
+                  ) -> list[tuple[EpisodeRecord, list[str]]]:
+        """Run ``cells`` (distinct tasks, :func:`lane_batches`) in lock-step with ``rollout.run_episodes``: cell ``i``
+        in lane ``i``'s env, started as :func:`run_liberoplus_episode` starts it. ``on_done(record, videos)`` is
+        called as each episode finishes; returns them in order."""
+        wanted = [c.name for c in cells]
+        if len(set(wanted)) != len(cells):
+            raise ValueError("run_batch: a LIBERO-Plus batch runs distinct tasks, one lane each; use lane_batches")
+        # a task keeps the lane whose env it ran in; the other tasks take lanes whose tasks are done (closed first)
+        held = {env.benchmark_task.name: lane for lane, env in self._envs.items()}
+        for lane in [lane for name, lane in held.items() if name not in wanted]:
+            self._envs.pop(lane).close()
+        free = iter(lane for lane in range(len(cells) + len(held)) if lane not in held.values() or
+                    self._envs.get(lane) is None)
+        lanes = [held[name] if name in held and held[name] in self._envs else next(free) for name in wanted]
+        specs = []
+        for lane, cell, video in zip(lanes, cells, record_video):
+            env = self.env_for(cell.name, lane)
+            start = functools.partial(env.set_init_state, cell.trial, self.settings.num_wait_steps,
+                                      lean_step=self.settings.env_step == "lean")
+            specs.append(EpisodeSpec(env=env, camera=cell.camera, seed=cell.seed,
+                                     max_steps=self.settings.max_steps[cell.suite],
+                                     mask=ObservationMask(self.settings.mask), record_video=video,
+                                     env_step=self.settings.env_step, start=start))
+        done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(cells)
+
+        def finish(index: int, result: EpisodeResult) -> None:
+            done[index] = self._finish(cells[index], result, record_video[index])
+            if on_done is not None:
+                on_done(*done[index])
+
+        run_episodes(self.policy, specs, on_done=finish)
+        return done  # type: ignore[return-value]
+
+    def _finish(self, cell: LiberoCell, result: EpisodeResult, record_video: bool) -> tuple[EpisodeRecord, list[str]]:
         extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "benchmark": BENCHMARK,
                   "suite": cell.suite, "official_name": cell.name, "init_state": cell.trial}
         return finish_episode(cell, cell.base_task, result, self.settings.video_dir if record_video else None, extras)
+
+
+def lane_batches(cells: Sequence[LiberoCell], batch_size: int) -> list[list[list[LiberoCell]]]:
+    """The cells as groups of at most ``batch_size`` tasks (in plan order), each a list of lock-step batches:
+    batch ``k`` of a group holds the ``k``-th remaining trial of each of its tasks, task ``i`` in lane ``i``.
+
+    So a lane keeps its task's env for all of the task's trials (one construction per task, as one at a time); a
+    group is the unit a worker runs."""
+    if batch_size < 1:
+        raise EvalPlanError(f"batch_size must be >= 1, got {batch_size}")
+    by_task: dict[str, list[LiberoCell]] = {}
+    for cell in cells:
+        by_task.setdefault(cell.name, []).append(cell)
+    tasks = list(by_task.values())
+    groups = []
+    for first in range(0, len(tasks), batch_size):
+        group = tasks[first:first + batch_size]
+        longest = max(len(t) for t in group)
+        groups.append([[t[k] for t in group if k < len(t)] for k in range(longest)])
+    return groups
 
 
 _WORKER: LiberoEvaluator | None = None
@@ -333,6 +404,15 @@ def run_in_worker(task: tuple[LiberoCell, bool]) -> tuple[dict, list[str]]:
         raise RuntimeError("run_in_worker called in a process without init_worker")
     record, videos = _WORKER.run(cell, record_video)
     return record.to_dict(), videos
+
+
+def run_group_in_worker(task: tuple[list[list[LiberoCell]], set[tuple[str, int]]]) -> list[tuple[dict, list[str]]]:
+    """One group of :func:`lane_batches` in this worker: its batches in order, lanes keeping their envs."""
+    batches, videos = task
+    if _WORKER is None:
+        raise RuntimeError("run_group_in_worker called in a process without init_worker")
+    return [(record.to_dict(), paths) for batch in batches
+            for record, paths in _WORKER.run_batch(batch, [c.key in videos for c in batch])]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -371,16 +451,30 @@ def _run(config: LiberoEvalConfig, settings: LiberoWorkerSettings, todo: list[Li
         bar.update(1)
         bar.set_postfix_str(f"success {counts[0]}/{counts[1]}")
 
+    groups = lane_batches(todo, config.batch_size)
     try:
-        if config.workers == 1 or len(todo) <= 1:
+        if config.workers == 1 or len(todo) <= 1 or (config.batch_size > 1 and len(groups) <= 1):
             with _torch_threads(config.threads_per_worker):
                 evaluator = LiberoEvaluator(settings)
                 try:
-                    for cell in todo:
-                        rec, _ = evaluator.run(cell, cell.key in videos)
-                        record(rec.to_dict())
+                    if config.batch_size == 1:
+                        for cell in todo:
+                            rec, _ = evaluator.run(cell, cell.key in videos)
+                            record(rec.to_dict())
+                    else:
+                        for batch in (b for group in groups for b in group):
+                            evaluator.run_batch(batch, [c.key in videos for c in batch],
+                                                on_done=lambda rec, _: record(rec.to_dict()))
                 finally:
                     evaluator.close()
+        elif config.batch_size > 1:
+            # a group is one job: its lanes keep their envs from batch to batch; its records arrive when it ends
+            context = mp.get_context("spawn")
+            with context.Pool(min(config.workers, len(groups)), initializer=init_worker,
+                              initargs=(settings,)) as pool:
+                for done in pool.imap_unordered(run_group_in_worker, [(g, videos) for g in groups]):
+                    for record_dict, _ in done:
+                        record(record_dict)
         else:
             # chunks of one task's trials keep a worker on one env; the result does not depend on the split
             context = mp.get_context("spawn")

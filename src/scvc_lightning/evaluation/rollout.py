@@ -244,6 +244,9 @@ class EpisodeSpec:
     record_video: bool = False
     renderer: Any | None = None  # an env of the same task that renders this one (None: the env renders itself)
     env_step: str = "lean"  # one of ENV_STEPS
+    # how the episode starts: None resets the env with the seed and places agentview at the camera; a callable
+    # starts it its own way and returns whether the task is already solved (LIBERO's initial state and wait)
+    start: Callable[[], bool] | None = None
 
 
 @dataclass
@@ -265,9 +268,10 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
     Every episode has its own env (one per spec, none shared; it may borrow a renderer's context, see
     :func:`observe`), mask and policy lane (queue and sampler noise seeded with its episode seed). At each control
     step the episodes whose queues are empty are observed and planned in ONE batched sampler call
-    (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env step. An episode leaves the batch
-    at its first success or after its ``max_steps``, and ``on_done(i, result)`` is called right then (so
-    per-episode records are written as episodes finish). Per episode the order of observe, plan, video frame and
+    (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env step. An episode starts with its
+    spec's ``start`` when it has one (LIBERO-Plus: initial state and wait; already solved, it takes no step). An
+    episode leaves the batch at its first success or after its ``max_steps``, and ``on_done(i, result)`` is called
+    right then (so per-episode records are written as episodes finish). Per episode the order of observe, plan, video frame and
     step is that of :func:`run_episode`, so the results equal the one-at-a-time results except for float rounding
     in the batched sampler (:meth:`SCVCPolicy.plan_batch`), which moves the simulated state by as little and can
     flip a pixel of a later render now and then.
@@ -278,14 +282,34 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
     if len({id(s.env) for s in specs}) != len(specs):
         raise ValueError("run_episodes needs one env per episode; the same env appears twice in specs")
     results: list[EpisodeResult | None] = [None] * len(specs)
+
+    def finish(r: _Running) -> None:
+        if r.spec.record_video:
+            last = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer)).scene
+            predicted = r.lane.last_plan.future_scene if r.lane.last_plan is not None else None
+            r.frames.append(_video_frame(last, predicted))
+        results[r.index] = EpisodeResult(success=r.success, steps=r.steps, num_plans=r.lane.num_plans,
+                                         frames=r.frames, actions=r.actions)
+        if on_done is not None:
+            on_done(r.index, results[r.index])
+
     running = []
     for index, spec in enumerate(specs):
         if spec.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {spec.max_steps}")
-        spec.env.reset(spec.seed)
-        set_agentview(spec.env, spec.camera)
+        if spec.start is None:
+            spec.env.reset(spec.seed)
+            set_agentview(spec.env, spec.camera)
+            solved = False
+        else:
+            solved = bool(spec.start())
         spec.mask.reset(spec.seed)
-        running.append(_Running(spec, policy.lane(spec.seed), index, step=env_stepper(spec.env, spec.env_step)))
+        r = _Running(spec, policy.lane(spec.seed), index, step=env_stepper(spec.env, spec.env_step))
+        if solved:  # solved before its first step: it takes none
+            r.success = True
+            finish(r)
+        else:
+            running.append(r)
     while running:
         seen: dict[int, Any] = {}
         for r in running:
@@ -303,16 +327,10 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
             r.actions.append(r.lane.next_action())
             _, r.success = r.step(r.actions[-1])
             r.steps += 1
-            if not (r.success or r.steps >= r.spec.max_steps):
+            if r.success or r.steps >= r.spec.max_steps:
+                finish(r)
+            else:
                 still_running.append(r)
-                continue
-            if r.spec.record_video:
-                last = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer)).scene
-                r.frames.append(_video_frame(last, r.lane.last_plan.future_scene))
-            results[r.index] = EpisodeResult(success=r.success, steps=r.steps, num_plans=r.lane.num_plans,
-                                             frames=r.frames, actions=r.actions)
-            if on_done is not None:
-                on_done(r.index, results[r.index])
         running = still_running
     return results  # type: ignore[return-value]
 
