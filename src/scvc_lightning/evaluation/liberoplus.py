@@ -73,7 +73,7 @@ class LiberoEvalConfig:
     batch_size: tasks each worker runs in lock-step (:func:`lane_batches`), each in an env of its own, with one
         batched sampler call per replanning step; 1 runs episodes one at a time. Every lane builds its task's env
         once, as one-at-a-time evaluation does, so batching adds no construction, but every lane holds its scene
-        and render context: on CPU about 0.8 to 1.1 GB and 2 to 3.5 CPU s per env at 128 px (``python -m
+        and render context: on CPU about 0.7 to 1.1 GB and 2 to 3.5 CPU s per env at 128 px (``python -m
         scvc_lightning.benchmarks.eval_profile``), so batches of 8 take about 8 GB per worker. Default 1; larger
         batches pay where the sampler's share of an episode is large (a GPU, long episodes).
     """
