@@ -46,7 +46,7 @@ from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EpisodeSpec, EvalPlanError,
                                                _video_frame, env_stepper, episode_seed, finish_episode, observe,
-                                               run_episodes, select_tuples)
+                                               run_to_records, select_tuples)
 from scvc_lightning.runs import sha256_file, write_atomic
 
 BENCHMARK = "liberoplus"
@@ -332,6 +332,8 @@ class LiberoEvaluator:
         """Run ``cells`` (distinct tasks, :func:`lane_batches`) in lock-step with ``rollout.run_episodes``: cell ``i``
         in lane ``i``'s env, started as :func:`run_liberoplus_episode` starts it. ``on_done(record, videos)`` is
         called as each episode finishes; returns them in order."""
+        if len(record_video) != len(cells):
+            raise ValueError(f"run_batch: {len(cells)} cells but {len(record_video)} record_video flags")
         wanted = [c.name for c in cells]
         if len(set(wanted)) != len(cells):
             raise ValueError("run_batch: a LIBERO-Plus batch runs distinct tasks, one lane each; use lane_batches")
@@ -351,15 +353,8 @@ class LiberoEvaluator:
                                      max_steps=self.settings.max_steps[cell.suite],
                                      mask=ObservationMask(self.settings.mask), record_video=video,
                                      env_step=self.settings.env_step, start=start))
-        done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(cells)
-
-        def finish(index: int, result: EpisodeResult) -> None:
-            done[index] = self._finish(cells[index], result, record_video[index])
-            if on_done is not None:
-                on_done(*done[index])
-
-        run_episodes(self.policy, specs, on_done=finish)
-        return done  # type: ignore[return-value]
+        return run_to_records(self.policy, specs, lambda i, result: self._finish(cells[i], result, record_video[i]),
+                              on_done)
 
     def _finish(self, cell: LiberoCell, result: EpisodeResult, record_video: bool) -> tuple[EpisodeRecord, list[str]]:
         extras = {**self.settings.mask.extras(), "weights": self.policy.weights, "benchmark": BENCHMARK,

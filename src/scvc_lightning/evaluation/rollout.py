@@ -335,6 +335,23 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
     return results  # type: ignore[return-value]
 
 
+def run_to_records(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
+                   finish: Callable[[int, EpisodeResult], tuple[EpisodeRecord, list[str]]],
+                   on_done: Callable[[EpisodeRecord, list[str]], None] | None = None
+                   ) -> list[tuple[EpisodeRecord, list[str]]]:
+    """:func:`run_episodes`, each result turned into (record, videos) by ``finish(i, result)`` as its episode ends,
+    and handed to ``on_done(record, videos)`` then; returns them in the order of ``specs``."""
+    done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(specs)
+
+    def finished(index: int, result: EpisodeResult) -> None:
+        done[index] = finish(index, result)
+        if on_done is not None:
+            on_done(*done[index])
+
+    run_episodes(policy, specs, on_done=finished)
+    return done  # type: ignore[return-value]
+
+
 def write_video(stem: Path, frames: Sequence[np.ndarray], fps: int = 20) -> list[Path]:
     """``stem.gif`` (every step, animated) and ``stem.png`` (a strip of at most 16 evenly spaced frames)."""
     from PIL import Image
@@ -434,15 +451,8 @@ class Evaluator:
             specs.append(EpisodeSpec(env=env_for(*look, lane=lane), camera=cell.camera, seed=cell.seed,
                                      max_steps=self._max_steps(cell), mask=ObservationMask(self.settings.mask),
                                      record_video=video, renderer=env_for(*look), env_step=self.settings.env_step))
-        done: list[tuple[EpisodeRecord, list[str]] | None] = [None] * len(cells)
-
-        def finish(index: int, result: EpisodeResult) -> None:
-            done[index] = self._finish(cells[index], result, record_video[index])
-            if on_done is not None:
-                on_done(*done[index])
-
-        run_episodes(self.policy, specs, on_done=finish)
-        return done  # type: ignore[return-value]
+        return run_to_records(self.policy, specs, lambda i, result: self._finish(cells[i], result, record_video[i]),
+                              on_done)
 
     def _finish(self, cell: EvalCell, result: EpisodeResult, record_video: bool) -> tuple[EpisodeRecord, list[str]]:
         """The episode's record, and its video written when asked."""
