@@ -98,5 +98,14 @@ def test_unsupported_configurations_are_refused():
         LeanStepper(env.raw)
     env.sim.model.opt.integrator = int(mujoco.mjtIntegrator.mjINT_EULER)
     LeanStepper(env.raw)  # the default configuration is accepted again
+    robosuite_class = type(env.raw)
+
+    def step_with_extra_work(self, action):
+        return robosuite_class.step(self, action)
+
+    env.raw.__class__ = type("CustomLift", (robosuite_class,), {"step": step_with_extra_work})
+    with pytest.raises(LeanStepUnsupported, match="step is .*step_with_extra_work, whose work the lean step"):
+        LeanStepper(env.raw)
+    env.raw.__class__ = robosuite_class
     with pytest.raises(ValueError, match="7-d OSC_POSE"):
         env.lean_step(np.zeros(6))

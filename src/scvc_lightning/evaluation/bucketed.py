@@ -103,7 +103,7 @@ class EvalConfig:
         A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
     videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
     env_step: ``lean`` (default): envs step with ``SimEnv.lean_step``, robosuite's OSC_POSE step without its
-        per-substep bookkeeping, the same MuJoCo state bit for bit at about 0.4 of the time
+        per-substep bookkeeping, the same MuJoCo state bit for bit in about a third of the time
         (``scvc_lightning.sim.lean_step``); ``robosuite``: robosuite's own ``env.step``, for an env the lean step
         refuses. The results are the same either way.
     """

@@ -93,8 +93,8 @@ class SimEnv:
         return float(reward), bool(self.raw._check_success())
 
     def lean_step(self, action: np.ndarray) -> tuple[float, bool]:
-        """:meth:`step` without robosuite's per-substep bookkeeping: the same state bit for bit, in less than half
-        the time (:mod:`scvc_lightning.sim.lean_step`); what lock-step evaluation batches step their envs with."""
+        """:meth:`step` without robosuite's per-substep bookkeeping: the same state bit for bit, in about a third
+        of the time (:mod:`scvc_lightning.sim.lean_step`); what evaluation steps its envs with by default."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (7,):
             raise ValueError(f"actions are 7-d OSC_POSE deltas (dx, dy, dz, dax, day, daz, gripper), got {action.shape}")

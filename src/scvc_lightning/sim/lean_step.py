@@ -1,11 +1,11 @@
-"""robosuite 1.4's ``env.step`` for a Panda arm under ``OSC_POSE``, bit for bit, at less than half its CPU cost.
+"""robosuite 1.4's ``env.step`` for a Panda arm under ``OSC_POSE``, bit for bit, in about a third of its time.
 
 What robosuite's step does per control step (20 Hz, 25 physics substeps of 2 ms): per substep ``mj_forward``,
 the robot's ``control`` (the OSC controller's ``update``, which runs ``mj_forward`` again, reads the end-effector
 pose, velocity, Jacobians and mass matrix, and computes torques; the gripper's speed-limited command), ``mj_step``
 (which runs the forward pass a third time before it integrates) and the observables' sensors; then the reward,
 the done flag and the observation dict. Measured on these CPUs (``python -m
-scvc_lightning.benchmarks.eval_profile``), MuJoCo's own functions are under a third of that time; the rest is
+scvc_lightning.benchmarks.eval_profile``), MuJoCo's own functions are about a third of that time; the rest is
 per-substep Python bookkeeping.
 
 :class:`LeanStepper` computes the same control law with robosuite's own functions (``scale_action``,
