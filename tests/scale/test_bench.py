@@ -131,4 +131,4 @@ def test_the_env_step_row_times_two_steps_that_end_in_one_state() -> None:
 
     (row,) = bench_env_step(quick=True)
     assert row.measured.endswith("ms / step") and row.reference.endswith("ms / step"), row
-    assert float(row.ratio) > 0 and "the same MuJoCo state after every step" in row.note
+    assert float(row.ratio) > 0 and "both end in the same MuJoCo state" in row.note

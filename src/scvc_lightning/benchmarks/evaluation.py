@@ -78,7 +78,7 @@ def bench_env_step(quick: bool) -> list[Row]:
     return [Row(figure, f"{per_step['lean'] * 1e3:.2f} ms / step", f"{per_step['robosuite'] * 1e3:.2f} ms / step",
                 f"{paired_ratio(times['lean'], times['robosuite']):.2f}", "",
                 f"{len(actions)} random actions from a reset, one process, {len(times['lean'])} interleaved rounds; "
-                "the same MuJoCo state after every step")]
+                "both end in the same MuJoCo state (checked here; after every step in tests/sim/test_lean_step.py)")]
 
 
 def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: int = EVAL_BATCH_SIZE) -> list[Row]:
