@@ -38,9 +38,11 @@ READING_NOTES = """## Reading the table
 - The batched two-branch pass and the two sequential passes compute the same gradients (tested in
   `tests/scale/test_bench.py`); the memory row is the allocator high-water mark of one forward + backward, so
   the batched pass's larger single-op transients show there while the saved activations are the same. What
-  batching saves is the cost of a call, not of a row (the difference of the two columns, about the same at both
-  denoiser sizes); on CPU that is a smaller share of the larger denoiser's pass, which is why its ratio stays
-  above the config size's. On a GPU a call's fixed cost is its kernel launches, and the share is larger.
+  batching saves is the cost of a call, not of a row (the difference of the two columns); on CPU that is a few
+  percent of a pass at either size, and the batched pass's tensors, twice as large, cost a little more per element
+  in the memory-bound operations (the copies and `where`s of the backward pass, `torch.profiler`), so on 2 CPU
+  cores the ratio moves around the 0.9 goal from run to run. On a GPU a call's fixed cost is its kernel launches,
+  and the share is larger.
 - The data rows are measured after the epoch that starts the loader's persistent workers (the first epoch's
   rate is in the note). The raw reader is one process; PairDataModule runs two workers and the main process, so
   on a machine whose other processes leave one core free the ratio falls to about the ratio of CPU per sample
