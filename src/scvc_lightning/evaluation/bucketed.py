@@ -97,7 +97,8 @@ class EvalConfig:
     msaa / reflections: render settings; keep the training renders' (both off by default, ``scvc render``).
     workers: evaluation processes; threads_per_worker: torch threads in each.
     batch_size: episodes each worker runs in lock-step, one env each, with one batched sampler call per replanning
-        step; 1 runs them one at a time. Default 8: on 2 CPU cores the sampler's cost per chunk and row stops
+        step; 1 runs them one at a time. The results are those of one at a time up to the batched sampler's float
+        rounding, which closed loop changed 1 episode of 100 of the competent Lift policy (docs/results.md). Default 8: on 2 CPU cores the sampler's cost per chunk and row stops
         falling from about 4 rows on (``python -m scvc_lightning.benchmarks.eval_profile``), and 8 leaves room for
         episodes that end early.
         A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
