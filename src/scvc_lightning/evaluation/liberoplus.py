@@ -14,9 +14,11 @@ neither depends on the camera or the checkpoint, so two arms are paired. The epi
 the benchmark's own goal predicates hold. Records are the robosuite evaluation's: ``task_id`` is
 ``<base task>_view_<H>_<V>_<S>_<ER>_<EV>``, ``env_task`` the base task, so ``scvc compare`` works unchanged.
 
-Parallel, resumable, split. ``--workers W`` spawns W processes (one policy and one env at a time each; cells of
-one task run one after another, so a task's env is built once per worker). Records go to ``OUT/episodes.jsonl``
-one at a time and a rerun skips finished cells. ``--shard-index I --num-shards N`` runs the cells of every N-th
+Parallel, batched, resumable, split. ``--workers W`` spawns W processes (one policy and one env at a time each;
+cells of one task run one after another, so a task's env is built once per worker). ``batch_size: B`` runs B tasks
+in lock-step in each worker (:func:`lane_batches`: a lane per task, its env built once), with one batched sampler
+call per replanning step. Records go to ``OUT/episodes.jsonl`` as episodes finish and a rerun skips finished
+cells. ``--shard-index I --num-shards N`` runs the cells of every N-th
 task (from task I, in plan order) into ``OUT/part-I-of-N/``, a run directory of its own; ``--merge`` with the same
 arguments checks that every part holds exactly its cells under the same settings and writes their union to
 ``OUT/episodes.jsonl`` with the summary.
