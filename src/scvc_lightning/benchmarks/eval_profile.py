@@ -130,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--max-steps", type=int, default=40)
     parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--rounds", type=int, default=2, help="rounds, arms in alternating order; the median per component is printed")
+    parser.add_argument("--rounds", type=int, default=2,
+                        help="rounds, arms in alternating order; the median per component is printed")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # scvc eval's default threads_per_worker
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,10 +1,11 @@
 """The LIBERO-Plus rows of ``scvc bench``: episodes per minute, and the raw env step rates.
 
-Measured in one run on the same machine: the raw rates are robosuite's ``env.step`` and ``SimEnv.lean_step`` of one
-built camera task with zero actions (no rendering, no policy); the episode rate is ``scvc eval`` on official camera tasks with a config-size
-checkpoint, including env construction (seconds per task), the init state, LIBERO's 10 wait steps, renders and
-the policy: one worker one at a time with robosuite's step (the evaluation before issue 14) and with the lean step,
-one worker in lock-step batches of the tasks, and N workers; the later rows are compared with the first. Needs the liberoplus extra; without it the rows say "not measured" and why.
+Measured in one run on the same machine: the raw rates are robosuite's ``env.step`` and ``SimEnv.lean_step`` of
+one built camera task with zero actions (no rendering, no policy); the episode rate is ``scvc eval`` on official
+camera tasks with a config-size checkpoint, including env construction (seconds per task), the init state,
+LIBERO's 10 wait steps, renders and the policy: one worker one at a time with robosuite's step (the evaluation
+before issue 14) and with the lean step, one worker in lock-step batches of the tasks, and N workers; the later
+rows are compared with the first. Needs the liberoplus extra; without it the rows say "not measured" and why.
 """
 
 from __future__ import annotations

@@ -40,8 +40,7 @@ from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
 from scvc_lightning.evaluation.records import RunSummary, SuccessRate, append_record, read_records, summarise
 from scvc_lightning.evaluation.rollout import (ENV_STEPS, NOMINAL_BUCKET, EvalCell, Evaluator, WorkerSettings,
-                                               batch_cells,
-                                               bucket_cameras, init_worker, plan_cells,
+                                               batch_cells, bucket_cameras, init_worker, plan_cells,
                                                run_batch_in_worker, run_in_worker, video_cells)
 from scvc_lightning.runs import changed_keys, check_settings, sha256_file, write_atomic
 
@@ -98,9 +97,9 @@ class EvalConfig:
     workers: evaluation processes; threads_per_worker: torch threads in each.
     batch_size: episodes each worker runs in lock-step, one env each, with one batched sampler call per replanning
         step; 1 runs them one at a time. The results are those of one at a time up to the batched sampler's float
-        rounding, which closed loop changed 1 episode of 100 of the competent Lift policy (docs/results.md). Default 8: on 2 CPU cores the sampler's cost per chunk and row stops
-        falling from about 4 rows on (``python -m scvc_lightning.benchmarks.eval_profile``), and 8 leaves room for
-        episodes that end early.
+        rounding, which closed loop changed 1 episode of 100 of the competent Lift policy (docs/results.md).
+        Default 8: on 2 CPU cores the sampler's cost per chunk and row stops falling from about 4 rows on
+        (``python -m scvc_lightning.benchmarks.eval_profile``), and 8 leaves room for episodes that end early.
         A lane's env has no render context of its own (about 90 MiB on CPU); a GPU can take larger batches.
     videos: how many episodes get a GIF + PNG strip under ``OUT/videos`` (trial 0 of each camera first).
     env_step: ``lean`` (default): envs step with ``SimEnv.lean_step``, robosuite's OSC_POSE step without its

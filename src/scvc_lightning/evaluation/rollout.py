@@ -271,10 +271,11 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
     (:meth:`SCVCPolicy.plan_batch`); then every running episode takes one env step. An episode starts with its
     spec's ``start`` when it has one (LIBERO-Plus: initial state and wait; already solved, it takes no step). An
     episode leaves the batch at its first success or after its ``max_steps``, and ``on_done(i, result)`` is called
-    right then (so per-episode records are written as episodes finish). Per episode the order of observe, plan, video frame and
-    step is that of :func:`run_episode`, so the results equal the one-at-a-time results except for float rounding
-    in the batched sampler (:meth:`SCVCPolicy.plan_batch`), which moves the simulated state by as little and can
-    flip a pixel of a later render now and then.
+    right then (so per-episode records are written as episodes finish). Per episode the order of observe, plan,
+    video frame and step is that of :func:`run_episode`, so the results equal the one-at-a-time results except for
+    float rounding in the batched sampler (:meth:`SCVCPolicy.plan_batch`), which moves the simulated state by as
+    little and can flip a pixel of a later render now and then; closed loop, a trained policy can carry that into
+    another outcome (1 episode of 100 on the competent Lift policy, docs/results.md).
     Returns the results in the order of ``specs``.
     """
     from scvc_lightning.sim.env import set_agentview
