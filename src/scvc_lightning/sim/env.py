@@ -86,18 +86,13 @@ class SimEnv:
 
     def step(self, action: np.ndarray) -> tuple[float, bool]:
         """Apply one 7-d OSC_POSE action (clipped to [-1, 1] by robosuite); returns (reward, success)."""
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (7,):
-            raise ValueError(f"actions are 7-d OSC_POSE deltas (dx, dy, dz, dax, day, daz, gripper), got {action.shape}")
-        _, reward, _, _ = self.raw.step(action)
+        _, reward, _, _ = self.raw.step(_osc_action(action))
         return float(reward), bool(self.raw._check_success())
 
     def lean_step(self, action: np.ndarray) -> tuple[float, bool]:
         """:meth:`step` without robosuite's per-substep bookkeeping: the same state bit for bit, in about a third
         of the time (:mod:`scvc_lightning.sim.lean_step`); what evaluation steps its envs with by default."""
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (7,):
-            raise ValueError(f"actions are 7-d OSC_POSE deltas (dx, dy, dz, dax, day, daz, gripper), got {action.shape}")
+        action = _osc_action(action)
         if self._lean is None:
             from scvc_lightning.sim.lean_step import LeanStepper
 
@@ -115,6 +110,13 @@ class SimEnv:
             context.gl_ctx.free()
         if self.raw.sim is not None:
             self.raw.close()
+
+
+def _osc_action(action: np.ndarray) -> np.ndarray:
+    action = np.asarray(action, dtype=np.float64)
+    if action.shape != (7,):
+        raise ValueError(f"actions are 7-d OSC_POSE deltas (dx, dy, dz, dax, day, daz, gripper), got {action.shape}")
+    return action
 
 
 _LIVE_ENVS: "weakref.WeakSet[SimEnv]" = weakref.WeakSet()
