@@ -55,9 +55,19 @@ class EvalConfigError(ValueError):
     """A config value that cannot run; the message names the key, the value and the fix."""
 
 
+def config_from_dict(cls: type, data: dict[str, Any], source: str, keys_name: str) -> Any:
+    """``cls(**data)`` for a config dataclass, refusing keys it does not have (named with ``keys_name``)."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise EvalConfigError(f"{source}: unknown key(s) {unknown}; {keys_name} are {sorted(known)}")
+    return cls(**data)
+
+
 def check_policy_settings(config: Any, need: Callable[[bool, str, str], None]) -> None:
     """The checks :class:`EvalConfig` and the LIBERO-Plus config share: how the policy runs (chunk, sampler,
-    weights, masking audit) and how the work is spread (workers, threads); ``need(ok, key, fix)`` raises."""
+    weights, masking audit, env step) and how the work is spread (workers, threads, batch size, videos);
+    ``need(ok, key, fix)`` raises."""
     need(config.chunk_size is None or config.chunk_size >= 1, "chunk_size", "use >= 1 or null (the checkpoint's K)")
     need(config.num_execute_steps is None or (config.num_execute_steps >= 1 and (
         config.chunk_size is None or config.num_execute_steps <= config.chunk_size)), "num_execute_steps",
@@ -69,6 +79,8 @@ def check_policy_settings(config: Any, need: Callable[[bool, str, str], None]) -
     need(config.workers >= 1, "workers", "use >= 1")
     need(config.threads_per_worker >= 1, "threads_per_worker", "use >= 1")
     need(config.env_step in ENV_STEPS, "env_step", f"use one of {ENV_STEPS} (the same results; lean is faster)")
+    need(isinstance(config.batch_size, int) and config.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
+    need(config.videos >= 0, "videos", "use >= 0")
 
 
 @dataclass
@@ -147,16 +159,10 @@ class EvalConfig:
         missing = [t for t in self.tasks if t not in self.max_steps]
         need(not missing, "max_steps", f"add a step limit for {missing}")
         check_policy_settings(self, need)
-        need(isinstance(self.batch_size, int) and self.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
-        need(self.videos >= 0, "videos", "use >= 0")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> "EvalConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise EvalConfigError(f"{source}: unknown key(s) {unknown}; the eval config keys are {sorted(known)}")
-        return cls(**data)
+        return config_from_dict(cls, data, source, "the eval config keys")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "EvalConfig":

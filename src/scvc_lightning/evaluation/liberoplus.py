@@ -42,7 +42,7 @@ import yaml
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.evaluation.bucketed import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError,
                                                 _check_fingerprint, _exclusive, _torch_threads,
-                                                check_policy_settings, write_summary)
+                                                check_policy_settings, config_from_dict, write_summary)
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
@@ -129,16 +129,10 @@ class LiberoEvalConfig:
              "max_steps", "map every suite to a positive step limit, e.g. {libero_goal: 300}")
         need(self.num_wait_steps >= 0, "num_wait_steps", "use >= 0")
         check_policy_settings(self, need)
-        need(isinstance(self.batch_size, int) and self.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
-        need(self.videos >= 0, "videos", "use >= 0")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> "LiberoEvalConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise EvalConfigError(f"{source}: unknown key(s) {unknown}; the LIBERO-Plus eval keys are {sorted(known)}")
-        return cls(**data)
+        return config_from_dict(cls, data, source, "the LIBERO-Plus eval keys")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
