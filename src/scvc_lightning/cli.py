@@ -1,9 +1,10 @@
 """The ``scvc`` command.
 
 ``scvc fit|validate|test|predict`` is Lightning's own ``LightningCLI`` over :class:`SCVCModule` and
-:class:`PairDataModule` in ``omegaconf+`` parser mode: configs can interpolate, and the interpolations resolve
-after every ``--config`` and dotted argument is merged, so the run name that ``configs/method.yaml`` builds from
-``${model.lambda_cv}`` follows an arm overlay such as ``configs/arms/control.yaml``. Every other subcommand is a
+:class:`PairDataModule` in ``omegaconf+`` parser mode (:mod:`scvc_lightning.lightning_cli`): configs can
+interpolate, and the interpolations resolve after every ``--config`` and dotted argument is merged, so the run name
+that ``configs/method.yaml`` builds from ``${model.lambda_cv}`` follows an arm overlay such as
+``configs/arms/control.yaml``. Every other subcommand is a
 module of :mod:`scvc_lightning.commands` with ``build_parser()`` and ``main(argv: list[str] | None) -> int``, over
 the library module that owns its concept; this file only dispatches, and imports each lazily so that
 ``scvc protocol buckets`` never imports robosuite or Lightning.
@@ -40,31 +41,22 @@ def _usage() -> str:
 
 
 def lightning_cli(args: list[str] | None = None, run: bool = True):
-    """Build the LightningCLI; ``args`` as LightningCLI takes them (subcommand first when ``run``)."""
-    from lightning.pytorch.cli import LightningCLI
+    """Build the LightningCLI (:mod:`scvc_lightning.lightning_cli`); ``args`` as LightningCLI takes them
+    (subcommand first when ``run``), None for ``sys.argv``."""
+    from scvc_lightning.lightning_cli import lightning_cli as build
 
-    from scvc_lightning.data.datamodule import PairDataModule
-    from scvc_lightning.module import SCVCModule
-
-    return LightningCLI(
-        SCVCModule,
-        PairDataModule,
-        args=args,
-        run=run,
-        parser_kwargs={"parser_mode": "omegaconf+"},
-        save_config_kwargs={"overwrite": True},
-        seed_everything_default=0,
-    )
+    return build(args, run=run)
 
 
 def main(argv: list[str] | None = None) -> int:
+    from_command_line = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
     name = argv[0]
     if name in LIGHTNING_SUBCOMMANDS:
-        lightning_cli(argv)
+        lightning_cli(None if from_command_line else argv)
         return 0
     if name not in TOOL_SUBCOMMANDS:
         print(f"scvc: unknown subcommand {name!r}.\n\n{_usage()}", file=sys.stderr)

@@ -1,4 +1,5 @@
-"""Lightning callbacks: the held-out covariant guard, the bucketed closed-loop evaluation and a warm-up EMA.
+"""Lightning callbacks: the held-out covariant guard, the bucketed closed-loop evaluation, a warm-up EMA and a
+step-counting progress bar.
 
 ``BucketedEval`` loads the simulator lazily, so importing this package does not import robosuite.
 """
@@ -12,6 +13,7 @@ _EXPORTS = {
     "CovariantGuard": "scvc_lightning.callbacks.covariant_guard",
     "BucketedEval": "scvc_lightning.callbacks.bucketed_eval",
     "WarmupEMA": "scvc_lightning.callbacks.ema",
+    "StepProgressBar": "scvc_lightning.callbacks.progress",
 }
 __all__ = sorted(_EXPORTS)
 

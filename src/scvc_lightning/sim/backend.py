@@ -10,6 +10,7 @@ backend otherwise surfaces as a deep PyOpenGL/EGL traceback (e.g. ``'NoneType' o
 from __future__ import annotations
 
 import gc
+import logging
 import os
 import platform
 import sys
@@ -17,6 +18,20 @@ from types import ModuleType
 
 _DEFAULT_LINUX_GL = "egl"
 _PROBED = False
+
+
+# robosuite's macros.py logs these three lines at import whenever no `macros_private.py` sits inside its installed
+# package. The package relies on none of robosuite's private macros (it flips images once, in sim/render.py, and
+# sets every env option it needs explicitly), so the advice does not apply; a user's own private file still loads.
+_MACRO_ADVICE = ("No private macro file found!", "It is recommended to use a private macro file", "To setup, run:")
+
+
+class _DropMacroAdvice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_MACRO_ADVICE)
+
+
+_MACRO_FILTER = _DropMacroAdvice()
 
 
 class RenderBackendError(RuntimeError):
@@ -48,6 +63,7 @@ def import_robosuite(probe: bool = True) -> ModuleType:
     """
     global _PROBED
     ensure_gl_default()
+    logging.getLogger("robosuite_logs").addFilter(_MACRO_FILTER)  # before the import that logs (see _MACRO_ADVICE)
     try:
         import robosuite
         from robosuite.utils.binding_utils import GLContext
