@@ -36,8 +36,6 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: scvc_lightning.callbacks.CovariantGuard
-      init_args:
-        sigmas: [0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0]
 model:
   block_spec: cosmos_scene_only
   lambda_cv: 2.0          # arm

@@ -98,17 +98,41 @@ def test_arm_overlays_change_only_arm_lines_of_the_method(name):
     assert arm_lines == ARM_KEYS
 
 
-@pytest.mark.slow
+@pytest.mark.parametrize("subcommand", ["fit", "validate", "test"])
 @pytest.mark.parametrize("name", ["method", *OVERLAYS])
-def test_the_run_name_follows_the_overlay(name, tmp_path):
-    from scvc_lightning.cli import lightning_cli
-
+def test_the_run_name_follows_the_overlay(name, subcommand, capsys):
+    """As a user types it: the subcommand, then the configs; the loggers' names resolve from the merged model."""
     args = [a for c in arm_configs(name) for a in ("--config", str(c))]
-    cli = lightning_cli([*args, "--trainer.default_root_dir", str(tmp_path), "--data.shards", str(REPO / "shards")],
-                        run=False)
+    with pytest.raises(SystemExit) as exit_:
+        main([subcommand, *args, "--print_config"])
+    assert exit_.value.code == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
     merged = arm_model(name)
     expected = f"{merged['frames']}-{merged['noise']}-{merged['pairing']}-lambda{merged['lambda_cv']}"
-    assert [logger.name for logger in cli.trainer.loggers] == [expected, expected]
+    assert [logger["init_args"]["name"] for logger in printed["trainer"]["logger"]] == [expected, expected]
+
+
+@pytest.mark.slow
+def test_one_run_one_folder_and_the_fit_says_where(tmp_path):
+    """Both loggers write one version folder, a second run the next one, and the fit's last lines name them."""
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "scvc_lightning.cli", "fit", "--config", str(METHOD), "--config",
+               str(REPO / "configs" / "arms" / "control.yaml"), "--data.shards", str(REPO / "shards"),
+               "--trainer.max_steps", "2", "--trainer.limit_val_batches", "1", "--trainer.log_every_n_steps", "1",
+               "--data.num_workers", "0"]
+    for version in (0, 1):
+        proc = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        run = Path("runs") / "invariant-shared-matched-lambda0.0" / f"version_{version}"
+        lines = proc.stdout.strip().splitlines()
+        assert lines[-2:] == [f"fit run directory: {run}", f"last checkpoint: {run / 'checkpoints' / 'last.ckpt'}"]
+        folder = tmp_path / run
+        assert (folder / "metrics.csv").is_file() and list(folder.glob("events.out.tfevents.*"))
+        assert (folder / "checkpoints" / "last.ckpt").is_file() and (folder / "config.yaml").is_file()
+    assert sorted(p.name for p in (tmp_path / run).parent.iterdir()) == ["version_0", "version_1"]
+    assert "Epoch 0/-" not in proc.stdout + proc.stderr
 
 
 @pytest.mark.slow

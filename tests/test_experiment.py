@@ -98,14 +98,6 @@ def test_each_fit_is_the_base_then_its_overlays(tmp_path):
         load_experiment(_variant(tmp_path, {"train": {"method": 3}}), str(OFFICIAL_TASKS))
 
 
-def test_official_buckets_without_the_task_list_are_refused_before_training(tmp_path):
-    config = load_experiment(_variant(tmp_path, {}), None)
-    with pytest.raises(ExperimentError, match="--official-tasks"):
-        experiment.eval_settings(config, "x.ckpt", "0")
-    with pytest.raises(ExperimentError, match="does not exist"):
-        load_experiment(_variant(tmp_path, {}), str(tmp_path / "missing.json"))
-
-
 def test_a_stage_runs_once_then_skips_and_refuses_changed_settings(tmp_path):
     calls = []
 

@@ -316,3 +316,54 @@ def test_objective_arguments_keep_the_objectives_defaults_and_types():
         assert module[name].default == objective[name].default, name
         if name not in ("block_spec", "noise_schedule"):  # a preset name or mapping there; edm.NoiseSchedule both
             assert module[name].annotation == objective[name].annotation, name
+
+
+def test_a_copy_shares_the_optimizer_factory_and_trainer_and_copies_the_weights():
+    """Weight averaging deep-copies the module. LightningCLI's optimizer factory keeps the CLI, the CLI the trainer,
+    and under DDP's subprocess launcher the trainer holds child processes with locks, which cannot be copied."""
+    import copy
+    import threading
+
+    lock = threading.Lock()
+
+    def factory(params, held=lock):  # an optimizer factory that, like LightningCLI's, holds something uncopyable
+        return torch.optim.AdamW(params)
+
+    with pytest.raises(TypeError):
+        copy.deepcopy(factory.__defaults__)  # the failure the module's copy avoids
+    module = SCVCModule(denoiser=ReferenceDenoiser(num_frames=7, dim=32, depth=1, num_heads=2), optimizer=factory)
+    module._trainer = type("FakeTrainer", (), {"held": lock})()
+    clone = copy.deepcopy(module)
+    assert clone.optimizer_factory is factory and clone._trainer is module._trainer
+    name = next(n for n, _ in module.named_parameters())
+    p, q = dict(module.named_parameters())[name], dict(clone.named_parameters())[name]
+    assert torch.equal(p, q) and p.data_ptr() != q.data_ptr()
+    with torch.no_grad():
+        q.add_(1.0)
+    assert not torch.equal(p, q)
+    module._trainer = None
+
+
+def test_augmentation_changes_each_views_pixels_alike_and_leaves_the_invariant_targets():
+    """One draw per (sample, view): a view's current and future images get the same jitter (identical inputs stay
+    identical), the two views get different ones, the same step redraws the same, and validation is unaugmented."""
+    from scvc_lightning.augment import PhotometricAugmentation
+
+    module = make_module(augmentation=PhotometricAugmentation(), lambda_cv=2.0)
+    batch = make_batch()
+    batch[S.IMAGE_FUTURE] = batch[S.IMAGE_CURRENT].clone()
+    out = module.augmented(batch, index=7)
+    assert torch.equal(out[S.IMAGE_CURRENT], out[S.IMAGE_FUTURE])
+    assert not torch.equal(out[S.IMAGE_CURRENT], batch[S.IMAGE_CURRENT])
+    first_view = out[S.IMAGE_CURRENT][:, 0].float() - batch[S.IMAGE_CURRENT][:, 0].float()
+    second_view = out[S.IMAGE_CURRENT][:, 1].float() - batch[S.IMAGE_CURRENT][:, 1].float()
+    assert not torch.allclose(first_view, second_view)
+    assert torch.equal(module.augmented(batch, index=7)[S.IMAGE_CURRENT], out[S.IMAGE_CURRENT])
+    assert not torch.equal(module.augmented(batch, index=8)[S.IMAGE_CURRENT], out[S.IMAGE_CURRENT])
+    for key in (S.ACTIONS, S.PROPRIO, S.PROPRIO_FUTURE, S.VALUE):
+        assert out[key] is batch[key]
+    terms = module.pair_forward(out)["terms"]  # the invariant-target check runs inside and passes
+    assert torch.isfinite(terms.loss).all()
+    latents = {**batch, S.LATENT_KEYS[S.IMAGE_CURRENT]: torch.zeros(1)}
+    with pytest.raises(ValueError, match="use_stored_latents: false"):
+        module.augmented(latents, index=0)

@@ -223,3 +223,90 @@ def test_bootstrap_is_deterministic_for_a_seed():
 def test_bootstrap_rejects_bad_input(control, method, kwargs, match):
     with pytest.raises(ValueError, match=match):
         paired_task_bootstrap(control, method, **kwargs)
+
+
+# ---- the paired hierarchical bootstrap -----------------------------------------------------------------------------
+from scvc_lightning.stats import hierarchical_bootstrap  # noqa: E402
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _simulate(rng, num_seeds, num_cells, num_trials, seed_sd, trial_sd, cell_sd, effect):
+    """Outcomes (S, C, K) of control and method: logit = cell + initial state (shared by every cell) + seed (one
+    training run per arm and seed) + a seed x cell term + the method's effect, which varies by cell."""
+    cell = rng.normal(0, cell_sd, num_cells)
+    trial = rng.normal(0, trial_sd, num_trials)
+    per_cell_effect = rng.normal(0, 0.2, num_cells)
+    out = []
+    for arm in (0, 1):
+        run = rng.normal(0, seed_sd, num_seeds)
+        seed_cell = rng.normal(0, 0.2, (num_seeds, num_cells))
+        logit = (cell[None, :, None] + trial[None, None, :] + run[:, None, None] + seed_cell[:, :, None]
+                 + arm * (effect + per_cell_effect[None, :, None]))
+        out.append(_sigmoid(logit))
+    return out
+
+
+def _true_delta(seed_sd, trial_sd, cell_sd, effect):
+    rng = np.random.default_rng(12345)
+    return float(np.mean([np.subtract(*reversed(_simulate(rng, 40, 40, 40, seed_sd, trial_sd, cell_sd, effect))).mean()
+                          for _ in range(100)]))
+
+
+@pytest.mark.parametrize("regime", ["mixed", "seed_dominated"])
+def test_hierarchical_interval_covers_the_truth_where_the_cell_bootstrap_does_not(regime):
+    """Simulated experiments of the grid's shape (3 seeds, 8 cells, 5 trials with shared initial states) with a
+    known effect and seed variance: the 95% hierarchical interval covers the true effect in >= 90% of 300
+    experiments; today's cell-only bootstrap, blind to seeds and trials, covers it far less often."""
+    sds = {"mixed": (0.6, 0.7, 1.0), "seed_dominated": (1.2, 0.2, 0.5)}[regime]
+    truth = _true_delta(*sds, effect=-0.4)
+    rng = np.random.default_rng(1)
+    num, hits, cell_hits = 300, 0, 0
+    for i in range(num):
+        p_control, p_method = _simulate(rng, 3, 8, 5, *sds, effect=-0.4)
+        y_control = (rng.random(p_control.shape) < p_control).astype(float)
+        y_method = (rng.random(p_method.shape) < p_method).astype(float)
+        h = hierarchical_bootstrap([y_method - y_control], shared_trials=True, num_resamples=2000, seed=i)
+        hits += h.low <= truth <= h.high
+        c = paired_task_bootstrap(y_control.mean((0, 2)), y_method.mean((0, 2)), num_resamples=2000, seed=i)
+        cell_hits += c.low <= truth <= c.high
+    assert hits / num >= 0.90, (regime, hits / num)
+    assert cell_hits / num <= 0.75, (regime, cell_hits / num)
+
+
+def test_hierarchical_levels_match_their_closed_forms():
+    rng = np.random.default_rng(0)
+    d = rng.normal(0, 1, (4, 30, 6))
+    fixed = hierarchical_bootstrap([d], shared_trials=True, levels=(), num_resamples=200)
+    assert fixed.low == pytest.approx(d.mean()) and fixed.high == pytest.approx(d.mean())
+    # cells alone: the bootstrap variance of a mean of C cell means is their plug-in variance / C
+    cells = hierarchical_bootstrap([d], shared_trials=True, levels=("cells",), num_resamples=40_000, seed=1)
+    assert cells.standard_error == pytest.approx(np.sqrt(d.mean((0, 2)).var() / 30), rel=0.03)
+    # seeds alone, corrected: the unbiased variance of S seed means / S
+    seeds = hierarchical_bootstrap([d], shared_trials=True, levels=("seeds",), num_resamples=40_000, seed=2)
+    assert seeds.standard_error == pytest.approx(np.sqrt(d.mean((1, 2)).var(ddof=1) / 4), rel=0.03)
+
+
+def test_shared_initial_states_widen_the_interval_when_they_matter():
+    """A difference carried by the initial states (the same in every cell) is one draw of K, not C x K draws."""
+    rng = np.random.default_rng(3)
+    d = np.broadcast_to(rng.normal(0, 1, 5)[None, None, :], (3, 12, 5)) + rng.normal(0, 0.05, (3, 12, 5))
+    shared = hierarchical_bootstrap([d], shared_trials=True, levels=("trials",), num_resamples=20_000, seed=4)
+    per_cell = hierarchical_bootstrap([d], shared_trials=False, levels=("trials",), num_resamples=20_000, seed=4)
+    assert shared.standard_error > 2.5 * per_cell.standard_error
+
+
+def test_a_contrast_resamples_the_seeds_of_both_buckets_together():
+    """extrap minus in-dist cancels a shift common to every cell of a seed: the contrast is narrower than either."""
+    rng = np.random.default_rng(5)
+    seed_shift = rng.normal(0, 1.0, 3)[:, None, None]
+    a = seed_shift + rng.normal(0, 0.1, (3, 8, 5))
+    b = seed_shift + 0.5 + rng.normal(0, 0.1, (3, 8, 5))
+    each = hierarchical_bootstrap([b], shared_trials=False, num_resamples=5000, seed=6)
+    contrast = hierarchical_bootstrap([b, a], [1.0, -1.0], shared_trials=False, num_resamples=5000, seed=6)
+    assert contrast.delta == pytest.approx(b.mean() - a.mean())
+    assert contrast.standard_error < 0.25 * each.standard_error and contrast.low > 0.3
+    with pytest.raises(ValueError, match="same seeds and trials"):
+        hierarchical_bootstrap([a, a[:2]], shared_trials=True)

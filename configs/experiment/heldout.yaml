@@ -2,13 +2,12 @@
 # at most three): render the carved manifest and held-out pairs, train the nominal single-view reference, train
 # the control (lambda 0) and the method (lambda 2) from it on the identical manifest, evaluate both on every
 # bucket with matched seeds, paired task bootstrap, report.
-#   scvc experiment run configs/experiment/heldout.yaml --out runs/experiment_heldout \
-#       --official-tasks /path/to/LIBERO-plus/libero/libero/benchmark/task_classification.json
+#   scvc experiment run configs/experiment/heldout.yaml --out runs/experiment_heldout
 # Sizing (measured on the smoke run, docs/experiment.md): training dominates at ~1-3 s per batch-16 step on two
 # shared cores; a failing 150-step Lift episode costs ~3 s. Lift only: a second task (Stack, PickPlaceCan) would
 # double rendering and evaluation and its expert episodes are 4x longer. Paths are relative to this file.
 seed: 0
-official_tasks: null            # LIBERO-Plus task_classification.json; --official-tasks overrides
+official_tasks: null            # null = the packaged copy of LIBERO-Plus's task_classification.json
 
 render:
   base: ../render.yaml

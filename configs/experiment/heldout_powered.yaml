@@ -1,6 +1,6 @@
-# The held-out viewpoint experiment with power (issue 10, item 8): both arms start from the competent Lift
-# reference of docs/results.md (82 of 100 at the nominal camera) and train on the shards it was trained on.
-# First run the positive control (docs/results.md, "Commands"), then
+# The held-out viewpoint experiment with power (issue 10, item 8): both arms start from the shipped competent Lift
+# reference (checkpoints/lift_reference.ckpt, 82 of 100 at the nominal camera) and train on the shards it was
+# trained on. First render them (scvc render --config configs/lift/render_dart.yaml --workers 2), then
 #   scvc experiment run configs/experiment/heldout_powered.yaml --out runs/experiment_powered
 # Sizing on 2 CPU cores: each arm 1,000 two-view steps of 16 pairs; evaluation of every bucket, 8 official tuples
 # per bucket and 10 trials per cell (970 episodes per arm), 2 workers. Every stage resumes where it stopped.
@@ -15,7 +15,7 @@ render:
 train:
   base: ../method.yaml
   reference: ../lift/reference.yaml   # recorded only: the reference is adopted from reference_init
-  reference_init: ../../runs/lift_reference/version_0/checkpoints/epoch=26-step=7000.ckpt
+  reference_init: ../../checkpoints/lift_reference.ckpt   # the shipped step-7,000 reference (checkpoints/lift_reference.json)
   control: ../arms/control.yaml
   method: null                  # the base alone: lambda 2
   reference_steps: 1000         # unused when reference_init is given

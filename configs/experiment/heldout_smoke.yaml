@@ -1,11 +1,10 @@
 # The held-out viewpoint experiment at smoke size: every stage of configs/experiment/heldout.yaml, each as small
 # as it can be while still producing a complete, well-formed report (CI: tests/test_experiment.py, a few minutes
 # on 2 CPU cores). Its numbers mean nothing; it checks the wiring.
-#   scvc experiment run configs/experiment/heldout_smoke.yaml --out runs/experiment_smoke \
-#       --official-tasks /path/to/LIBERO-plus/libero/libero/benchmark/task_classification.json
+#   scvc experiment run configs/experiment/heldout_smoke.yaml --out runs/experiment_smoke
 # Paths are relative to this file.
 seed: 0
-official_tasks: null            # LIBERO-Plus task_classification.json; --official-tasks overrides
+official_tasks: null            # null = the packaged copy of LIBERO-Plus's task_classification.json
 
 render:
   base: ../render.yaml

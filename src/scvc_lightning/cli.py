@@ -23,6 +23,7 @@ TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "protocol": ("scvc_lightning.commands.protocol", "carve spec, official buckets, leak guard"),
     "eval": ("scvc_lightning.commands.eval", "closed-loop bucketed evaluation of a checkpoint"),
     "compare": ("scvc_lightning.commands.compare", "paired task bootstrap of two evaluation runs"),
+    "export": ("scvc_lightning.commands.export", "a training checkpoint as an inference checkpoint + provenance"),
     "report": ("scvc_lightning.commands.report", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
     "verify": ("scvc_lightning.commands.verify", "runnable checks of the paper's claims"),
     "liberoplus": ("scvc_lightning.commands.liberoplus", "set up the LIBERO-Plus extra (config, assets link)"),

@@ -127,6 +127,16 @@ class NoiseSchedule:
         low, high = self.sampler_quantiles
         return self.quantile(low, num_frames=num_frames), self.quantile(high, num_frames=num_frames)
 
+    def quantile_grid(self, num: int, *, num_frames: int) -> tuple[float, ...]:
+        """``num`` noise levels at evenly spaced quantiles of the training draw over the sampler's range (its
+        ``sampler_quantiles``, ends included), rounded to 3 significant digits: where sampling works, weighted as
+        training saw it."""
+        if num < 2:
+            raise ValueError(f"quantile_grid needs num >= 2 levels, got {num}")
+        low, high = self.sampler_quantiles
+        levels = [low + (high - low) * i / (num - 1) for i in range(num)]
+        return tuple(float(f"{self.quantile(q, num_frames=num_frames):.3g}") for q in levels)
+
     def _check(self) -> None:
         low, high = self.sampler_quantiles
         if not 0.0 < low < high < 1.0:

@@ -254,6 +254,10 @@ def load_experiment(path: str | Path, official_tasks: str | None = None) -> Expe
     _need_int("compare.seed", compare["seed"], 0)
 
     tasks_path = official_tasks if official_tasks is not None else _resolve(root, data.get("official_tasks"))
+    if tasks_path is None:  # the packaged copy of the benchmark's task_classification.json
+        from scvc_lightning.protocol.tasks import packaged_classification
+
+        tasks_path = packaged_classification()
     if tasks_path is not None:
         tasks_path = Path(tasks_path).resolve()
         if not tasks_path.is_file():

@@ -45,6 +45,10 @@ KNOWN_WARNINGS: tuple[tuple[str, type[Warning], str], ...] = (
     (r"`isinstance\(treespec, LeafSpec\)` is deprecated", Warning,
      "Lightning 2.6's own pytree helper (lightning/pytorch/utilities/_pytree.py) calls an API torch 2.13 "
      "deprecates; nothing in this package or its configs uses it"),
+    (r"It is recommended to use `self.log\('(val/action_mae|guard/)", UserWarning,
+     "under DDP, the validation action metric and the guard are torchmetrics states reduced over every rank "
+     "(dist_reduce_fx='sum') before they are logged, so each rank logs the global value; a second sync_dist "
+     "reduction would add nothing"),
 )
 _TIP_PREFIX = "💡 Tip:"  # Lightning's advertisement of a cloud logger at every Trainer start; no network here
 
@@ -130,8 +134,9 @@ class SCVCLightningCLI(LightningCLI):
         return super()._instantiate_trainer(config, callbacks)
 
     def _say_where(self, what: str) -> None:
-        if self.trainer.is_global_zero and self.trainer.log_dir is not None:
-            print(f"{what} run directory: {self.trainer.log_dir}")
+        log_dir = self.trainer.log_dir  # a collective under DDP: every rank asks, rank 0 prints
+        if self.trainer.is_global_zero and log_dir is not None:
+            print(f"{what} run directory: {log_dir}")
 
     def after_fit(self) -> None:
         self._say_where("fit")

@@ -7,6 +7,7 @@ reduces the per-sample terms of Eq. (1). The constructor signature is the Lightn
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from typing import Any, Literal, Mapping
@@ -21,6 +22,7 @@ from torchmetrics import MeanMetric
 from scvc_lightning.metric_keys import ACTION_MAE_KEY, ACTION_MAE_PERTURBED_KEY, VS_MEAN_SUFFIX
 from scvc_lightning.metrics import guard_sums, pooled_ratio
 from scvc_lightning.blocks import SOURCES, BlockSpec, FrameRole
+from scvc_lightning.checkpoints import TRAINED_ON_KEY, TrainedOn, trained_on_of
 from scvc_lightning.consistency import SelectiveConsistency, check_invariant_targets
 from scvc_lightning.data import schema
 from scvc_lightning.denoisers.base import Conditioning
@@ -58,6 +60,20 @@ def _unsaved_arguments(**components: Any) -> list[str]:
     if not from_cli:
         unsaved += [name for name, value in components.items() if value is not None]
     return unsaved
+
+
+def run_record() -> dict[str, Any]:
+    """The command line and code version a fit ran with, kept in its checkpoints (``scvc export`` reports it)."""
+    import os
+    import sys
+
+    from scvc_lightning.runs import git_commit
+
+    commit = git_commit(os.getcwd()) or git_commit(os.path.dirname(os.path.abspath(__file__)))
+    program = os.path.basename(sys.argv[0]) if sys.argv else ""
+    program = "scvc" if program in ("cli.py", "__main__.py") else program  # python -m scvc_lightning.cli
+    return {"command": " ".join([program, *sys.argv[1:]]),
+            "commit": None if commit is None else str(commit), "cwd": os.getcwd()}
 
 
 def _default_optimizer(params):
@@ -113,6 +129,10 @@ class SCVCModule(L.LightningModule):
             the run used EMA) and normalisation statistics initialise this module, as the paper's arms start from one
             base checkpoint. The checkpoint's statistics are kept (the weights were trained in those units), with a
             warning when the training shards' own differ. Ignored when resuming with ``--ckpt_path``.
+        augmentation: photometric augmentation of the training images, drawn independently per sample and view
+            and applied alike to a view's current and future image (:class:`scvc_lightning.augment.
+            PhotometricAugmentation`, the authors' recipe); seeded by (noise_seed, step, rank); None (default)
+            trains on the rendered pixels. Validation, the guard and the policy see unaugmented images.
     """
 
     def __init__(
@@ -141,10 +161,12 @@ class SCVCModule(L.LightningModule):
         single_view: bool = False,
         use_stored_latents: bool = True,
         init_weights: str | None = None,
+        augmentation: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=_unsaved_arguments(denoiser=denoiser, codec=codec,
-                                                            noise_schedule=noise_schedule))
+                                                            noise_schedule=noise_schedule,
+                                                            augmentation=augmentation))
         if rollout_actions not in ("conditioning", "supervised"):
             raise ValueError(f"rollout_actions must be 'conditioning' or 'supervised', got {rollout_actions!r}")
         if not sigma_conditioning > 0:
@@ -192,9 +214,28 @@ class SCVCModule(L.LightningModule):
         self.single_view = single_view
         self.use_stored_latents = use_stored_latents
         self.action_metrics = nn.ModuleDict({name: MeanMetric() for name in ACTION_METRICS})
+        self.augmentation = augmentation
         self._init_weights_stats: dict | None = None
+        self.trained_on: TrainedOn | None = None  # what the weights were trained on (checkpoints.TrainedOn)
+        self._init_trained_on: TrainedOn | None = None
+        self._run_record: dict[str, Any] | None = None  # the command and commit of the fit (run_record)
         if init_weights is not None:
             self.load_initial_weights(init_weights)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> "SCVCModule":
+        """A copy of the network and its state that shares the trainer and the optimizer and scheduler factories.
+
+        Weight averaging copies the module (``AveragedModel(pl_module)``). LightningCLI's factories keep the CLI
+        that built them, and the CLI keeps the trainer, which under DDP's subprocess launcher holds the child
+        processes and their locks: copying them fails (``cannot pickle '_thread.lock' object``) at the start of
+        every multi-process ``scvc fit`` with EMA. An average needs weights, not a trainer or an optimizer."""
+        for shared in (self.optimizer_factory, self.scheduler_factory, self._trainer):
+            if shared is not None:
+                memo[id(shared)] = shared
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        new.__dict__.update(copy.deepcopy(self.__dict__, memo))
+        return new
 
     def load_initial_weights(self, path: str) -> None:
         """Copy weights, normalisation and shapes from a checkpoint of the same architecture (``weights_only``)."""
@@ -209,6 +250,7 @@ class SCVCModule(L.LightningModule):
             raise ValueError(f"init_weights {path}: the checkpoint does not match this architecture "
                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
         self.on_load_checkpoint(checkpoint)
+        self._init_trained_on = self.trained_on
         self._init_weights_stats = {"path": path}
 
     # ---- setup and checkpoint state -----------------------------------------------------------------------------
@@ -218,6 +260,12 @@ class SCVCModule(L.LightningModule):
             datamodule, "normalization_stats") else None
         if self.use_stored_latents and datamodule is not None and hasattr(datamodule, "stored_latents"):
             self._check_stored_latents(datamodule.stored_latents())
+        if stage == "fit" and self._run_record is None:
+            self._run_record = run_record()
+        if stage == "fit" and datamodule is not None and hasattr(datamodule, "training_summary"):
+            summary = datamodule.training_summary([f.name for f in self.block_spec.frames])
+            if summary is not None:
+                self.trained_on = summary.merged(self._init_trained_on)
         if self.normalizer is None:
             if stats is not None:
                 self.set_normalization(stats)
@@ -256,6 +304,8 @@ class SCVCModule(L.LightningModule):
             "sampler": {"sigma_min": self.sample_sigma_min, "sigma_max": self.sample_sigma_max,
                         "sigma_conditioning": self.sigma_conditioning, "num_steps": self.num_sample_steps,
                         "kind": self.sampler},
+            TRAINED_ON_KEY: None if self.trained_on is None else self.trained_on.to_dict(),
+            "run": self._run_record,
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -271,6 +321,10 @@ class SCVCModule(L.LightningModule):
             self.frame_shape = tuple(state["frame_shape"])
         if state.get("vector_shapes"):
             self.vector_shapes = {k: tuple(v) for k, v in state["vector_shapes"].items()}
+        if state.get(TRAINED_ON_KEY) is not None:
+            self.trained_on = trained_on_of(checkpoint)
+        if state.get("run") is not None and self._run_record is None:
+            self._run_record = dict(state["run"])
         sampler = state.get("sampler")
         if sampler is not None:  # the range the network was trained for, however the module was built
             self.sample_sigma_min, self.sample_sigma_max = float(sampler["sigma_min"]), float(sampler["sigma_max"])
@@ -422,8 +476,22 @@ class SCVCModule(L.LightningModule):
             return None
         return int(total)
 
+    def augmented(self, batch: Mapping[str, Any], index: int) -> Mapping[str, Any]:
+        """The batch with its scene images through ``augmentation`` (a copy; the wrist camera is left as it is)."""
+        if self.augmentation is None:
+            return batch
+        if self.use_stored_latents and schema.LATENT_KEYS[schema.IMAGE_CURRENT] in batch:
+            raise ValueError("model.augmentation changes pixels, but these shards store image latents that would be "
+                             "used instead; set model.use_stored_latents: false (or train without augmentation)")
+        rank = self.global_rank if self._trainer is not None else 0
+        current, future = self.augmentation(batch[schema.IMAGE_CURRENT], batch[schema.IMAGE_FUTURE],
+                                            seed=derive_seed(self.noise_seed, "augment", int(index), rank))
+        return {**batch, schema.IMAGE_CURRENT: current, schema.IMAGE_FUTURE: future}
+
     def _shared_step(self, batch: Mapping[str, Any], stage: str, index: int) -> torch.Tensor:
         stream = {"train": 0, "val": 1, "test": 2}[stage]
+        if stage == "train":
+            batch = self.augmented(batch, index)
         generator, perm_generator = self._generators(stream, index)
         out = self.pair_forward(batch, generator=generator, total_steps=self._total_steps(),
                                 perm_generator=perm_generator)

@@ -172,10 +172,115 @@ def paired_task_bootstrap(
     )
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# The paired hierarchical bootstrap of a seeds x cells x trials experiment
+
+
+@dataclass(frozen=True)
+class HierarchicalResult:
+    """Outcome of :func:`hierarchical_bootstrap`, in the units of its inputs (pass success as 0/1 times 100 for
+    percentage points). ``levels`` names what was resampled."""
+
+    delta: float
+    low: float
+    high: float
+    confidence: float
+    standard_error: float
+    num_seeds: int
+    num_cells: tuple[int, ...]
+    num_trials: int
+    shared_trials: bool
+    levels: tuple[str, ...]
+    num_resamples: int
+    seed: int
+
+    @property
+    def excludes_zero(self) -> bool:
+        return self.low > 0.0 or self.high < 0.0
+
+
+LEVELS = ("seeds", "cells", "trials")
+
+
+def _counts(rng: np.random.Generator, num_resamples: int, n: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+    """Resampling counts: (R, *shape, n) multinomial(n, uniform) draws (how often each index was drawn)."""
+    return rng.multinomial(n, np.full(n, 1.0 / n), size=(num_resamples, *shape)).astype(np.float64)
+
+
+def hierarchical_bootstrap(differences, weights=None, *, shared_trials: bool, num_resamples: int = 10_000,
+                           seed: int = 0, confidence: float = 0.95, levels: tuple[str, ...] = LEVELS,
+                           seed_correction: bool = True) -> HierarchicalResult:
+    """Paired hierarchical bootstrap of ``sum_b w_b mean(D_b)`` for a crossed seeds x cells x trials design.
+
+    ``differences``: one array per bucket b, (S, C_b, K): method minus control outcome of trial k of cell c for
+    training seed s. The arms are paired by seed (seed s of both arms shares data order, noise and initialisation),
+    by cell and by initial state. ``weights`` (one per bucket, default 1) form the contrast, e.g. (1, -1) for
+    extrapolation minus in-distribution. Each resample draws, with replacement:
+
+    * ``seeds``: S of the S training seeds, the same draw for every bucket (a seed is one training run of each arm);
+    * ``cells``: C_b of each bucket's cells, independently per bucket;
+    * ``trials``: K of the K trials, once for every cell when ``shared_trials`` (trial k starts from the same
+      initial state in every cell: the default robosuite evaluation and LIBERO-Plus camera tasks of one base task),
+      else independently per cell (initial states per cell). Either way this carries the binomial trial noise.
+
+    Leaving a level out of ``levels`` holds it fixed. The statistic of a resample is the weighted sum of each
+    bucket's mean over its resampled (seed, cell, trial) triples, computed from resampling counts in one einsum.
+    ``seed_correction`` inflates the seed level's spread by sqrt(S / (S - 1)): the plug-in variance of S values is
+    (S - 1) / S of the unbiased one, which matters at S = 3 (the coverage check in tests/test_stats.py). The
+    interval is the percentile interval of the resampled statistics around the observed one.
+    """
+    confidence = _check_confidence(confidence)
+    arrays = [np.asarray(d, dtype=np.float64) for d in differences]
+    if not arrays or any(a.ndim != 3 for a in arrays):
+        raise ValueError("differences must be one or more (seeds, cells, trials) arrays")
+    num_seeds, num_trials = arrays[0].shape[0], arrays[0].shape[2]
+    if any(a.shape[0] != num_seeds or a.shape[2] != num_trials for a in arrays):
+        raise ValueError(f"every bucket needs the same seeds and trials, got shapes {[a.shape for a in arrays]}")
+    if any(a.shape[1] < 1 for a in arrays) or not np.all([np.isfinite(a).all() for a in arrays]):
+        raise ValueError("every bucket needs at least one cell, and every outcome must be finite")
+    weights = np.ones(len(arrays)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if weights.shape != (len(arrays),):
+        raise ValueError(f"weights must have one entry per bucket ({len(arrays)}), got {weights.shape}")
+    unknown = set(levels) - set(LEVELS)
+    if unknown:
+        raise ValueError(f"levels must be drawn from {LEVELS}, got {sorted(unknown)}")
+    rng = np.random.default_rng(seed)
+    observed = float(sum(w * a.mean() for w, a in zip(weights, arrays)))
+    if "seeds" in levels:
+        seed_w = _counts(rng, num_resamples, num_seeds) / num_seeds  # (R, S)
+        if seed_correction and num_seeds > 1:  # deviations from uniform weights, inflated
+            seed_w = 1.0 / num_seeds + (seed_w - 1.0 / num_seeds) * np.sqrt(num_seeds / (num_seeds - 1))
+    else:
+        seed_w = np.full((num_resamples, num_seeds), 1.0 / num_seeds)
+    shared_w = (_counts(rng, num_resamples, num_trials) / num_trials if "trials" in levels
+                else np.full((num_resamples, num_trials), 1.0 / num_trials))
+    stats = np.zeros(num_resamples)
+    for w, a in zip(weights, arrays):
+        num_cells = a.shape[1]
+        cell_w = (_counts(rng, num_resamples, num_cells) / num_cells if "cells" in levels
+                  else np.full((num_resamples, num_cells), 1.0 / num_cells))
+        if shared_trials:
+            stats += w * np.einsum("rs,rc,rk,sck->r", seed_w, cell_w, shared_w, a, optimize=True)
+        else:
+            trial_w = (_counts(rng, num_resamples, num_trials, (num_cells,)) / num_trials if "trials" in levels
+                       else np.full((num_resamples, num_cells, num_trials), 1.0 / num_trials))
+            stats += w * np.einsum("rs,rc,rck,sck->r", seed_w, cell_w, trial_w, a, optimize=True)
+    alpha = 1.0 - confidence
+    low, high = np.quantile(stats, [alpha / 2.0, 1.0 - alpha / 2.0])
+    return HierarchicalResult(delta=observed, low=float(low), high=float(high), confidence=confidence,
+                              standard_error=float(stats.std()), num_seeds=num_seeds,
+                              num_cells=tuple(a.shape[1] for a in arrays), num_trials=num_trials,
+                              shared_trials=bool(shared_trials), levels=tuple(levels),
+                              num_resamples=int(num_resamples), seed=int(seed))
+
+
 __all__ = [
     "BootstrapResult",
+    "HierarchicalResult",
+    "LEVELS",
     "MAX_CHUNK_ELEMENTS",
     "bootstrap_mean_deltas",
+    "hierarchical_bootstrap",
     "normal_quantile",
     "paired_task_bootstrap",
     "wilson_interval",

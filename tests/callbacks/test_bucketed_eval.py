@@ -59,8 +59,8 @@ def test_construction_plans_the_paired_cells_and_checks_them():
     callback = BucketedEval(buckets=["nominal", "c2_azimuth/extrap"], official_tasks=str(TASK_JSON), trials=2)
     assert [c.bucket for c in callback.cells] == ["nominal"] * 2 + ["c2_azimuth/extrap"] * 2
     assert [c.seed for c in callback.cells] == [episode_seed(0, "Lift", t) for t in (0, 1)] * 2
-    with pytest.raises(EvalPlanError, match="need the official LIBERO-Plus camera tasks"):
-        BucketedEval(buckets=["c2_azimuth/extrap"])
+    with pytest.raises(EvalPlanError, match="does not exist"):
+        BucketedEval(buckets=["c2_azimuth/extrap"], official_tasks="missing.json")
     with pytest.raises(ValueError, match="max_steps needs a positive limit"):
         BucketedEval(tasks=["Lift", "Stack"], max_steps={"Lift": 10})
 

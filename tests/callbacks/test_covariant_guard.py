@@ -114,3 +114,38 @@ def test_bad_arguments_are_named():
         CovariantGuard(every_n_validations=0)
     with pytest.raises(ValueError, match="max_batches"):
         CovariantGuard(max_batches=0)
+
+
+def test_the_default_grid_follows_the_training_schedule_and_the_run_says_so(heldout, tmp_path):
+    """No sigmas given: 8 levels at evenly spaced quantiles of the module's schedule over the sampler's range, kept in
+    the callback state and written to guard_grid.json, which the dashboard names."""
+    import json
+
+    import lightning as L
+    from lightning.pytorch.loggers import CSVLogger
+
+    from scvc_lightning.edm import HybridSchedule
+    from scvc_lightning.report.guard_dashboard import read_guard_run
+
+    module = module_for(heldout, Scaled(0.4), lambda_cv=2.0)
+    schedule = module.noise_schedule
+    assert isinstance(schedule, HybridSchedule)
+    expected = tuple(float(f"{schedule.quantile(q, num_frames=7):.3g}")
+                     for q in [0.05 + (0.999 - 0.05) * i / 7 for i in range(8)])
+    low, high = module.sample_sigma_min, module.sample_sigma_max
+    assert expected[0] == pytest.approx(low, rel=1e-2) and expected[-1] == pytest.approx(high, rel=1e-2)
+    guard = CovariantGuard()
+    trainer = L.Trainer(max_steps=1, val_check_interval=1, limit_val_batches=1, logger=CSVLogger(tmp_path, "run"),
+                        callbacks=[guard], enable_checkpointing=False, enable_progress_bar=False,
+                        num_sanity_val_steps=0)
+    trainer.fit(module, PairDataModule(shards=heldout.shards, batch_size=4, num_workers=0))
+    assert guard.sigmas == expected and guard.state_dict()["sigmas"] == list(expected)
+    log_dir = tmp_path / "run" / "version_0"
+    record = json.loads((log_dir / "guard_grid.json").read_text())
+    assert record["sigmas"] == list(expected) and "training schedule" in record["source"]
+    run = read_guard_run(log_dir)
+    assert sorted(float(s) for s in run.per_sigma) == sorted(expected)
+    assert run.grid.startswith(f"sigma grid {expected[0]:g} ... {expected[-1]:g} (8 levels)")
+    restored = CovariantGuard()
+    restored.load_state_dict(guard.state_dict())
+    assert restored.sigmas == expected

@@ -337,3 +337,46 @@ def test_persistent_workers_stop_cleanly_when_a_reference_cycle_is_collected(mak
     gc.collect()
     assert time.monotonic() - start < 5.0
     assert not any(w.is_alive() for w in workers)
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_a_rollout_share_puts_that_many_rollout_rows_in_every_batch_and_resumes_exactly(num_workers) -> None:
+    """The shipped shards hold 600 demo pairs and 100 rollout rows (14%); rollout_fraction 0.5 of batches of 8 gives
+    4 of each in every batch, the rollout rows cycling, and a resumed loader continues with the same batches."""
+    def loader():
+        module = PairDataModule(str(REPO / "shards"), batch_size=8, num_workers=num_workers, shuffle_buffer=16,
+                                seed=3, rollout_fraction=0.5)
+        return module, module.train_dataloader()
+
+    module, full_loader = loader()
+    rollout_keys = module.rollout_keys()
+    assert len(rollout_keys) == 100
+    full = list(full_loader)
+    assert len(full) == 700 // 8
+    for batch in full:
+        is_rollout = [k in rollout_keys for k in batch[schema.KEY]]
+        assert sum(is_rollout) == 4 and batch[schema.IS_PAIR].tolist() == [not r for r in is_rollout]
+    seen = [k for b in full for k in b[schema.KEY] if k in rollout_keys]
+    assert len(set(seen)) == 100 and len(seen) > 100  # every rollout row, and again: they cycle
+    _, first = loader()
+    it = iter(first)
+    for _ in range(5):
+        next(it)
+    _, second = loader()
+    second.load_state_dict(first.state_dict())
+    assert [b[schema.KEY] for b in second] == [b[schema.KEY] for b in full[5:]]
+
+
+def test_a_rollout_share_needs_rollout_rows_and_a_fraction_that_leaves_both(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="leaves at least one row of each kind"):
+        PairDataModule(str(REPO / "shards"), batch_size=4, rollout_fraction=0.9)
+    import shutil
+
+    shards = tmp_path / "shards"
+    shutil.copytree(REPO / "shards", shards)
+    (shards / "manifest.jsonl").unlink()
+    with pytest.raises(ShardError, match="needs the shards' manifest"):
+        PairDataModule(str(shards), batch_size=8, num_workers=0, rollout_fraction=0.5).train_dataloader()

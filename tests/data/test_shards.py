@@ -170,3 +170,33 @@ def test_verify_full_counts_samples_against_the_index(tmp_path: Path) -> None:
     report = verify_shards(tmp_path, level="full")
     assert any("read 3 samples, index says 4; lost ['s001']" in p for p in report.problems)
     assert tarfile.is_tarfile(tmp_path / "a.tar")
+
+
+def test_long_sample_names_round_trip_and_short_ones_keep_their_bytes(tmp_path: Path) -> None:
+    """A LIBERO-length key (over ustar's 100 characters) is stored with a pax header and reads back through the
+    package's reader and webdataset's; a shard of short names is byte for byte what ustar writes."""
+    import io
+
+    import webdataset as wds
+
+    long_key = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate-demo-e00000-t0000"
+    assert len(long_key + ".nominal_current.png") > 100
+    samples = [make_sample(long_key, np.random.default_rng(0))]
+    path = tmp_path / "long-0000.tar"
+    write_shard_atomic(path, samples, "train")
+    assert [s["__key__"] for s in iter_raw_samples(path)] == [long_key]
+    read = list(wds.WebDataset(str(path), shardshuffle=False))
+    assert [s["__key__"] for s in read] == [long_key]
+    assert read[0]["actions.npy"] == samples[0]["actions.npy"]
+    # short names: the same bytes as a ustar writer (the format of every shard written before pax)
+    short = _samples(3)
+    write_shard_atomic(tmp_path / "short.tar", short, "train")
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+        for sample in short:
+            for member in sorted(k for k in sample if not k.startswith("__")):
+                info = tarfile.TarInfo(f"{sample['__key__']}.{member}")
+                info.size, info.mtime, info.mode = len(sample[member]), 0, 0o644
+                info.uname = info.gname = "scvc"
+                tar.addfile(info, io.BytesIO(sample[member]))
+    assert (tmp_path / "short.tar").read_bytes() == buf.getvalue()

@@ -76,6 +76,15 @@ def test_tuple_selection_seeds_and_video_choice():
     assert episode_seed(8, "Lift", 0) != episode_seed(7, "Lift", 0)
     assert video_cells(cells, 3) == {("Lift_view_0_0_100_0_0", 0), ("Lift_view_63_0_100_0_0", 0),
                                      ("Stack_view_0_0_100_0_0", 0)}
+    # initial states per cell: every (task, camera, trial) its own seed, the shared plan's cells otherwise unchanged
+    per_cell = plan_cells(["Lift", "Stack"], cameras, 3, base_seed=7, init_states="per_cell")
+    assert [(c.key, c.bucket) for c in per_cell] == [(c.key, c.bucket) for c in cells]
+    assert len({c.seed for c in per_cell}) == len(per_cell)
+    assert all(c.seed == episode_seed(7, c.env_task, c.trial, c.camera) for c in per_cell)
+    assert plan_cells(["Lift"], cameras, 3, base_seed=7, init_states="per_cell") == [
+        c for c in per_cell if c.env_task == "Lift"]  # a function of the cell: the same in both arms
+    with pytest.raises(EvalPlanError, match="init_states must be one of"):
+        plan_cells(["Lift"], cameras, 1, base_seed=0, init_states="random")
 
 
 def test_official_buckets_come_from_the_task_file():
@@ -86,8 +95,8 @@ def test_official_buckets_come_from_the_task_file():
     assert interp and all(20 < abs(a) < 30 for a in interp)
     assert extrap and all(62 < abs(a) <= 75 for a in extrap)
     assert all(c.elevation == 0 and c.scale == 100 for c in cams["c2_azimuth/extrap"])
-    with pytest.raises(EvalPlanError, match="need the official LIBERO-Plus camera tasks"):
-        bucket_cameras(["c2_azimuth/extrap"], 1, None)
+    # no file given: the packaged copy of the benchmark's task_classification.json, the same tuples
+    assert bucket_cameras(["c2_azimuth/extrap"], None, None) == {"c2_azimuth/extrap": cams["c2_azimuth/extrap"]}
     with pytest.raises(EvalPlanError, match="does not exist"):
         bucket_cameras(["c2_azimuth/extrap"], 1, TASK_JSON.parent / "missing.json")
     with pytest.raises(EvalPlanError, match=r"unknown bucket\(s\) \['c9_zoom/extrap'\]"):
@@ -108,9 +117,10 @@ def test_shipped_config_parses_and_bad_values_are_named(tmp_path):
 def test_missing_task_file_fails_with_a_clear_message(tmp_path, capsys):
     ckpt = tmp_path / "fake.ckpt"
     ckpt.write_bytes(b"not used")
-    rc = main(["eval", "--config", str(CONFIG), "--ckpt", str(ckpt), "--out", str(tmp_path / "out")])
+    rc = main(["eval", "--config", str(CONFIG), "--ckpt", str(ckpt), "--out", str(tmp_path / "out"),
+               "--official-tasks", str(tmp_path / "missing.json")])
     assert rc == 2
-    assert "need the official LIBERO-Plus camera tasks" in capsys.readouterr().err
+    assert "missing.json' does not exist" in capsys.readouterr().err
     rc = main(["eval", "--config", str(CONFIG), "--ckpt", str(tmp_path / "none.ckpt"), "--out", str(tmp_path)])
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 

@@ -116,5 +116,14 @@ def test_missing_task_file_is_exit_2(tmp_path, capsys):
 
 def test_bad_arguments_exit_through_argparse():
     with pytest.raises(SystemExit) as err:
-        main(["buckets"])
+        main(["buckets", "--tasks"])  # the option without its path
     assert err.value.code == 2
+    with pytest.raises(SystemExit) as err:
+        main(["sample", "--num", "many"])
+    assert err.value.code == 2
+
+
+def test_buckets_default_to_the_packaged_official_tasks(capsys):
+    assert main(["buckets", "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)
+    assert counts["total"] == 1599 and len(counts["buckets"]) == 12 and counts["unknown"] == []

@@ -17,10 +17,11 @@ from scvc_lightning.commands.report import main as report_main
 
 def test_runs_are_found_under_a_parent_and_each_listed_once(tiny_runs):
     runs = G.load_guard_runs([tiny_runs["root"]])
-    # two arms, each written by CSVLogger (version_0) and TensorBoardLogger (version_1): one entry per arm
+    # two arms, each written by CSVLogger and TensorBoardLogger into one version_0: one entry per arm
     assert sorted(r.label for r in runs) == ["selective/version_0", "wrong/version_0"]
     for run in runs:
-        assert run.source == "csv" and [p.name for p in run.also_logged_in] == ["version_1"]
+        assert run.source == "csv" and not (run.log_dir.parent / "version_1").exists()
+        assert list(run.log_dir.glob(G.EVENTS_GLOB))
         assert run.steps.tolist() == [0, 1]  # one guard evaluation after each of the two steps
         assert np.all((run.values > 0) & (run.values < 10))
         assert sorted(run.per_sigma) == ["0.5", "2"]
@@ -35,12 +36,13 @@ def test_reference_level_is_one_over_one_plus_four_lambda(tiny_runs):
 
 
 def test_tensorboard_log_holds_the_same_guard_as_the_csv_log(tiny_runs):
-    csv_run = G.read_guard_run(tiny_runs["selective"]["dir"] / "version_0")
-    tb_run = G.read_guard_run(tiny_runs["selective"]["dir"] / "version_1")
-    assert tb_run.source == "tensorboard"
-    np.testing.assert_array_equal(tb_run.steps, csv_run.steps)
-    np.testing.assert_allclose(tb_run.values, csv_run.values, rtol=1e-6)
-    assert tb_run.reference == pytest.approx(1 / 9, rel=1e-6)
+    log_dir = tiny_runs["selective"]["dir"] / "version_0"  # both loggers write this one folder
+    csv_run = G.read_guard_run(log_dir)
+    scalars = G.read_tensorboard_scalars(log_dir)
+    steps, values = G._series(scalars[G.GUARD_KEY])
+    np.testing.assert_array_equal(steps, csv_run.steps)
+    np.testing.assert_allclose(values, csv_run.values, rtol=1e-6)
+    assert G._series(scalars[G.REFERENCE_KEY])[1][-1] == pytest.approx(1 / 9, rel=1e-6)
 
 
 def test_figure_draws_each_runs_reference_line(tiny_runs):

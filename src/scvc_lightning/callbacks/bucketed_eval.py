@@ -54,7 +54,7 @@ class BucketedEval(Callback):
         every_n_steps: evaluate when ``trainer.global_step`` is a positive multiple of this.
         tasks: robosuite tasks (``scvc_lightning.sim.env.TASKS``).
         buckets: ``nominal`` and/or carve-spec bucket names.
-        official_tasks: LIBERO-Plus ``task_classification.json``; required for every bucket but ``nominal``.
+        official_tasks: LIBERO-Plus ``task_classification.json``; None = the packaged copy of the benchmark's.
         carve: carve spec YAML; None = the packaged default.
         tuples_per_bucket: official camera tuples per bucket, spread over its range (None = all).
         trials: episodes per (task, camera) cell. Default 2 keeps an in-training check to seconds per cell;

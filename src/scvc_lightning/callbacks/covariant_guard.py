@@ -8,6 +8,12 @@ pair shared by both views and by every checkpoint, it measures
     guard/invariant_disagreement/<f>   RMS cross-view disagreement of each invariant frame
     guard/reference                    1 / (1 + 4 lambda), the level wrong-coordinate consistency drives it toward
 
+The grid, by default, follows the model's training noise schedule: ``num_sigmas`` levels at evenly spaced quantiles
+of the schedule over the sampler's range (:meth:`~scvc_lightning.edm.NoiseSchedule.quantile_grid`; about 1.8 to
+220 under Cosmos Policy's hybrid schedule with the sqrt(T) scaling), so the guard looks where sampling works. A
+fixed ``sigmas`` list replaces it. The grid is frozen at the first evaluation (kept in the callback state) and
+written to ``guard_grid.json`` in the run directory, which ``scvc report guard`` names in its figure.
+
 Pairs whose true view difference is below a floor are excluded; the floor is frozen at the ``floor_quantile`` of
 the first evaluation and stored in the callback state, so every later evaluation (and a resumed run) uses the
 same pairs. Near 1 the future scene stays view-specific; the selective method and the control should stay there,
@@ -37,7 +43,9 @@ class CovariantGuard(Callback):
     """Held-out covariant guard (module docstring).
 
     Args:
-        sigmas: the fixed sigma grid (method-notes: 0.02 ... 5).
+        sigmas: a fixed sigma grid; None (default) takes ``num_sigmas`` quantiles of the model's training schedule
+            over its sampler range (module docstring).
+        num_sigmas: levels of the schedule-following grid.
         every_n_validations: evaluate at every n-th validation loop end (1: each time ``val_check_interval`` fires).
         max_batches: cap on held-out batches per evaluation (None: all held-out pairs).
         floor_quantile: the floor on per-pair true view difference, as a quantile of the first evaluation.
@@ -45,15 +53,19 @@ class CovariantGuard(Callback):
         run_on_sanity_check: also evaluate during Lightning's sanity check (the untrained model; freezes the floor).
     """
 
-    def __init__(self, sigmas: Sequence[float] = DEFAULT_SIGMAS, every_n_validations: int = 1,
+    def __init__(self, sigmas: Sequence[float] | None = None, every_n_validations: int = 1,
                  max_batches: int | None = None, floor_quantile: float = 0.05, seed: int = 1234,
-                 run_on_sanity_check: bool = False) -> None:
+                 run_on_sanity_check: bool = False, num_sigmas: int = 8) -> None:
         super().__init__()
+        if num_sigmas < 2:
+            raise ValueError(f"num_sigmas must be >= 2, got {num_sigmas}")
         if every_n_validations < 1:
             raise ValueError(f"every_n_validations must be >= 1, got {every_n_validations}")
         if max_batches is not None and max_batches < 1:
             raise ValueError(f"max_batches must be >= 1 or None, got {max_batches}")
-        self.sigmas = tuple(float(s) for s in sigmas)
+        self.sigmas: tuple[float, ...] | None = None if sigmas is None else tuple(float(s) for s in sigmas)
+        self.grid_source = "fixed (CovariantGuard.sigmas)" if sigmas is not None else None
+        self.num_sigmas = num_sigmas
         self.every_n_validations = every_n_validations
         self.max_batches = max_batches
         self.floor_quantile = floor_quantile
@@ -66,12 +78,40 @@ class CovariantGuard(Callback):
     # ---- checkpoint state ---------------------------------------------------------------------------------------
     @override
     def state_dict(self) -> dict[str, Any]:
-        return {"floor": self.floor, "num_validations": self.num_validations}
+        return {"floor": self.floor, "num_validations": self.num_validations,
+                "sigmas": None if self.sigmas is None else list(self.sigmas), "grid_source": self.grid_source}
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.floor = state_dict.get("floor")
         self.num_validations = int(state_dict.get("num_validations", 0))
+        if state_dict.get("sigmas") is not None:
+            self.sigmas = tuple(float(s) for s in state_dict["sigmas"])
+            self.grid_source = state_dict.get("grid_source")
+
+    def grid(self, pl_module: L.LightningModule) -> tuple[float, ...]:
+        """The sigma grid: the configured one, or the schedule's quantiles (frozen at first use)."""
+        if self.sigmas is None:
+            schedule = getattr(pl_module, "noise_schedule", None)
+            spec = getattr(pl_module, "block_spec", None)
+            if schedule is None or spec is None:
+                self.sigmas, self.grid_source = tuple(DEFAULT_SIGMAS), "fixed default (the module has no schedule)"
+            else:
+                self.sigmas = schedule.quantile_grid(self.num_sigmas, num_frames=spec.num_frames)
+                low, high = schedule.sampler_quantiles
+                self.grid_source = (f"quantiles {low:g} to {high:g} of the training schedule "
+                                    f"({type(schedule).__name__}), the sampler's range")
+        return self.sigmas
+
+    def _write_grid(self, trainer: L.Trainer) -> None:
+        import json
+        from pathlib import Path
+
+        log_dir = trainer.log_dir
+        if trainer.is_global_zero and log_dir is not None:
+            path = Path(log_dir) / "guard_grid.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"sigmas": list(self.sigmas), "source": self.grid_source}, indent=1) + "\n")
 
     # ---- hooks ----------------------------------------------------------------------------------------------------
     @override
@@ -98,6 +138,10 @@ class CovariantGuard(Callback):
         if isinstance(loader, list) and not loader:
             raise RuntimeError("CovariantGuard: the data has no held-out shards; render held-out episodes "
                                "(configs/render.yaml, episodes.num_heldout) or remove the callback")
+        fresh = self.sigmas is None
+        self.grid(pl_module)
+        if fresh or self.num_validations <= 1:
+            self._write_grid(trainer)
         with averaged_weights(trainer, pl_module, self):
             values = self.evaluate(pl_module, loader)
         values[REFERENCE_KEY] = self.reference_level(pl_module)
@@ -134,7 +178,8 @@ class CovariantGuard(Callback):
 
     def _measure(self, pl_module: L.LightningModule, loader) -> tuple[CovariantGuardRatio, InvariantDisagreement]:
         spec = pl_module.block_spec
-        guard = CovariantGuardRatio(self.sigmas, spec, floor=self.floor).to(pl_module.device)
+        sigmas = self.grid(pl_module)
+        guard = CovariantGuardRatio(sigmas, spec, floor=self.floor).to(pl_module.device)
         disagreement = InvariantDisagreement(spec).to(pl_module.device)
         gen = torch.Generator(device=pl_module.device)
         for batch_idx, batch in enumerate(loader):
@@ -143,7 +188,7 @@ class CovariantGuard(Callback):
             batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
             num_rows = batch["is_pair"].shape[0]
             shape = (num_rows, spec.num_frames, *pl_module.assembler(batch).frame_shape)
-            for sigma_idx, sigma in enumerate(self.sigmas):
+            for sigma_idx, sigma in enumerate(sigmas):
                 # the same noise for the same held-out pair, sigma and seed: shared by both views, every checkpoint
                 gen.manual_seed(derive_seed(self.seed, batch_idx, sigma_idx))
                 noise = torch.randn(shape, generator=gen, device=pl_module.device)

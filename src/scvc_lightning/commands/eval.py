@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env-step", choices=ENV_STEPS,
                         help="lean (default): robosuite's step without its bookkeeping, the same state bit for bit; "
                              "robosuite: robosuite's own env.step")
+    parser.add_argument("--allow-mismatch", action="store_true",
+                        help="run a checkpoint trained on other scenes or at another image size anyway (warned "
+                             "about and recorded; refused without this flag)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
     benchmark.add_argument("--suites", nargs="+", help="override suites")
@@ -56,7 +59,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
               "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos, "env_step": args.env_step}
+              "fill": args.fill, "videos": args.videos, "env_step": args.env_step,
+              "allow_mismatch": True if args.allow_mismatch else None}
     data.update({k: v for k, v in simple.items() if v is not None})
     if args.mask is not None:
         data["mask"] = None if args.mask == "none" else args.mask
@@ -72,7 +76,7 @@ def liberoplus_config_from_args(args: argparse.Namespace) -> LiberoEvalConfig:
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
               "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step,
-              "batch_size": args.batch_size}
+              "batch_size": args.batch_size, "allow_mismatch": True if args.allow_mismatch else None}
     data.update({k: v for k, v in simple.items() if v is not None})
     if data.get("buckets") == [liberoplus.ALL_BUCKETS]:
         data["buckets"] = liberoplus.ALL_BUCKETS

@@ -1,8 +1,8 @@
 """``scvc protocol``: official buckets, the leak guard, the official marginal and a camera-sampling report.
 
-    scvc protocol buckets --tasks PATH [--carve YAML] [--json] [--csv OUT] [--allow-unknown]
+    scvc protocol buckets [--tasks PATH] [--carve YAML] [--json] [--csv OUT] [--allow-unknown]
     scvc protocol check MANIFEST_OR_SHARDS [--carve YAML] [--json]
-    scvc protocol fit-marginal --tasks PATH --out YAML [--carve YAML]
+    scvc protocol fit-marginal [--tasks PATH] --out YAML [--carve YAML]
     scvc protocol sample --num N --seed S [--official PATH] [--heldout] [--jitter J] [--carve YAML]
 
 Exit codes: 0 success; 1 the check failed (a leak, or tasks that parse into no bucket without
@@ -24,7 +24,7 @@ from scvc_lightning.protocol.carve import CarveError, CarveSpec
 from scvc_lightning.protocol.leak import ManifestError, read_rows, scan_rows
 from scvc_lightning.protocol.marginal import MarginalError, describe_source, fit_marginal
 from scvc_lightning.protocol.sampler import coverage_report, sample_heldout_cameras, sample_training_cameras
-from scvc_lightning.protocol.tasks import TaskListError, load_official_tasks
+from scvc_lightning.protocol.tasks import TaskListError, load_official_tasks, packaged_classification
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -38,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="carve spec YAML (default: the packaged paper carve = configs/protocol/carve.yaml)")
 
     p = sub.add_parser("buckets", help="bucket the official camera tasks")
-    p.add_argument("--tasks", type=Path, required=True,
-                   help="LIBERO-Plus task_classification.json, or a text file with one task name per line")
+    p.add_argument("--tasks", type=Path, default=None,
+                   help="LIBERO-Plus task_classification.json, or a text file with one task name per line "
+                        "(default: the packaged copy of the benchmark's, protocol/data/README.md)")
     carve_arg(p)
     p.add_argument("--json", action="store_true", help='print {"buckets": {name: count}, "total": n, "unknown": [...]}')
     p.add_argument("--csv", type=Path, default=None, help="write one row per task with its parameters and bucket")
@@ -52,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
 
     p = sub.add_parser("fit-marginal", help="fit the official camera marginal and save it as YAML")
-    p.add_argument("--tasks", type=Path, required=True, help="LIBERO-Plus task_classification.json or a name list")
+    p.add_argument("--tasks", type=Path, default=None,
+                   help="LIBERO-Plus task_classification.json or a name list (default: the packaged copy)")
     p.add_argument("--out", type=Path, required=True, help="output YAML (the shipped one: "
                    "src/scvc_lightning/protocol/official_marginal.yaml)")
     carve_arg(p)
@@ -79,8 +81,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
 
 
+def _task_file(args: argparse.Namespace) -> Path:
+    return args.tasks if args.tasks is not None else packaged_classification()
+
+
 def _buckets(args: argparse.Namespace, carve: CarveSpec) -> int:
-    official = load_official_tasks(args.tasks)
+    official = load_official_tasks(_task_file(args))
     assignment = assign_buckets(carve, official.tasks)
     problems = [(u.name, f"unparseable ({u.source}): {u.reason}") for u in official.unparsed]
     problems += [(u.task.name, u.reason) for u in assignment.unknown]
@@ -150,13 +156,13 @@ def _check(args: argparse.Namespace, carve: CarveSpec) -> int:
 
 
 def _fit_marginal(args: argparse.Namespace, carve: CarveSpec) -> int:
-    official = load_official_tasks(args.tasks)
+    official = load_official_tasks(_task_file(args))
     if official.unparsed:
         for u in official.unparsed:
             print(f"  {u.source}: {u.reason}", file=sys.stderr)
         print(f"{len(official.unparsed)} camera task name(s) do not parse; not fitting", file=sys.stderr)
         return EXIT_FAILED
-    marginal = fit_marginal(carve, official.tasks, source=describe_source(args.tasks))
+    marginal = fit_marginal(carve, official.tasks, source=describe_source(_task_file(args)))
     marginal.save(args.out)
     families = ", ".join(f"{f.name} {f.num_tasks}" for f in marginal.families)
     print(f"wrote {args.out}: {marginal.num_tasks} tasks ({families})")

@@ -311,11 +311,16 @@ class PairTrainStream(_EpochState, IterableDataset):
         resample: draw shards with replacement per worker instead of a disjoint split over ranks and workers.
         on_corrupt: "strict" or "skip" (module doc).
         include_wrist: add the wrist-camera batch keys.
+        rollout_keys, num_rollout_rows: with ``num_rollout_rows`` R > 0, every batch holds exactly R rows drawn from
+            the samples named in ``rollout_keys`` (the single-view rollout rows) and ``batch_size - R`` from the
+            others, each from its own seeded stream over the worker's shards (the rollout stream over every shard
+            of the split that holds rollout rows when the worker's own hold none; rollouts are few and cycle).
     """
 
     def __init__(self, index: ShardIndex, *, rank: int, world_size: int, batch_size: int, num_batches: int,
                  shuffle_buffer: int = 256, seed: int = 0, resample: bool = False, on_corrupt: OnCorrupt = "strict",
-                 include_wrist: bool = False) -> None:
+                 include_wrist: bool = False, rollout_keys: frozenset[str] | None = None,
+                 num_rollout_rows: int = 0) -> None:
         super().__init__()
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
@@ -333,6 +338,13 @@ class PairTrainStream(_EpochState, IterableDataset):
         self.batch_size, self.num_batches = batch_size, num_batches
         self.shuffle_buffer, self.seed, self.resample = shuffle_buffer, seed, resample
         self.on_corrupt, self.include_wrist = on_corrupt, include_wrist
+        if num_rollout_rows and not 0 < num_rollout_rows < batch_size:
+            raise ValueError(f"num_rollout_rows must lie in (0, batch_size={batch_size}), got {num_rollout_rows}")
+        if num_rollout_rows and not rollout_keys:
+            raise ShardError(f"{index.root}: a rollout share per batch needs rollout rows, and the training split has "
+                             "none; render rollout episodes (episodes.num_rollout in the render config)")
+        self.rollout_keys = frozenset(rollout_keys or ())
+        self.num_rollout_rows = int(num_rollout_rows)
         _import_before_fork()
         self._init_state()  # epoch, and batches of it already delivered before a resume: both set by PairLoader
 
@@ -353,9 +365,10 @@ class PairTrainStream(_EpochState, IterableDataset):
         quotas = _split_quota(self.num_batches, [sum(e["num_samples"] for e in s) for s in per_worker])
         return per_worker[worker], quotas[worker]
 
-    def _samples(self, shards: list[dict], rng: np.random.Generator, policy: _FaultPolicy
-                 ) -> Iterator[dict[str, Any]]:
-        """An endless stream of decoded samples: seeded passes over ``shards``, or draws with replacement.
+    def _samples(self, shards: list[dict], rng: np.random.Generator, policy: _FaultPolicy,
+                 wanted: set[str] | frozenset[str] | None = None) -> Iterator[dict[str, Any]]:
+        """An endless stream of decoded samples: seeded passes over ``shards``, or draws with replacement; only the
+        ``wanted`` keys when given (the others are skipped before they are decoded).
 
         The shuffle buffer runs within one pass and drains at its end, so a sample never meets its own repeat
         in the buffer (which would happen when a worker's shards hold fewer samples than the buffer).
@@ -368,8 +381,8 @@ class PairTrainStream(_EpochState, IterableDataset):
                 chosen = [shards[int(i)] for i in rng.integers(len(shards), size=len(shards))]
             else:
                 chosen = [shards[int(i)] for i in rng.permutation(len(shards))]
-            one_pass: Iterator[dict[str, Any]] = (sample for entry in chosen
-                                                  for sample in _iter_shard(self.root / entry["name"], entry, policy))
+            one_pass: Iterator[dict[str, Any]] = (
+                sample for entry in chosen for sample in _iter_shard(self.root / entry["name"], entry, policy, wanted))
             if self.shuffle_buffer > 1:
                 py_rng = random.Random(int(rng.integers(2 ** 63)))
                 one_pass = shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, rng=py_rng)(one_pass)
@@ -412,13 +425,25 @@ class PairTrainStream(_EpochState, IterableDataset):
             return
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, worker])
         policy = _FaultPolicy(self.on_corrupt)
-        stream = self._samples(shards, rng, policy)
-        # Resuming mid-epoch: replay the consumed part of the seeded stream without collating it, so the shuffle
+        num_rollout = self.num_rollout_rows
+        if num_rollout:
+            demo_keys = {k for e in self.entries for k in e["keys"]} - self.rollout_keys
+            own = [e for e in shards if self.rollout_keys.intersection(e["keys"])]
+            rollout_shards = own or [e for e in self.entries if self.rollout_keys.intersection(e["keys"])]
+            stream = self._samples(shards, rng, policy, demo_keys)
+            rollouts = self._samples(rollout_shards, np.random.default_rng([self.seed, self.epoch, self.rank, worker,
+                                                                            1]), policy, self.rollout_keys)
+        else:
+            stream = self._samples(shards, rng, policy)
+        num_demo = self.batch_size - num_rollout
+        # Resuming mid-epoch: replay the consumed part of the seeded stream(s) without collating it, so the shuffle
         # buffer and the rng reach exactly the state they had (faults met there are still reported).
-        for _ in range(num_skip * self.batch_size):
+        for _ in range(num_skip * num_demo):
             next(stream)
+        for _ in range(num_skip * num_rollout):
+            next(rollouts)
         for _ in range(num_batches - num_skip):
-            samples = [next(stream) for _ in range(self.batch_size)]
+            samples = [next(stream) for _ in range(num_demo)] + [next(rollouts) for _ in range(num_rollout)]
             batch = _collate_for_transport(samples, self.include_wrist)
             batch[SKIPPED_BATCH_KEY] = policy.take()
             yield batch
@@ -642,6 +667,10 @@ class PairDataModule(L.LightningDataModule):
             always checks per-sample checksums and per-shard sample counts.
         worker_start_method: DataLoader multiprocessing context ("fork", "spawn", "forkserver"); None is the
             platform default. Both are correct here, because rank and world size are passed explicitly.
+        rollout_fraction: the share of every training batch taken by single-view rollout rows (e.g. 0.5, the
+            authors' recipe: half demo pairs, half rollouts), rounded to whole rows; None (default) keeps the
+            shards' own mix (the shipped Lift shards: about 2% rollout rows). The rollout rows are those of kind
+            ``rollout`` in the shards' ``manifest.jsonl``; they cycle when there are fewer than the batches use.
     """
 
     def __init__(
@@ -659,6 +688,7 @@ class PairDataModule(L.LightningDataModule):
         include_wrist: bool = False,
         verify: Literal["counts", "full", "none"] = "counts",
         worker_start_method: Literal["fork", "spawn", "forkserver"] | None = None,
+        rollout_fraction: float | None = None,
     ) -> None:
         super().__init__()
         checks = {"batch_size": batch_size >= 1, "num_workers": num_workers >= 0, "shuffle_buffer": shuffle_buffer >= 0,
@@ -672,6 +702,11 @@ class PairDataModule(L.LightningDataModule):
             raise ValueError(f"PairDataModule: on_corrupt must be 'strict' or 'skip', got {on_corrupt!r}")
         if verify not in ("counts", "full", "none"):
             raise ValueError(f"PairDataModule: verify must be 'counts', 'full' or 'none', got {verify!r}")
+        num_rollout = 0 if rollout_fraction is None else int(round(rollout_fraction * batch_size))
+        if rollout_fraction is not None and not 0 < num_rollout < batch_size:
+            raise ValueError(f"PairDataModule: rollout_fraction={rollout_fraction} of batch_size={batch_size} gives "
+                             f"{num_rollout} rollout rows; use a fraction that leaves at least one row of each kind "
+                             "(or null for the shards' own mix)")
         self.save_hyperparameters()
         self.shards = shards
         self.batch_size, self.num_workers, self.shuffle_buffer = batch_size, num_workers, shuffle_buffer
@@ -679,6 +714,7 @@ class PairDataModule(L.LightningDataModule):
         self.heldout_batch_size = heldout_batch_size or batch_size
         self.seed, self.pin_memory, self.include_wrist = seed, pin_memory, include_wrist
         self.verify, self.worker_start_method = verify, worker_start_method
+        self.rollout_fraction, self.num_rollout_rows = rollout_fraction, num_rollout
         self.skipped_samples: list[SkippedSample] = []
         self._index: ShardIndex | None = None
         self._verified = False
@@ -706,6 +742,13 @@ class PairDataModule(L.LightningDataModule):
             raise ShardError("NaN/inf in training data (normalisation statistics would be non-finite):\n  "
                              + "\n  ".join(lines) + f"\nFix: {REGENERATE_HINT}, or remove the shard from the index")
         return merge_stats(entries)
+
+    def training_summary(self, layout: Sequence[str] = ()) -> Any:
+        """What these shards train a policy on (:class:`~scvc_lightning.checkpoints.TrainedOn`, from the shard
+        directory's ``manifest.jsonl`` and ``render_config.json``); None for shards without them."""
+        from scvc_lightning.checkpoints import training_summary
+
+        return training_summary(Path(self.shards), layout)
 
     def stored_latents(self) -> dict | None:
         """Which codec made the latents stored in the shards (the index's ``latents`` record), or None."""
@@ -742,11 +785,30 @@ class PairDataModule(L.LightningDataModule):
                              "batch_size")
         return num_batches
 
+    def rollout_keys(self) -> frozenset[str]:
+        """The keys of the training split's single-view rollout rows, from the shards' ``manifest.jsonl``."""
+        import json
+
+        manifest = Path(self.shards) / "manifest.jsonl"
+        if not manifest.is_file():
+            raise ShardError(f"{manifest} is missing: rollout_fraction needs the shards' manifest (written by scvc "
+                             "render) to tell rollout rows from demo pairs; render the shards with scvc render")
+        keys = set()
+        with open(manifest) as f:
+            for line in f:
+                if line.strip():
+                    row = json.loads(line)
+                    if row.get("kind") == schema.KIND_ROLLOUT and row.get("split", "train") == schema.SPLIT_TRAIN:
+                        keys.add(row["key"])
+        return frozenset(keys)
+
     def build_train_dataset(self, rank: int, world_size: int) -> PairTrainStream:
         return PairTrainStream(self.index, rank=rank, world_size=world_size, batch_size=self.batch_size,
                                num_batches=self.train_num_batches(world_size), shuffle_buffer=self.shuffle_buffer,
                                seed=self.seed, resample=self.resample, on_corrupt=self.on_corrupt,
-                               include_wrist=self.include_wrist)
+                               include_wrist=self.include_wrist,
+                               rollout_keys=self.rollout_keys() if self.num_rollout_rows else None,
+                               num_rollout_rows=self.num_rollout_rows)
 
     def build_heldout_dataset(self, rank: int, world_size: int) -> PairHeldoutStream:
         return PairHeldoutStream(self.index, rank=rank, world_size=world_size, batch_size=self.heldout_batch_size,

@@ -59,9 +59,13 @@ def _vector_rows(decoded: dict[str, Any]) -> dict[str, np.ndarray]:
 
 
 def _tar_bytes(samples: Sequence[dict[str, bytes]]) -> bytes:
-    """A deterministic tar (fixed mtime/owner/mode) so that equal samples give an equal sha256."""
+    """A deterministic tar (fixed mtime/owner/mode) so that equal samples give an equal sha256.
+
+    POSIX.1-2001 (pax) format: a member name longer than ustar's 100 characters (LIBERO task names reach 160) gets
+    a pax extended header that webdataset's tar reader understands; every shorter ASCII name is written exactly as
+    ustar writes it, so shards without long names are byte-identical to those written before the switch."""
     buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tar:
         for sample in samples:
             key = sample["__key__"]
             for member in sorted(k for k in sample if not k.startswith("__")):

@@ -81,6 +81,22 @@ def check_policy_settings(config: Any, need: Callable[[bool, str, str], None]) -
     need(config.env_step in ENV_STEPS, "env_step", f"use one of {ENV_STEPS} (the same results; lean is faster)")
     need(isinstance(config.batch_size, int) and config.batch_size >= 1, "batch_size", "use >= 1 (1: one at a time)")
     need(config.videos >= 0, "videos", "use >= 0")
+    need(config.image_size is None or (isinstance(config.image_size, int) and config.image_size >= 8), "image_size",
+         "use null (the checkpoint's) or its training image size in px")
+
+
+def checked_checkpoint(ckpt: Path, evaluated: Any, allow_mismatch: bool) -> dict[str, Any]:
+    """Check that ``ckpt`` fits the evaluation (:func:`scvc_lightning.checkpoints.check_fit`); returns what the
+    records keep: ``trained_on`` (what it was trained on, or None) and ``fit_problems`` (the mismatch messages)."""
+    from scvc_lightning.checkpoints import CheckpointFitError, check_fit, read_trained_on
+
+    trained = read_trained_on(ckpt)
+    try:
+        problems = check_fit(trained, evaluated, allow_mismatch=allow_mismatch, where=f"--ckpt {ckpt}")
+    except CheckpointFitError as exc:
+        raise EvalConfigError(str(exc)) from None
+    return {"trained_on": None if trained is None else trained.to_dict(),
+            "fit_problems": [f"{p.what}: {p.message}" for p in problems]}
 
 
 @dataclass
@@ -91,12 +107,16 @@ class EvalConfig:
     buckets: ``nominal`` and/or bucket names of the carve spec; the paper's primary endpoints are
         ``c2_azimuth/interp`` and ``c2_azimuth/extrap``.
     tuples_per_bucket: official camera tuples per bucket, spread over its range; null = every official tuple.
-    official_tasks: LIBERO-Plus's ``task_classification.json`` (or a text list of camera task names); needed
-        for every bucket but ``nominal``.
+    official_tasks: LIBERO-Plus's ``task_classification.json`` (or a text list of camera task names) that the
+        buckets draw their camera tuples from; null = the packaged copy of the benchmark's file.
     carve: carve spec YAML; null = the packaged default (``configs/protocol/carve.yaml``).
     trials: episodes per (task, camera) cell; 10 as in the paper's bucketed comparisons (LIBERO-Plus itself
         asks for 1 per variant: say which protocol produced a number).
     seed: base seed of the initial states (paired across cameras and checkpoints).
+    init_states: ``shared`` (default: trial k of a task starts from the same state under every camera) or
+        ``per_cell`` (each (task, camera) cell draws its own initial states, the same in both arms and for every
+        checkpoint; :mod:`scvc_lightning.evaluation.rollout`). Shared states make the cells of a bucket
+        correlated, which the hierarchical intervals of ``scvc experiment`` take into account either way.
     max_steps: per-task step limit (20 Hz control steps); the scripted experts need ~34 (Lift) to ~150 steps.
     num_execute_steps: actions of each chunk executed open loop before replanning; null = the whole chunk (16).
     num_sample_steps: sampler steps per chunk; null = the checkpoint's ``num_sample_steps``.
@@ -118,6 +138,10 @@ class EvalConfig:
         per-substep bookkeeping, the same MuJoCo state bit for bit in about a third of the time
         (``scvc_lightning.sim.lean_step``); ``robosuite``: robosuite's own ``env.step``, for an env the lean step
         refuses. The results are the same either way.
+    image_size: null (default) renders at the checkpoint's training image size; a stated size must be that size
+        (another is refused, naming both).
+    allow_mismatch: run a checkpoint whose training does not fit the evaluation (another benchmark's scenes,
+        another image size) instead of refusing it; the mismatch is still warned about and recorded.
     """
 
     tasks: list[str] = field(default_factory=lambda: ["Lift"])
@@ -141,9 +165,14 @@ class EvalConfig:
     batch_size: int = 8
     videos: int = 0
     env_step: str = "lean"
+    image_size: int | None = None
+    allow_mismatch: bool = False
+    init_states: str = "shared"
 
-    # settings that do not change any episode's result: excluded from the resume fingerprint
-    NON_RESULT_KEYS = ("workers", "threads_per_worker", "batch_size", "videos", "env_step")
+    # settings that do not change any episode's result: excluded from the resume fingerprint (image_size must equal
+    # the checkpoint's, so it changes nothing either)
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "batch_size", "videos", "env_step", "image_size",
+                       "allow_mismatch")
 
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, what: str) -> None:
@@ -158,6 +187,9 @@ class EvalConfig:
              "max_steps", "map each task to a positive step limit, e.g. {Lift: 150}")
         missing = [t for t in self.tasks if t not in self.max_steps]
         need(not missing, "max_steps", f"add a step limit for {missing}")
+        from scvc_lightning.evaluation.rollout import INIT_STATES
+
+        need(self.init_states in INIT_STATES, "init_states", f"use one of {INIT_STATES}")
         check_policy_settings(self, need)
 
     @classmethod
@@ -191,9 +223,15 @@ def fingerprint(config: EvalConfig, ckpt: Path) -> dict[str, Any]:
     return {"config": settings, "ckpt": {"path": str(ckpt), "sha256": sha256_file(ckpt)}}
 
 
+# result keys added after run directories were written, with the value those runs had: a directory without the key
+# is the same evaluation as one with its default
+ADDED_RESULT_KEYS = {"init_states": "shared"}
+
+
 def _same_evaluation(stored: dict[str, Any], current: dict[str, Any]) -> bool:
     """The checkpoint's hash and the result keys decide; a moved checkpoint file is the same evaluation."""
-    return stored["ckpt"]["sha256"] == current["ckpt"]["sha256"] and stored["config"] == current["config"]
+    config = {**{k: v for k, v in ADDED_RESULT_KEYS.items() if k in current["config"]}, **stored["config"]}
+    return stored["ckpt"]["sha256"] == current["ckpt"]["sha256"] and config == current["config"]
 
 
 def _check_fingerprint(out: Path, current: dict[str, Any]) -> None:
@@ -269,6 +307,8 @@ def summary_markdown(data: dict[str, Any]) -> str:
     lines = [
         "# scvc eval summary", "",
         f"- checkpoint: `{s['ckpt']}` (weights: {s['weights']})",
+        f"- trained on: {_trained_on_line(s.get('trained_on'))}",
+        *[f"- does not fit: {problem}" for problem in s.get("fit_problems") or []],
         f"- mask: {mask}",
         f"- protocol: {s['trials']} trial(s) per (task, camera) cell, base seed {s['seed']}, "
         f"{s['tuples_per_bucket'] if s['tuples_per_bucket'] is not None else 'all'} official tuple(s) per bucket",
@@ -289,6 +329,17 @@ def summary_markdown(data: dict[str, Any]) -> str:
 
 
 _RATE_KEYS = ("successes", "trials", "rate", "low", "high")
+
+
+def _trained_on_line(record: dict[str, Any] | None) -> str:
+    if record is None:
+        return "not recorded in the checkpoint"
+    from scvc_lightning.checkpoints import TrainedOn
+
+    trained = TrainedOn.from_dict(record)
+    texts = sorted(trained.instructions)
+    return f"{trained.describe()}; instructions: {', '.join(repr(t) for t in texts[:3])}" + (
+        f" and {len(texts) - 3} more" if len(texts) > 3 else "")
 
 
 def write_summary(out: Path, settings: dict[str, Any]) -> tuple[dict[str, Any], str]:
@@ -355,7 +406,12 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progres
     if not ckpt.is_file():
         raise EvalConfigError(f"--ckpt {str(ckpt)!r} does not exist; pass the .ckpt written by `scvc fit`")
     cameras = bucket_cameras(config.buckets, config.tuples_per_bucket, config.official_tasks, config.carve)
-    cells = plan_cells(config.tasks, cameras, config.trials, config.seed)
+    cells = plan_cells(config.tasks, cameras, config.trials, config.seed, config.init_states)
+    from scvc_lightning.checkpoints import ROBOSUITE, EvalTasks
+    from scvc_lightning.sim.env import TASKS
+
+    fit = checked_checkpoint(ckpt, EvalTasks(ROBOSUITE, {t: TASKS.get(t, t) for t in config.tasks},
+                                             config.image_size), config.allow_mismatch)
     _check_fingerprint(out, fingerprint(config, ckpt))
     results_path = out / RESULTS_FILENAME
     start = time.perf_counter()
@@ -377,7 +433,7 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progres
             _run_cells(config, settings, todo, videos, results_path, show_progress)
         records = read_records(results_path)
     weights = sorted({r.extras.get("weights", config.weights) for r in records}) or [config.weights]
-    summary_settings = {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights),
+    summary_settings = {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights), **fit,
                         "num_planned_episodes": len(cells), "num_run_now": len(todo),
                         "seconds_this_call": round(time.perf_counter() - start, 2)}
     data, text = write_summary(out, summary_settings)

@@ -42,7 +42,8 @@ import yaml
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.evaluation.bucketed import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError,
                                                 _check_fingerprint, _exclusive, _torch_threads,
-                                                check_policy_settings, config_from_dict, write_summary)
+                                                check_policy_settings, checked_checkpoint, config_from_dict,
+                                                write_summary)
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done_cells, make_task_id, read_records
@@ -106,8 +107,11 @@ class LiberoEvalConfig:
     videos: int = 0
     env_step: str = "lean"
     batch_size: int = 1
+    image_size: int | None = None  # null: the checkpoint's; a stated size must be it (EvalConfig)
+    allow_mismatch: bool = False  # as EvalConfig: run a checkpoint trained on other scenes anyway
 
-    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos", "env_step", "batch_size")
+    NON_RESULT_KEYS = ("workers", "threads_per_worker", "videos", "env_step", "batch_size", "image_size",
+                       "allow_mismatch")
 
     def __post_init__(self) -> None:
         from scvc_lightning.sim.liberoplus.tasks import SUITES
@@ -275,6 +279,7 @@ class LiberoWorkerSettings:
     video_dir: str | None = None
     num_threads: int = 1
     env_step: str = "lean"
+    trials: int = 1  # trials per task: their fixture poses are computed at once (sim.liberoplus.fixtures)
 
 
 class LiberoEvaluator:
@@ -307,6 +312,7 @@ class LiberoEvaluator:
             env = self._envs[lane] = make_liberoplus_env(
                 name, image_size=self.policy.image_size[0], msaa=self.settings.msaa,
                 reflections=self.settings.reflections, classification=self.settings.official_tasks)
+            env.planned_trials = self.settings.trials
         return env
 
     def close(self) -> None:
@@ -478,10 +484,20 @@ def _run(config: LiberoEvalConfig, settings: LiberoWorkerSettings, todo: list[Li
 
 
 def _summary_settings(config: LiberoEvalConfig, ckpt: Path, records: list[EpisodeRecord], num_planned: int,
-                      num_run: int, start: float) -> dict[str, Any]:
+                      num_run: int, start: float, fit: dict[str, Any]) -> dict[str, Any]:
     weights = sorted({r.extras.get("weights", config.weights) for r in records}) or [config.weights]
-    return {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights), "num_planned_episodes": num_planned,
-            "num_run_now": num_run, "seconds_this_call": round(time.perf_counter() - start, 2)}
+    return {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights), **fit,
+            "num_planned_episodes": num_planned, "num_run_now": num_run,
+            "seconds_this_call": round(time.perf_counter() - start, 2)}
+
+
+def check_checkpoint(config: LiberoEvalConfig, ckpt: Path, cells: Sequence[LiberoCell]) -> dict[str, Any]:
+    """:func:`~scvc_lightning.evaluation.bucketed.checked_checkpoint` against the base tasks the cells run."""
+    from scvc_lightning.checkpoints import LIBERO, EvalTasks
+    from scvc_lightning.sim.liberoplus.tasks import instruction
+
+    tasks = {c.base_task: instruction(c.base_task) for c in cells}
+    return checked_checkpoint(ckpt, EvalTasks(LIBERO, tasks, config.image_size), config.allow_mismatch)
 
 
 def evaluate(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, *, shard_index: int | None = None,
@@ -491,6 +507,7 @@ def evaluate(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, *, sha
     if not ckpt.is_file():
         raise EvalConfigError(f"--ckpt {str(ckpt)!r} does not exist; pass the .ckpt written by `scvc fit`")
     cells = plan_cells(config)
+    fit = check_checkpoint(config, ckpt, cells)
     current = fingerprint(config, ckpt)
     if num_shards is not None:
         cells = shard_cells(cells, shard_index or 0, num_shards)
@@ -511,11 +528,12 @@ def evaluate(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, *, sha
             num_wait_steps=config.num_wait_steps, num_execute_steps=config.num_execute_steps,
             num_sample_steps=config.num_sample_steps, chunk_size=config.chunk_size, mask=config.mask_spec,
             msaa=config.msaa, reflections=config.reflections, official_tasks=config.official_tasks,
-            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker, env_step=config.env_step)
+            video_dir=str(out / VIDEO_DIRNAME), num_threads=config.threads_per_worker, env_step=config.env_step,
+            trials=config.trials)
         if todo:
             _run(config, settings, todo, _video_keys(cells, config.videos), results, show_progress)
         records = read_records(results)
-    data, text = write_summary(out, _summary_settings(config, ckpt, records, len(cells), len(todo), start))
+    data, text = write_summary(out, _summary_settings(config, ckpt, records, len(cells), len(todo), start, fit))
     print(text)
     return data
 
@@ -545,11 +563,12 @@ def merge(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, num_shard
         records += part_records
     if problems:
         raise EvalConfigError(f"cannot merge {out}: " + "; ".join(problems))
+    fit = check_checkpoint(config, ckpt, cells)
     _check_fingerprint(out, base)
     with _exclusive(out):
         write_atomic(out / RESULTS_FILENAME, "".join(r.to_json() + "\n" for r in records))
         merged = read_records(out / RESULTS_FILENAME)
-    data, text = write_summary(out, _summary_settings(config, ckpt, merged, len(cells), 0, start))
+    data, text = write_summary(out, _summary_settings(config, ckpt, merged, len(cells), 0, start, fit))
     print(text)
     return data
 

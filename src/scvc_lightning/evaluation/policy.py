@@ -33,6 +33,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import torch
 
+from scvc_lightning.checkpoints import INFERENCE_KEY
 from scvc_lightning.data import schema
 from scvc_lightning.sim.pairs import CHUNK
 
@@ -147,7 +148,16 @@ class SCVCPolicy:
                 "defaults; a checkpoint of another architecture cannot be evaluated until they are stored") from None
         raw = torch.load(path, map_location=map_location, weights_only=True, mmap=True)
         label: str = weights
-        if CURRENT_STATE_KEY not in raw:
+        inference = raw.get(INFERENCE_KEY)
+        if inference is not None:  # scvc export: one set of weights, named in its record
+            exported = str(inference.get("weights", "ema"))
+            if weights != exported:
+                raise CheckpointError(f"{path} is an inference checkpoint holding only its {exported} weights "
+                                      f"(scvc export); evaluate it with weights: {exported}, or export the "
+                                      f"{weights} weights from the training checkpoint it names "
+                                      f"({inference.get('source', {}).get('path', '?')})")
+            label = exported
+        elif CURRENT_STATE_KEY not in raw:
             if weights == "ema":
                 warnings.warn(f"{path} has no {CURRENT_STATE_KEY!r}: the run did not use EMAWeightAveraging, so its "
                               "single set of weights is evaluated", stacklevel=2)

@@ -5,7 +5,9 @@ LIBERO-Plus parameter tuples of each requested bucket (``protocol.buckets.offici
 nominal camera as bucket ``"nominal"`` (in-distribution competence). Trial ``k`` of task ``t`` starts from the
 seeded initial state ``episode_seed(base_seed, t, k)``: the seed does not depend on the camera or on the
 checkpoint, so every camera and both arms of a comparison see the same initial states (paired, and the pairing
-is checked by ``scvc compare``).
+is checked by ``scvc compare``). With ``init_states="per_cell"`` the seed also depends on the camera,
+``episode_seed(base_seed, t, k, camera)``: each cell draws its own initial states, still the same in both arms
+and for every checkpoint, so the cells of a bucket are independent samples of the state distribution.
 
 Episode contract (:func:`run_episode`): reset the env with the seed, place ``agentview`` at the cell's camera,
 reset the policy and the mask with the seed; then per control step: when the policy's queue is empty, run
@@ -48,11 +50,17 @@ class EvalPlanError(ValueError):
     """An evaluation that cannot be planned as asked; the message names the setting and the fix."""
 
 
-def episode_seed(base_seed: int, env_task: str, trial: int) -> int:
-    """The env reset seed of trial ``trial`` of ``env_task``: the same for every camera and every checkpoint."""
+INIT_STATES = ("shared", "per_cell")  # initial states shared by every camera of a task, or drawn per cell
+
+
+def episode_seed(base_seed: int, env_task: str, trial: int, camera: CameraParams | None = None) -> int:
+    """The env reset seed of trial ``trial`` of ``env_task``: the same for every checkpoint, and for every camera
+    unless ``camera`` is given (initial states per cell)."""
     if trial < 0:
         raise ValueError(f"trial must be >= 0, got {trial}")
-    return derive_seed(base_seed, env_task, trial, _EVAL_STREAM)
+    if camera is None:
+        return derive_seed(base_seed, env_task, trial, _EVAL_STREAM)
+    return derive_seed(base_seed, env_task, trial, _EVAL_STREAM, "camera", make_task_id(env_task, camera))
 
 
 @dataclass(frozen=True)
@@ -99,11 +107,10 @@ def bucket_cameras(buckets: Sequence[str], tuples_per_bucket: int | None, offici
     if official:
         from scvc_lightning.protocol import CarveSpec, load_official_tasks, official_camera_tuples
 
-        if official_tasks is None:
-            raise EvalPlanError(
-                f"buckets {official} need the official LIBERO-Plus camera tasks: set official_tasks in the config "
-                "(or pass --official-tasks) to LIBERO-Plus's libero/libero/benchmark/task_classification.json")
-        path = Path(official_tasks)
+        from scvc_lightning.protocol.tasks import packaged_classification
+
+        # null: the packaged copy of the benchmark's task_classification.json (protocol/data/README.md)
+        path = Path(official_tasks) if official_tasks is not None else packaged_classification()
         if not path.is_file():
             raise EvalPlanError(f"official_tasks {str(path)!r} does not exist; point it at LIBERO-Plus's "
                                 "libero/libero/benchmark/task_classification.json (or a text file of task names)")
@@ -127,16 +134,22 @@ def bucket_cameras(buckets: Sequence[str], tuples_per_bucket: int | None, offici
 
 
 def plan_cells(tasks: Sequence[str], cameras: dict[str, list[CameraParams]], num_trials: int,
-               base_seed: int) -> list[EvalCell]:
-    """Every cell, in a fixed order: task, then bucket (as listed), camera (sorted), trial."""
+               base_seed: int, init_states: str = "shared") -> list[EvalCell]:
+    """Every cell, in a fixed order: task, then bucket (as listed), camera (sorted), trial.
+
+    ``init_states``: ``"shared"`` (every camera of a task starts trial k from the same state) or ``"per_cell"``
+    (each (task, camera) cell its own initial states; module docstring)."""
     from scvc_lightning.sim.env import TASKS
 
     if num_trials < 1:
         raise EvalPlanError(f"trials must be >= 1, got {num_trials}")
+    if init_states not in INIT_STATES:
+        raise EvalPlanError(f"init_states must be one of {INIT_STATES}, got {init_states!r}")
     unknown = [t for t in tasks if t not in TASKS]
     if unknown or not tasks:
         raise EvalPlanError(f"tasks must be a non-empty list of {sorted(TASKS)}, got {list(tasks)}")
-    cells = [EvalCell(task, camera, bucket, trial, episode_seed(base_seed, task, trial))
+    per_cell = init_states == "per_cell"
+    cells = [EvalCell(task, camera, bucket, trial, episode_seed(base_seed, task, trial, camera if per_cell else None))
              for task in tasks for bucket, cams in cameras.items() for camera in cams
              for trial in range(num_trials)]
     seen: dict[tuple[str, int], str] = {}

@@ -10,8 +10,9 @@ This module reads those values back from the files Lightning's default loggers w
 
 and draws one figure (matplotlib, Agg canvas, no pyplot state). A RUN_DIR is a logger version directory or any
 parent of several; every directory below it holding either file is one log. The shipped configs log to CSV and
-TensorBoard under the same name, so one run appears as ``version_0`` (CSV) and ``version_1`` (TensorBoard): a
-TensorBoard log whose guard series equals a CSV log's is the same run and is listed once (``also_logged_in``).
+TensorBoard into one ``version_N`` folder (``scvc fit`` gives both loggers one version); a TensorBoard log whose
+guard series equals a CSV log's, in the same folder or (runs of older versions) in the next one, is the same run
+and is listed once (``also_logged_in``).
 
 The reference level comes from the logged ``guard/reference``; for a log without it (an older run), from
 ``lambda_cv`` in the log's ``hparams.yaml`` or ``config.yaml`` (``model.lambda_cv``).
@@ -26,7 +27,7 @@ import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -63,6 +64,7 @@ class GuardRun:
     also_logged_in: list[Path] = field(default_factory=list)
     # the validation action metric of the same run, when it was logged: key -> (steps, values)
     action: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    grid: str = ""  # which sigma grid the guard used (guard_grid.json, else the logged per-sigma keys)
 
     @property
     def last(self) -> float:
@@ -157,7 +159,24 @@ def read_guard_run(log_dir: Path, label: str | None = None) -> GuardRun | None:
     action = {key: _series(scalars[key]) for key in (ACTION_MAE_KEY, ACTION_VS_MEAN_KEY) if key in scalars}
     return GuardRun(label=label or f"{log_dir.parent.name}/{log_dir.name}", log_dir=log_dir, source=source,
                     steps=steps, values=values, per_sigma=per_sigma, reference=reference,
-                    reference_source=ref_source, lambda_cv=lam, action=action)
+                    reference_source=ref_source, lambda_cv=lam, action=action, grid=grid_description(log_dir,
+                                                                                                      per_sigma))
+
+
+def grid_description(log_dir: Path, per_sigma: dict[str, Any]) -> str:
+    """"sigma grid 1.82 ... 379 (8 levels): <source>", from the run's ``guard_grid.json`` (CovariantGuard) or, for
+    older runs, from the logged per-sigma keys."""
+    import json
+
+    path = Path(log_dir) / "guard_grid.json"
+    if path.is_file():
+        record = json.loads(path.read_text())
+        sigmas, source = [float(x) for x in record["sigmas"]], str(record.get("source") or "")
+    else:
+        sigmas, source = sorted(float(k) for k in per_sigma), "read from the logged per-sigma keys"
+    if not sigmas:
+        return "sigma grid unknown"
+    return f"sigma grid {sigmas[0]:g} ... {sigmas[-1]:g} ({len(sigmas)} levels): {source}"
 
 
 def _same_series(a: GuardRun, b: GuardRun) -> bool:
@@ -238,7 +257,9 @@ def guard_figure(runs: Sequence[GuardRun], per_sigma: bool = False, title: str |
     ax.set_ylim(*_ylim(runs, [r.values for r in runs]))
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("held-out covariant guard R")
-    ax.set_title(title or "covariant guard (pooled over the sigma grid)")
+    grids = sorted({r.grid for r in runs if r.grid})
+    ax.set_title((title or "covariant guard (pooled over the sigma grid)")
+                 + ("\n" + "; ".join(grids) if grids else ""), fontsize=9 if grids else None)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     if with_action:
@@ -292,7 +313,7 @@ def last_values_table(runs: Sequence[GuardRun]) -> list[dict[str, str]]:
             "run": run.label, "source": run.source, "evaluations": str(run.values.size),
             "last step": str(int(run.steps[-1])), "last guard": f"{run.last:.4f}",
             "1/(1+4 lambda)": "unknown" if run.reference is None else f"{run.reference:.4f}",
-            "reference from": run.reference_source,
+            "reference from": run.reference_source, "sigma grid": run.grid,
             **{f"sigma {s}": f"{v[-1]:.4f}" for s, (_, v) in run.per_sigma.items()},
             **{f"last {key}": f"{v[-1]:.4f}" for key, (_, v) in run.action.items()},
             "log dir": str(run.log_dir) + "".join(f" (also {p.name}, tensorboard)" for p in run.also_logged_in),

@@ -8,13 +8,16 @@ predicates. What the adapter changes, and why:
   CPU); we render only when the policy looks, after ``sim.forward()`` (the frame then matches the state exactly,
   method-notes "Simulation facts"), through :func:`scvc_lightning.sim.env.render`.
 * ``hard_reset=False`` and ``ignore_done=True``: a reset keeps the compiled model (and the render settings), and
-  the caller decides when an episode ends.
+  the caller decides when an episode ends. The benchmark's resets are hard, and where they put the scene's
+  fixtures depends on it, so the adapter takes the fixture poses of each trial from the benchmark's own reset
+  sequence (:mod:`scvc_lightning.sim.liberoplus.fixtures`): the scene of trial ``k`` is the benchmark's, exactly.
 * Images come in LIBERO's orientation (``orientation="libero"``: the read-out rotated 180 degrees, as LIBERO's
   evaluation feeds policies and as LIBERO-trained policies expect).
 
-The episode start of LIBERO's evaluation is :meth:`LiberoEnv.set_init_state` (the benchmark's own method: load one
-of the task's 50 recorded initial states, forward, update its observers) followed by ``num_wait_steps`` no-op
-steps (``[0, 0, 0, 0, 0, 0, -1]``) while the objects settle. Actions are 7-d OSC_POSE deltas in the robot base
+The episode start of LIBERO's evaluation is :meth:`LiberoEnv.set_init_state`: the fixtures where the benchmark's
+``env.seed(0)`` and ``k + 1`` resets put them, then the benchmark's own method (load the task's recorded initial
+state ``k`` of 50, forward, update its observers), then ``num_wait_steps`` no-op steps (``[0, 0, 0, 0, 0, 0,
+-1]``) while the objects settle. Actions are 7-d OSC_POSE deltas in the robot base
 frame, 20 Hz, as in LIBERO; proprio is LIBERO's 8-d state (eef position, eef axis-angle, gripper finger qpos),
 :func:`scvc_lightning.sim.env.proprio`.
 
@@ -81,6 +84,8 @@ class LiberoEnv(SimEnv):
     benchmark_env: Any = None
     instruction: str = ""
     init_states: np.ndarray | None = field(default=None, repr=False)  # float64 (N, 1 + nq + nv)
+    base_bddl: Any = None  # the base task's BDDL file: the key of its fixture poses (fixtures.fixture_poses)
+    planned_trials: int = 1  # trials whose fixture poses are computed at once (an evaluation sets its count)
 
     @property
     def language(self) -> str:
@@ -109,12 +114,21 @@ class LiberoEnv(SimEnv):
                                      f"benchmark ships {self.num_init_states} for {self.task} (trials 0.."
                                      f"{self.num_init_states - 1})")
         self.reset(index)
+        self.place_fixtures(index)
         self.benchmark_env.set_init_state(self.init_states[index])
         success = self.success()
         step = self.lean_step if lean_step else self.step
         for _ in range(num_wait_steps):
             _, success = step(np.asarray(DUMMY_ACTION))
         return success
+
+
+    def place_fixtures(self, trial: int) -> None:
+        """Put the scene's fixtures where the benchmark's evaluation has them in trial ``trial``."""
+        from scvc_lightning.sim.liberoplus.fixtures import fixture_poses, place_fixtures
+
+        if self.raw.fixtures_dict:
+            place_fixtures(self.raw, fixture_poses(self.base_bddl, trial, num_trials=self.planned_trials))
 
 
 def load_init_states(path: str | os.PathLike) -> np.ndarray:
@@ -164,7 +178,8 @@ def make_liberoplus_env(name: str, image_size: int = 128, msaa: bool | None = Fa
     env = LiberoEnv(task=task.base_task, raw=raw, settings=settings, render_enabled=True,
                     canonical_agentview=canonical_agentview(raw), agentview_id=cam_id, orientation="libero",
                     benchmark_task=task, benchmark_env=benchmark_env,
-                    instruction=task.language, init_states=load_init_states(init_path))
+                    instruction=task.language, init_states=load_init_states(init_path),
+                    base_bddl=paths.bddl_files / task.suite / f"{task.base_task}.bddl")
     expected = 1 + model.nq + model.nv
     if env.init_states.shape[1] != expected:
         raise LiberoPlusEnvError(f"{init_path}: states have {env.init_states.shape[1]} values, the env's state has "
