@@ -138,8 +138,9 @@ class EvalTasks:
 def fit_problems(trained: TrainedOn | None, evaluated: EvalTasks) -> list[FitProblem]:
     """The mismatches between what a checkpoint was trained on and what an evaluation runs (module docstring)."""
     if trained is None:
-        return [FitProblem("unknown", "the checkpoint does not record what it was trained on (written before "
-                           "scvc_lightning recorded it); its fit to these tasks cannot be checked", False)]
+        return [FitProblem("unknown", "the checkpoint does not record what it was trained on (its shards have no "
+                           "manifest.jsonl and render_config.json from scvc render, or it predates the record); its "
+                           "fit to these tasks cannot be checked", False)]
     out: list[FitProblem] = []
     if trained.benchmark != evaluated.benchmark:
         out.append(FitProblem(

@@ -580,16 +580,23 @@ class SCVCModule(L.LightningModule):
 
     # ---- inference ------------------------------------------------------------------------------------------------
     @torch.no_grad()
+    def pair_targets(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Both views' clean latent sequences (B, T, C, H, W) and ``is_pair`` (B,); rows that are not pairs get
+        their nominal view in both slots."""
+        asm = self.assembler(batch)
+        is_pair = batch[schema.IS_PAIR].to(self.device).bool()
+        rows = torch.arange(is_pair.shape[0], device=self.device)
+        target_0 = asm.assemble(batch, torch.zeros(rows.numel(), dtype=torch.long), rows)
+        return target_0, asm.assemble(batch, is_pair.long(), rows), is_pair
+
+    @torch.no_grad()
     def denoise_pairs(self, batch: Mapping[str, Any], sigma: torch.Tensor, noise: torch.Tensor) -> dict[str, torch.Tensor]:
         """x0 predictions of both views of every row at a given sigma (B,) and shared noise (B, T, C, H, W).
 
         Rows that are not pairs get their nominal view in both slots. Used by the guard and the verifiers."""
-        asm = self.assembler(batch)
-        is_pair = batch[schema.IS_PAIR].to(self.device).bool()
+        target_0, target_p, is_pair = self.pair_targets(batch)
         b = is_pair.shape[0]
         rows = torch.arange(b, device=self.device)
-        target_0 = asm.assemble(batch, torch.zeros(b, dtype=torch.long), rows)
-        target_p = asm.assemble(batch, is_pair.long(), rows)
         s = expand_like(sigma.to(self.device), target_0)
         noise = noise.to(self.device)
         clean = torch.cat([target_0, target_p])

@@ -48,7 +48,7 @@ def test_the_guard_cap_changes_only_that_callback_argument(repo_root, tmp_path, 
     original = yaml.safe_load(configs[0].read_text())["trainer"]["callbacks"]
     for c in original:
         if c["class_path"] == W.GUARD_CLASS:
-            c["init_args"]["max_batches"] = 2
+            c.setdefault("init_args", {})["max_batches"] = 2
     assert yaml.safe_load(overlay_path.read_text()) == {"trainer": {"callbacks": original}}
     ran.clear()
     with pytest.raises(RuntimeError, match="wrote no logger directory"):

@@ -159,15 +159,16 @@ class CovariantGuard(Callback):
     def evaluate(self, pl_module: L.LightningModule, loader) -> dict[str, float]:
         """One pass over the held-out pairs at every grid sigma; returns the logged values.
 
-        The first call also freezes the floor, then measures again with it, so that the first value already
-        uses the same pair set as every later one."""
+        The first call also freezes the floor before it measures, so that the first value already uses the same
+        pair set as every later one. The floor depends on the data alone (the true view differences), so it comes
+        from a pass over the clean targets, without the denoiser: the same values, in the same order, as a
+        measuring pass would see (each pair once per grid sigma)."""
         was_training = pl_module.training
         pl_module.eval()
         try:
-            guard, disagreement = self._measure(pl_module, loader)
             if self.floor is None:
-                self.floor = guard.freeze_floor(self.floor_quantile)
-                guard, disagreement = self._measure(pl_module, loader)
+                self.floor = self._data_floor(pl_module, loader)
+            guard, disagreement = self._measure(pl_module, loader)
         finally:
             pl_module.train(was_training)
         ratios = guard.compute()
@@ -175,6 +176,19 @@ class CovariantGuard(Callback):
         values.update({f"{GUARD_KEY}/{k}": float(v) for k, v in ratios.items() if k != "pooled"})
         values.update({f"{INVARIANT_PREFIX}{k}": float(v) for k, v in disagreement.compute().items()})
         return values
+
+    def _data_floor(self, pl_module: L.LightningModule, loader) -> float:
+        sigmas = self.grid(pl_module)
+        guard = CovariantGuardRatio(sigmas, pl_module.block_spec, floor=None).to(pl_module.device)
+        for batch_idx, batch in enumerate(loader):
+            if self.max_batches is not None and batch_idx >= self.max_batches:
+                break
+            batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
+            target_0, target_p, is_pair = pl_module.pair_targets(batch)
+            for sigma in sigmas:
+                sig = torch.full((is_pair.shape[0],), sigma, device=pl_module.device)
+                guard.update(target_0, target_p, target_0, target_p, sig, is_pair=is_pair)
+        return guard.freeze_floor(self.floor_quantile)
 
     def _measure(self, pl_module: L.LightningModule, loader) -> tuple[CovariantGuardRatio, InvariantDisagreement]:
         spec = pl_module.block_spec

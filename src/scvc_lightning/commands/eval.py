@@ -45,11 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run a checkpoint trained on other scenes or at another image size anyway (warned "
                              "about and recorded; refused without this flag)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parts = parser.add_argument_group("job arrays: one part per array task, then one --merge")
+    parts.add_argument("--shard-index", type=int, help="this job-array part (with --num-shards), into OUT/part-I-of-N")
+    parts.add_argument("--num-shards", type=int, help="number of job-array parts")
+    parts.add_argument("--merge", action="store_true", help="merge the --num-shards parts into --out")
     benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
     benchmark.add_argument("--suites", nargs="+", help="override suites")
-    benchmark.add_argument("--shard-index", type=int, help="this job-array part (with --num-shards)")
-    benchmark.add_argument("--num-shards", type=int, help="number of job-array parts")
-    benchmark.add_argument("--merge", action="store_true", help="merge the --num-shards parts into --out")
     return parser
 
 
@@ -114,14 +115,22 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if liberoplus.is_liberoplus_config(args.config):
         return _main_liberoplus(args)
-    if args.suites or args.shard_index is not None or args.num_shards is not None or args.merge:
-        print("scvc eval: --suites, --shard-index, --num-shards and --merge are for LIBERO-Plus configs "
-              "(benchmark: liberoplus, e.g. configs/eval_liberoplus.yaml)", file=sys.stderr)
+    if args.suites:
+        print("scvc eval: --suites is for LIBERO-Plus configs (benchmark: liberoplus, e.g. "
+              "configs/eval_liberoplus.yaml)", file=sys.stderr)
         return 2
     from scvc_lightning.sim.backend import RenderBackendError
 
     try:
-        evaluate(config_from_args(args), args.ckpt, args.out, show_progress=not args.no_progress)
+        if args.merge:
+            if args.num_shards is None:
+                raise EvalConfigError("--merge needs --num-shards N, the size of the job array that ran the parts")
+            bucketed.merge(config_from_args(args), args.ckpt, args.out, args.num_shards)
+            return 0
+        if args.shard_index is not None and args.num_shards is None:
+            raise EvalConfigError("--shard-index needs --num-shards")
+        evaluate(config_from_args(args), args.ckpt, args.out, show_progress=not args.no_progress,
+                 shard_index=args.shard_index, num_shards=args.num_shards)
     except (EvalConfigError, EvalPlanError, CheckpointError, RenderBackendError, FileNotFoundError) as exc:
         print(f"scvc eval: {exc}", file=sys.stderr)
         return 2

@@ -1,37 +1,58 @@
-"""``scvc experiment``: parse, print, exit code over :mod:`scvc_lightning.experiment`."""
+"""``scvc experiment plan|run``: parse, print, exit code over :mod:`scvc_lightning.experiment`."""
 
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 
 from scvc_lightning import experiment
-from scvc_lightning.experiment import ExperimentError, load_experiment, run_experiment
+from scvc_lightning.executor import ExecutionError
+from scvc_lightning.experiment import ExperimentError, load_experiment, plan, run_experiment
+from scvc_lightning.jobs import JobSettingsError, PlanError, describe
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scvc experiment", description=experiment.__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="render, train reference + both arms, evaluate, compare, report")
-    run.add_argument("config", help="experiment YAML, e.g. configs/experiment/heldout.yaml")
-    run.add_argument("--out", required=True, help="experiment directory (one folder per stage + report.md)")
-    run.add_argument("--official-tasks", default=None,
-                     help="LIBERO-Plus task_classification.json (overrides the YAML's official_tasks)")
+    show = sub.add_parser("plan", help="list the jobs (fits, evaluations, report), their cost and status")
+    show.add_argument("config", help="experiment YAML, e.g. configs/experiment/grid_lift.yaml")
+    show.add_argument("--out", default=None, help="experiment directory: also say which jobs are done")
+    show.add_argument("--all", action="store_true", help="one line per job (default: the counts per kind)")
+    run = sub.add_parser("run", help="submit every job that is not done (submitit), then write the report")
+    run.add_argument("config", help="experiment YAML, e.g. configs/experiment/grid_smoke.yaml")
+    run.add_argument("--out", required=True, help="experiment directory (one folder per job + report.md)")
+    run.add_argument("--executor", choices=("local", "slurm"), help="override executor.kind")
+    run.add_argument("--max-parallel", type=int, help="override executor.max_parallel")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     from scvc_lightning.evaluation.bucketed import EvalConfigError
-    from scvc_lightning.sim.render import RenderConfigError
 
     try:
-        config = load_experiment(args.config, args.official_tasks)
-        run_experiment(config, args.out, command="scvc experiment " + shlex.join(argv))
-    except (ExperimentError, EvalConfigError, RenderConfigError) as exc:
+        config = load_experiment(args.config)
+        if args.command == "plan":
+            jobs = plan(config)
+            summary = describe(jobs, args.out)
+            if args.all:
+                print("\n".join(summary.lines))
+            for kind, counts in summary.counts.items():
+                print(f"{kind:<16} {sum(counts.values()):>5} jobs: " + ", ".join(f"{n} {s}" for s, n in
+                                                                                counts.items() if n))
+            print(f"{len(jobs)} jobs; `scvc experiment run {args.config} --out DIR` submits those not done")
+            return 0
+        if args.executor or args.max_parallel:
+            executor = {**config.executor, **({"kind": args.executor} if args.executor else {}),
+                        **({"max_parallel": args.max_parallel} if args.max_parallel else {})}
+            config = config.__class__(**{**config.__dict__, "executor": executor})
+        report = run_experiment(config, args.out)
+        print(f"report: {report}")
+    except (ExperimentError, EvalConfigError, JobSettingsError, PlanError) as exc:
         print(f"scvc experiment: {exc}", file=sys.stderr)
         return 2
+    except ExecutionError as exc:
+        print(f"scvc experiment: {exc}", file=sys.stderr)
+        return 1
     return 0

@@ -32,7 +32,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import yaml
 
@@ -398,8 +398,55 @@ def _run_cells(config: EvalConfig, settings: WorkerSettings, todo: list[EvalCell
         bar.close()
 
 
-def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) the evaluation of ``ckpt`` into ``out``; returns the summary dict."""
+def part_dir(out: Path, shard_index: int, num_shards: int) -> Path:
+    """The run directory of part ``shard_index`` of a ``num_shards``-part (job-array) evaluation."""
+    return Path(out) / f"part-{shard_index:04d}-of-{num_shards:04d}"
+
+
+def shard_cells(cells: Sequence[Any], shard_index: int, num_shards: int) -> list[Any]:
+    """The cells of part ``shard_index`` of ``num_shards``: every ``num_shards``-th (task, camera), all its trials."""
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise EvalConfigError(f"--shard-index must be in [0, --num-shards) and --num-shards >= 1, got {shard_index} "
+                              f"and {num_shards}")
+    order = {name: i for i, name in enumerate(dict.fromkeys(c.task_id for c in cells))}
+    return [c for c in cells if order[c.task_id] % num_shards == shard_index]
+
+
+def merge_part_records(out: Path, cells: Sequence[Any], base: dict[str, Any], num_shards: int) -> list[Any]:
+    """Check that every part of ``out`` holds exactly its cells under the ``base`` fingerprint, then write their union
+    to ``out/episodes.jsonl`` (idempotent); returns the records. Raises naming every part that is not ready."""
+    from scvc_lightning.evaluation.records import read_records
+
+    records: list[Any] = []
+    problems: list[str] = []
+    for index in range(num_shards):
+        part = part_dir(out, index, num_shards)
+        expected = {c.key for c in shard_cells(cells, index, num_shards)}
+        stored = part / FINGERPRINT_FILENAME
+        if not (part / RESULTS_FILENAME).is_file() or not stored.is_file():
+            problems.append(f"{part.name}: not run yet ({len(expected)} episodes)")
+            continue
+        if not _same_evaluation(json.loads(stored.read_text()), {**base, "part": [index, num_shards]}) or \
+                json.loads(stored.read_text()).get("part") != [index, num_shards]:
+            problems.append(f"{part.name}: written with other settings or another checkpoint")
+            continue
+        part_records = read_records(part / RESULTS_FILENAME)
+        missing = expected - {r.cell for r in part_records}
+        if missing:
+            problems.append(f"{part.name}: {len(missing)} of {len(expected)} episodes missing (rerun that part)")
+        records += part_records
+    if problems:
+        raise EvalConfigError(f"cannot merge {out}: " + "; ".join(problems))
+    _check_fingerprint(out, base)
+    with _exclusive(out):
+        write_atomic(out / RESULTS_FILENAME, "".join(r.to_json() + "\n" for r in records))
+        return read_records(out / RESULTS_FILENAME)
+
+
+def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progress: bool = True, *,
+             shard_index: int | None = None, num_shards: int | None = None) -> dict[str, Any]:
+    """Run (or resume) the evaluation of ``ckpt`` into ``out``, or one job-array part of it (``shard_index`` of
+    ``num_shards``, into ``out/part-I-of-N``; :func:`merge` joins the parts); returns the summary dict."""
     from scvc_lightning.evaluation.records import done_cells
 
     ckpt, out = Path(ckpt), Path(out)
@@ -412,7 +459,12 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progres
 
     fit = checked_checkpoint(ckpt, EvalTasks(ROBOSUITE, {t: TASKS.get(t, t) for t in config.tasks},
                                              config.image_size), config.allow_mismatch)
-    _check_fingerprint(out, fingerprint(config, ckpt))
+    current = fingerprint(config, ckpt)
+    if num_shards is not None:
+        cells = shard_cells(cells, shard_index or 0, num_shards)
+        out = part_dir(out, shard_index or 0, num_shards)
+        current = {**current, "part": [shard_index or 0, num_shards]}
+    _check_fingerprint(out, current)
     results_path = out / RESULTS_FILENAME
     start = time.perf_counter()
     with _exclusive(out):
@@ -437,5 +489,25 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, show_progres
                         "num_planned_episodes": len(cells), "num_run_now": len(todo),
                         "seconds_this_call": round(time.perf_counter() - start, 2)}
     data, text = write_summary(out, summary_settings)
+    print(text)
+    return data
+
+
+def merge(config: EvalConfig, ckpt: str | Path, out: str | Path, num_shards: int) -> dict[str, Any]:
+    """Join the ``num_shards`` parts of an evaluation into ``out`` (:func:`merge_part_records`) with its summary."""
+    from scvc_lightning.checkpoints import ROBOSUITE, EvalTasks
+    from scvc_lightning.sim.env import TASKS
+
+    ckpt, out = Path(ckpt), Path(out)
+    start = time.perf_counter()
+    cameras = bucket_cameras(config.buckets, config.tuples_per_bucket, config.official_tasks, config.carve)
+    cells = plan_cells(config.tasks, cameras, config.trials, config.seed, config.init_states)
+    records = merge_part_records(out, cells, fingerprint(config, ckpt), num_shards)
+    fit = checked_checkpoint(ckpt, EvalTasks(ROBOSUITE, {t: TASKS.get(t, t) for t in config.tasks},
+                                             config.image_size), config.allow_mismatch)
+    weights = sorted({r.extras.get("weights", config.weights) for r in records}) or [config.weights]
+    data, text = write_summary(out, {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights), **fit,
+                                     "num_planned_episodes": len(cells), "num_run_now": 0,
+                                     "seconds_this_call": round(time.perf_counter() - start, 2)})
     print(text)
     return data

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import multiprocessing as mp
 import sys
 import time
@@ -40,9 +39,9 @@ import numpy as np
 import yaml
 
 from scvc_lightning.cameras import CameraParams
-from scvc_lightning.evaluation.bucketed import (FINGERPRINT_FILENAME, VIDEO_DIRNAME, EvalConfigError,
-                                                _check_fingerprint, _exclusive, _torch_threads,
-                                                check_policy_settings, checked_checkpoint, config_from_dict,
+from scvc_lightning.evaluation.bucketed import (VIDEO_DIRNAME, EvalConfigError, _check_fingerprint, _exclusive,
+                                                _torch_threads, check_policy_settings, checked_checkpoint,
+                                                config_from_dict, merge_part_records, part_dir, shard_cells,
                                                 write_summary)
 from scvc_lightning.evaluation.compare import RESULTS_FILENAME
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
@@ -50,7 +49,7 @@ from scvc_lightning.evaluation.records import EpisodeRecord, append_record, done
 from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EpisodeResult, EpisodeSpec, EvalPlanError,
                                                _video_frame, env_stepper, episode_seed, finish_episode, observe,
                                                run_to_records, select_tuples)
-from scvc_lightning.runs import sha256_file, write_atomic
+from scvc_lightning.runs import sha256_file
 
 BENCHMARK = "liberoplus"
 ALL_BUCKETS = "all"
@@ -219,19 +218,6 @@ def plan_cells(config: LiberoEvalConfig) -> list[LiberoCell]:
             raise EvalPlanError(f"{cell.name} is planned twice (listed twice, or in two requested buckets)")
         seen.add(cell.key)
     return cells
-
-
-def shard_cells(cells: Sequence[LiberoCell], shard_index: int, num_shards: int) -> list[LiberoCell]:
-    """The cells of part ``shard_index`` of ``num_shards``: every ``num_shards``-th task, whole."""
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
-        raise EvalConfigError(f"--shard-index must be in [0, --num-shards) and --num-shards >= 1, got {shard_index} "
-                              f"and {num_shards}")
-    order = {name: i for i, name in enumerate(dict.fromkeys(c.name for c in cells))}
-    return [c for c in cells if order[c.name] % num_shards == shard_index]
-
-
-def part_dir(out: Path, shard_index: int, num_shards: int) -> Path:
-    return out / f"part-{shard_index:04d}-of-{num_shards:04d}"
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -542,32 +528,9 @@ def merge(config: LiberoEvalConfig, ckpt: str | Path, out: str | Path, num_shard
     """Check every job-array part and write their union to ``out/episodes.jsonl`` (idempotent)."""
     ckpt, out = Path(ckpt), Path(out)
     cells = plan_cells(config)
-    base = fingerprint(config, ckpt)
     start = time.perf_counter()
-    records: list[EpisodeRecord] = []
-    problems: list[str] = []
-    for index in range(num_shards):
-        part = part_dir(out, index, num_shards)
-        expected = {c.key for c in shard_cells(cells, index, num_shards)}
-        stored = part / FINGERPRINT_FILENAME
-        if not (part / RESULTS_FILENAME).is_file() or not stored.is_file():
-            problems.append(f"{part.name}: not run yet ({len(expected)} episodes)")
-            continue
-        if json.loads(stored.read_text()) != {**base, "part": [index, num_shards]}:
-            problems.append(f"{part.name}: written with other settings or another checkpoint")
-            continue
-        part_records = read_records(part / RESULTS_FILENAME)
-        missing = expected - {r.cell for r in part_records}
-        if missing:
-            problems.append(f"{part.name}: {len(missing)} of {len(expected)} episodes missing (rerun that part)")
-        records += part_records
-    if problems:
-        raise EvalConfigError(f"cannot merge {out}: " + "; ".join(problems))
+    merged = merge_part_records(out, cells, fingerprint(config, ckpt), num_shards)
     fit = check_checkpoint(config, ckpt, cells)
-    _check_fingerprint(out, base)
-    with _exclusive(out):
-        write_atomic(out / RESULTS_FILENAME, "".join(r.to_json() + "\n" for r in records))
-        merged = read_records(out / RESULTS_FILENAME)
     data, text = write_summary(out, _summary_settings(config, ckpt, merged, len(cells), 0, start, fit))
     print(text)
     return data

@@ -50,9 +50,17 @@ def _backend_message(cause: BaseException) -> str:
 
 
 def ensure_gl_default() -> None:
-    """Default ``MUJOCO_GL`` to ``egl`` on Linux when unset (must run before robosuite is imported)."""
+    """Default ``MUJOCO_GL`` to ``egl`` on Linux when unset (must run before robosuite is imported).
+
+    Job runners hide the GPUs of a CPU job with an empty ``CUDA_VISIBLE_DEVICES`` (submitit's local executor,
+    Slurm without ``--gpus``); robosuite's EGL context then parses ``""`` as a device id and fails. There,
+    ``MUJOCO_EGL_DEVICE_ID`` (unless set) names EGL device 0, which on a machine without GPUs is Mesa's software
+    device, the one EGL takes without either variable."""
     if platform.system() == "Linux" and not os.environ.get("MUJOCO_GL"):
         os.environ["MUJOCO_GL"] = _DEFAULT_LINUX_GL
+    if (os.environ.get("MUJOCO_GL") == "egl" and os.environ.get("CUDA_VISIBLE_DEVICES") == ""
+            and not os.environ.get("MUJOCO_EGL_DEVICE_ID")):
+        os.environ["MUJOCO_EGL_DEVICE_ID"] = "0"
 
 
 def import_robosuite(probe: bool = True) -> ModuleType:

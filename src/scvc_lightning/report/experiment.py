@@ -1,0 +1,315 @@
+"""The report of a seeds x lambdas x recipes experiment (``scvc experiment``'s last job).
+
+From every merged evaluation it builds, per suite (``nominal``, ``buckets``) and bucket, the outcome arrays
+``(seeds, cells, trials)`` of each (variant, lambda) and each evaluated checkpoint, and reports, for every lambda
+against its variant's control (lambda 0) with the same seeds:
+
+* per bucket: both arms' success, the difference averaged over the checkpoints with the paired hierarchical
+  interval (:func:`scvc_lightning.stats.hierarchical_bootstrap`: training seeds, cells, initial states with the
+  trials inside) beside today's cell-only interval (:func:`scvc_lightning.stats.paired_task_bootstrap` on cell
+  means), and the difference at each checkpoint;
+* the per-seed differences, the control-to-control spread and, with ``grid.aa_seeds``, the A/A comparison of the
+  control against itself under other seeds (its interval should cover zero);
+* the endpoints fixed in the config: the primary buckets and, per axis, the interaction contrast (held-out minus
+  in-distribution difference, which a uniform shift cancels);
+* rliable's estimates where they fit (the mean over runs and tasks with its stratified bootstrap interval and the
+  probability of improvement): rliable resamples each algorithm's runs independently, so it ignores that both arms
+  share seeds, cells and initial states; the paired hierarchical interval is the one the claims rest on;
+* the held-out guard of every fit at its last validation.
+
+Outputs: ``report.md``, ``results.json`` (every number), ``dose_response.png``, ``endpoints.png``.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.runs import write_atomic, write_json_atomic
+from scvc_lightning.stats import hierarchical_bootstrap, paired_task_bootstrap
+
+
+class ReportDataError(ValueError):
+    """Evaluations that cannot be put on one grid (missing cells or trials)."""
+
+
+def _records(run_dir: str) -> list[Any]:
+    from scvc_lightning.evaluation.records import read_records
+
+    return read_records(Path(run_dir) / "episodes.jsonl")
+
+
+def outcome_table(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[tuple, dict[str, Any]]:
+    """(variant, lambda, seed, step, bucket) -> {"cells": [...], "y": (C, K) 0/1, "seeds": (C, K) episode seeds}."""
+    from scvc_lightning.experiment import arm_runs, fit_name, result_job
+
+    table: dict[tuple, dict[str, Any]] = {}
+    for variant, lam, seed in arm_runs(config):
+        fit = fit_name(variant, lam, seed)
+        for step in config.arms["checkpoints"]:
+            for suite in config.eval["suites"]:
+                by_bucket: dict[str, dict[str, dict[int, Any]]] = defaultdict(lambda: defaultdict(dict))
+                run = fit
+                for r in _records(inputs[result_job(fit, step, suite, config.eval["parts"])]["run"]):
+                    by_bucket[r.bucket][r.task_id][r.trial] = r
+                for bucket, cells in by_bucket.items():
+                    names = sorted(cells)
+                    trials = sorted(cells[names[0]])
+                    if any(sorted(cells[n]) != trials for n in names):
+                        raise ReportDataError(f"{run} step {step}: the cells of {bucket} ran different trials")
+                    table[(variant, lam, seed, step, bucket)] = {
+                        "cells": names, "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
+                        "seeds": np.array([[cells[n][k].seed for k in trials] for n in names])}
+    return table
+
+
+def arm_array(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int], bucket: str
+              ) -> tuple[np.ndarray, list[str], bool]:
+    """(S, C, K) success averaged over the checkpoints, the cells, and whether trials share initial states."""
+    entries = [[table[(variant, lam, s, step, bucket)] for step in steps] for s in seeds]
+    cells = entries[0][0]["cells"]
+    if any(e["cells"] != cells for row in entries for e in row):
+        raise ReportDataError(f"{variant} {lam}: the runs evaluated different cells in {bucket}")
+    y = np.stack([np.mean([e["y"] for e in row], axis=0) for row in entries])  # (S, C, K)
+    trial_seeds = entries[0][0]["seeds"]
+    shared = bool(np.all(trial_seeds == trial_seeds[:1]))  # every cell's trial k from one initial state
+    return y, cells, shared
+
+
+def compare(table: Mapping, variant: str, lam: float, control_seeds: tuple[int, ...], method_seeds: tuple[int, ...],
+            steps: list[int], bucket: str, stats: Mapping[str, Any], control_lambda: float = 0.0) -> dict[str, Any]:
+    """One row: method (lambda ``lam``, ``method_seeds``) against the control, paired seed by seed."""
+    yc, cells, shared = arm_array(table, variant, control_lambda, control_seeds, steps, bucket)
+    ym, _, _ = arm_array(table, variant, lam, method_seeds, steps, bucket)
+    d = 100.0 * (ym - yc)
+    kw = {"num_resamples": stats["resamples"], "seed": stats["seed"], "confidence": stats["confidence"]}
+    hier = hierarchical_bootstrap([d], shared_trials=shared, **kw)
+    cell = paired_task_bootstrap(100 * yc.mean((0, 2)), 100 * ym.mean((0, 2)), **kw)
+    per_step = {}
+    for step in steps:
+        c1, _, _ = arm_array(table, variant, control_lambda, control_seeds, [step], bucket)
+        m1, _, _ = arm_array(table, variant, lam, method_seeds, [step], bucket)
+        per_step[str(step)] = hierarchical_bootstrap([100 * (m1 - c1)], shared_trials=shared, **kw).__dict__
+    per_seed = [{"control_seed": int(sc), "method_seed": int(sm), "control": float(100 * yc[i].mean()),
+                 "method": float(100 * ym[i].mean()),
+                 **{k: v for k, v in hierarchical_bootstrap([d[i:i + 1]], shared_trials=shared,
+                                                            levels=("cells", "trials"), **kw).__dict__.items()
+                    if k in ("delta", "low", "high")}}
+                for i, (sc, sm) in enumerate(zip(control_seeds, method_seeds))]
+    return {"bucket": bucket, "num_cells": len(cells), "num_trials": int(yc.shape[2]), "shared_trials": shared,
+            "control": float(100 * yc.mean()), "method": float(100 * ym.mean()), "hierarchical": hier.__dict__,
+            "cell_only": {"delta": cell.delta, "low": cell.low, "high": cell.high}, "per_step": per_step,
+            "per_seed": per_seed, "control_per_seed": [float(100 * x) for x in yc.mean((1, 2))]}
+
+
+def contrast(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int], held_out: str,
+             in_dist: str, stats: Mapping[str, Any]) -> dict[str, Any]:
+    """The interaction contrast: (held-out difference) - (in-distribution difference), seeds resampled jointly."""
+    arrays, shared_all = [], True
+    for bucket in (held_out, in_dist):
+        yc, _, shared = arm_array(table, variant, 0.0, seeds, steps, bucket)
+        ym, _, _ = arm_array(table, variant, lam, seeds, steps, bucket)
+        arrays.append(100.0 * (ym - yc))
+        shared_all &= shared
+    result = hierarchical_bootstrap(arrays, [1.0, -1.0], shared_trials=shared_all, num_resamples=stats["resamples"],
+                                    seed=stats["seed"], confidence=stats["confidence"])
+    return {"held_out": held_out, "in_dist": in_dist, **result.__dict__}
+
+
+def rliable_estimates(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int],
+                      bucket: str, reps: int = 2000) -> dict[str, Any] | None:
+    """rliable's mean (stratified bootstrap over runs) per arm and the probability of improvement, or None."""
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        return None
+    yc, _, _ = arm_array(table, variant, 0.0, seeds, steps, bucket)
+    ym, _, _ = arm_array(table, variant, lam, seeds, steps, bucket)
+    scores = {"control": 100 * yc.mean(2), "method": 100 * ym.mean(2)}  # (runs, tasks) = (seeds, cells)
+    rng = np.random.RandomState(0)
+    point, interval = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps=reps,
+                                                 random_state=rng)
+    p_point, p_interval = rly.get_interval_estimates({"method>control": (scores["method"], scores["control"])},
+                                                     metrics.probability_of_improvement, reps=reps, random_state=rng)
+    return {arm: {"mean": float(point[arm][0]), "low": float(interval[arm][0][0]), "high": float(interval[arm][1][0])}
+            for arm in scores} | {"probability_of_improvement": {
+                "value": float(p_point["method>control"]), "low": float(p_interval["method>control"][0]),
+                "high": float(p_interval["method>control"][1])}}
+
+
+def final_guard(metrics_csv: str) -> dict[str, float]:
+    import csv
+
+    last: dict[str, float] = {}
+    if not Path(metrics_csv).is_file():
+        return last
+    with open(metrics_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            for key, value in row.items():
+                if key and (key.startswith("guard/") or key.startswith("val/action_mae")) and value not in (None, ""):
+                    last[key] = float(value)
+    return last
+
+
+def analyse(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Every number of the report (``results.json``)."""
+    from scvc_lightning.experiment import arm_runs, fit_name
+
+    table = outcome_table(config, inputs)
+    steps, stats, seeds = config.arms["checkpoints"], config.stats, config.seeds
+    buckets = sorted({key[4] for key in table}, key=lambda b: (b != NOMINAL_BUCKET, b))
+    results: dict[str, Any] = {"buckets": buckets, "variants": {}, "guard": {}}
+    for variant, spec in config.variants.items():
+        out: dict[str, Any] = {}
+        for lam in [x for x in spec["lambdas"] if x != 0.0]:
+            rows = {b: compare(table, variant, lam, seeds, seeds, steps, b, stats) for b in buckets}
+            contrasts = {axis: contrast(table, variant, lam, seeds, steps, c["held_out"], c["in_dist"], stats)
+                         for axis, c in dict(config.endpoints.get("interactions") or {}).items()
+                         if c["held_out"] in buckets and c["in_dist"] in buckets}
+            out[str(lam)] = {"rows": rows, "interactions": contrasts,
+                             "rliable": {b: rliable_estimates(table, variant, lam, seeds, steps, b,
+                                                              reps=min(2000, stats["resamples"]))
+                                         for b in [NOMINAL_BUCKET, *config.endpoints["primary"]] if b in buckets}}
+        results["variants"][variant] = out
+    if config.aa_seeds:
+        first = next(iter(config.variants))
+        results["aa"] = {b: compare(table, first, 0.0, seeds, config.aa_seeds, steps, b, stats) for b in buckets}
+    for variant, lam, seed in arm_runs(config):
+        name = fit_name(variant, lam, seed)
+        results["guard"][name] = final_guard(inputs[name]["metrics"])
+    return results
+
+
+def _pm(row: Mapping[str, Any]) -> str:
+    return f"{row['delta']:+.1f} ({row['low']:+.1f}, {row['high']:+.1f})"
+
+
+def markdown(config: Any, results: Mapping[str, Any]) -> str:
+    primary = list(config.endpoints["primary"])
+    lines = ["# Held-out viewpoint experiment: seeds x lambdas x recipes", "",
+             f"- config: `{config.path}`; seeds {list(config.seeds)}"
+             + (f"; A/A control seeds {list(config.aa_seeds)}" if config.aa_seeds else ""),
+             f"- checkpoints evaluated: steps {config.arms['checkpoints']} of {config.arms['steps']} "
+             "(differences are averaged over them; each is also reported alone)",
+             f"- primary endpoints (fixed in the config): {', '.join(primary)}; interactions: "
+             + (", ".join(f"{a} ({c['held_out']} - {c['in_dist']})"
+                          for a, c in dict(config.endpoints.get("interactions") or {}).items()) or "none"),
+             f"- intervals: {int(100 * config.stats['confidence'])}% percentile intervals, "
+             f"{config.stats['resamples']} resamples; 'hierarchical' resamples training seeds (paired), cells and "
+             "initial states with their trials; 'cell-only' resamples cells of pooled rates (the task bootstrap)",
+             ""]
+    for variant, by_lambda in results["variants"].items():
+        for lam, data in by_lambda.items():
+            lines += [f"## {variant}: lambda {lam} against lambda 0", "",
+                      "| bucket | cells x trials | control % | method % | Delta, hierarchical | Delta, cell-only | "
+                      + " | ".join(f"step {s}" for s in config.arms["checkpoints"]) + " |",
+                      "|---|---|---:|---:|---|---|" + "---|" * len(config.arms["checkpoints"])]
+            for bucket, row in data["rows"].items():
+                mark = "**" if bucket in primary else ""
+                lines.append(f"| {mark}{bucket}{mark} | {row['num_cells']} x {row['num_trials']}"
+                             f"{' (shared states)' if row['shared_trials'] else ''} | {row['control']:.1f} | "
+                             f"{row['method']:.1f} | {_pm(row['hierarchical'])} | {_pm(row['cell_only'])} | "
+                             + " | ".join(_pm(row["per_step"][str(s)]) for s in config.arms["checkpoints"]) + " |")
+            lines += ["", "Per seed (difference averaged over checkpoints; interval over cells and trials only):", "",
+                      "| bucket | " + " | ".join(f"seed {p['method_seed']}" for p in
+                                                  next(iter(data["rows"].values()))["per_seed"]) + " |",
+                      "|---|" + "---|" * len(config.seeds)]
+            for bucket in [NOMINAL_BUCKET, *primary]:
+                if bucket in data["rows"]:
+                    lines.append(f"| {bucket} | " + " | ".join(_pm(p) for p in data["rows"][bucket]["per_seed"])
+                                 + " |")
+            if data["interactions"]:
+                lines += ["", "| interaction contrast | Delta(held-out) - Delta(in-dist), hierarchical |", "|---|---|"]
+                for axis, c in data["interactions"].items():
+                    lines.append(f"| {axis}: {c['held_out']} - {c['in_dist']} | {_pm(c)} |")
+            estimates = {b: e for b, e in data["rliable"].items() if e}
+            if estimates:
+                lines += ["", "rliable (unpaired: each arm's runs resampled on their own):", "",
+                          "| bucket | control mean | method mean | P(method > control) |", "|---|---|---|---|"]
+                for b, e in estimates.items():
+                    p = e["probability_of_improvement"]
+                    lines.append(f"| {b} | {e['control']['mean']:.1f} ({e['control']['low']:.1f}, "
+                                 f"{e['control']['high']:.1f}) | {e['method']['mean']:.1f} ({e['method']['low']:.1f},"
+                                 f" {e['method']['high']:.1f}) | {p['value']:.2f} ({p['low']:.2f}, {p['high']:.2f}) |")
+            lines.append("")
+    if "aa" in results:
+        lines += ["## A/A: the control against itself under other seeds", "",
+                  "| bucket | control seeds % | A/A seeds % | Delta, hierarchical | covers 0 | Delta, cell-only |",
+                  "|---|---:|---:|---|---|---|"]
+        for bucket, row in results["aa"].items():
+            h = row["hierarchical"]
+            lines.append(f"| {bucket} | {row['control']:.1f} | {row['method']:.1f} | {_pm(h)} | "
+                         f"{'yes' if h['low'] <= 0 <= h['high'] else 'NO'} | {_pm(row['cell_only'])} |")
+        lines.append("")
+    lines += ["## Guard at the last validation (held-out pairs)", "", "| fit | covariant ratio | reference | "
+              "invariant disagreement: action | val/action_mae |", "|---|---:|---:|---:|---:|"]
+    for name, g in results["guard"].items():
+        lines.append(f"| {name} | {g.get('guard/covariant_ratio', float('nan')):.4f} | "
+                     f"{g.get('guard/reference', float('nan')):.3f} | "
+                     f"{g.get('guard/invariant_disagreement/action', float('nan')):.4g} | "
+                     f"{g.get('val/action_mae', float('nan')):.4f} |")
+    return "\n".join(lines) + "\n"
+
+
+def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    shown = [NOMINAL_BUCKET, *config.endpoints["primary"]]
+    fig = Figure(figsize=(4.2 * len(shown), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    for ax, bucket in zip(axes, shown):
+        for variant, by_lambda in results["variants"].items():
+            lams = [float(x) for x in by_lambda if bucket in by_lambda[x]["rows"]]
+            rows = [by_lambda[str(x)]["rows"][bucket]["hierarchical"] for x in lams]
+            if rows:
+                ax.errorbar(lams, [r["delta"] for r in rows], yerr=[[r["delta"] - r["low"] for r in rows],
+                                                                    [r["high"] - r["delta"] for r in rows]],
+                            fmt="o-", capsize=3, label=variant)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_title(bucket, fontsize=9)
+        ax.set_xlabel("lambda")
+        ax.set_ylabel("method - control (points)")
+        ax.legend(fontsize=7)
+    FigureCanvasAgg(fig)
+    dose = out / "dose_response.png"
+    fig.savefig(dose, dpi=110)
+    rows = [(f"{v} l={lam} {b}", data["rows"][b]) for v, by in results["variants"].items()
+            for lam, data in by.items() for b in shown if b in data["rows"]]
+    fig = Figure(figsize=(7.5, 0.32 * len(rows) + 1.2), layout="constrained")
+    ax = fig.subplots()
+    for i, (label, row) in enumerate(rows):
+        h, c = row["hierarchical"], row["cell_only"]
+        ax.plot([h["low"], h["high"]], [i, i], color="C0", lw=3, label="hierarchical" if i == 0 else None)
+        ax.plot([c["low"], c["high"]], [i + 0.25, i + 0.25], color="C1", lw=1.5, label="cell-only" if i == 0 else None)
+        ax.plot([h["delta"]], [i], "ko", ms=3)
+    ax.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=7)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.invert_yaxis()
+    ax.set_xlabel("method - control, points (95% intervals)")
+    ax.legend(fontsize=7, loc="lower right")
+    FigureCanvasAgg(fig)
+    forest = out / "endpoints.png"
+    fig.savefig(forest, dpi=110)
+    return {"dose_response": str(dose), "endpoints": str(forest)}
+
+
+def write_report(config: Any, out: Path, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Analyse, then write ``report.md``, ``results.json`` and the figures under ``out``; returns their paths."""
+    out = Path(out)
+    results = analyse(config, inputs)
+    write_json_atomic(out / "results.json", results)
+    paths = figures(config, results, out)
+    write_atomic(out / "report.md", markdown(config, results)
+                 + f"\n![dose response]({Path(paths['dose_response']).name})\n\n"
+                   f"![endpoints]({Path(paths['endpoints']).name})\n")
+    return {"report": str(out / "report.md"), "results": str(out / "results.json"), **paths}
+
+
+__all__ = ["analyse", "compare", "contrast", "markdown", "outcome_table", "write_report"]
