@@ -1,246 +1,213 @@
-"""`scvc experiment run`: config validation, stage skipping and refusal, and the smoke experiment end to end."""
+"""`scvc experiment`: the config, the plan of jobs, their skip / resume / refuse semantics, the executor (submitit's
+local executor, real subprocesses) and the report's statistics on records whose answer is known."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
+import numpy as np
 import pytest
-import torch
 import yaml
-from liberoplus_data import TASK_CLASSIFICATION as OFFICIAL_TASKS
 
-from scvc_lightning import experiment
-from scvc_lightning.commands import experiment as experiment_command
-from scvc_lightning.experiment import (STAGES, ExperimentError, check_stage, deep_merge, load_experiment,
-                                       run_stage)
+from scvc_lightning.evaluation.records import EpisodeRecord, append_record, make_task_id
+from scvc_lightning.experiment import (ExperimentConfig, ExperimentError, arm_runs, fit_name, flatten, load_experiment,
+                                       merged_fit_config, plan, result_job)
+from scvc_lightning.jobs import Job, JobSettingsError, PlanError, check_plan, run_job, status
 
 REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "configs" / "experiment" / "heldout_smoke.yaml"
-FULL = REPO / "configs" / "experiment" / "heldout.yaml"
-NUM_BUCKETS = 13  # nominal + the 12 buckets of the packaged carve spec
+GRID = REPO / "configs" / "experiment" / "grid_lift.yaml"
+SMOKE = REPO / "configs" / "experiment" / "grid_smoke.yaml"
 
 
-def _variant(tmp_path: Path, edit: dict, name: str = "variant.yaml") -> Path:
-    """A copy of the smoke config with ``edit`` deep-merged in; relative paths rewritten to stay valid."""
+def test_the_shipped_grid_plans_every_fit_and_evaluation():
+    config = load_experiment(GRID)
+    jobs = plan(config)
+    check_plan(jobs)
+    kinds = {k: sum(j.kind == k for j in jobs) for k in {j.kind for j in jobs}}
+    # 4 + 2 + 2 lambdas x 3 seeds, 3 A/A control seeds; 2 checkpoints x 2 suites each; one job per evaluation
+    assert kinds == {"adopt_shards": 2, "adopt_reference": 1, "fit": 27, "eval": 108, "report": 1}
+    assert len(arm_runs(config)) == 27 and ("paper_lr", 0.0, 3) in arm_runs(config)
+    by_name = {j.name: j for j in jobs}
+    fit = by_name[fit_name("authors", 0.1, 2)]
+    assert fit.needs == ("data/dart_rollouts", "reference")
+    assert fit.settings["overlay"]["model"]["lambda_cv"] == 0.1 and fit.settings["overlay"]["seed_everything"] == 2
+    nominal = by_name[result_job(fit.name, 500, "nominal", 1)]
+    assert nominal.needs == (fit.name,) and nominal.settings["eval"]["trials"] == 30
+    buckets = by_name[result_job(fit.name, 1000, "buckets", 1)].settings["eval"]
+    assert buckets["init_states"] == "per_cell" and buckets["trials"] == 5 and len(buckets["buckets"]) == 12
+    assert set(by_name["report"].needs) >= {j.name for j in jobs if j.kind in ("fit", "eval")}
+
+
+def test_the_fits_of_a_variant_differ_in_lambda_and_seed_only():
+    config = load_experiment(GRID)
+    for variant, spec in config.variants.items():
+        base = flatten(merged_fit_config(config, variant, 0.0, config.seeds[0]))
+        for lam in spec["lambdas"]:
+            for seed in config.seeds:
+                other = flatten(merged_fit_config(config, variant, lam, seed))
+                differing = {k for k in set(base) | set(other) if base.get(k) != other.get(k)}
+                assert differing <= {"model.lambda_cv", "seed_everything", "model.noise_seed", "data.seed"}
+    authors = flatten(merged_fit_config(config, "authors", 0.1, 0))
+    assert authors["data.rollout_fraction"] == 0.5 and authors["model.optimizer.init_args.lr"] == 5e-5
+    assert authors["model.scheduler.class_path"] == "scvc_lightning.schedules.WarmupSchedule"
+
+
+def _edited(tmp_path: Path, edit) -> Path:
     data = yaml.safe_load(SMOKE.read_text())
-    root = SMOKE.parent
-
-    def absolute(value: str) -> str:
-        return str((root / value).resolve())
-
-    data["render"]["base"] = absolute(data["render"]["base"])
-    data["render"]["settings"]["cameras"]["carve"] = absolute(data["render"]["settings"]["cameras"]["carve"])
-    data["eval"]["base"] = absolute(data["eval"]["base"])
-    data["train"]["base"] = absolute(data["train"]["base"])
-    for key in ("reference", "control", "method"):
-        if data["train"][key] is not None:
-            data["train"][key] = absolute(data["train"][key])
-    path = tmp_path / name
-    path.write_text(yaml.safe_dump(deep_merge(data, edit)))
+    edit(data)
+    path = SMOKE.parent / f"_test_{tmp_path.name}.yaml"  # beside the shipped one: its relative paths resolve
+    path.write_text(yaml.safe_dump(data))
     return path
 
 
-@pytest.mark.parametrize("path", [SMOKE, FULL])
-def test_shipped_configs_load_and_plan_every_bucket(path):
-    config = load_experiment(path, str(OFFICIAL_TASKS))
-    settings = experiment.eval_settings(config, "x.ckpt", "0")
-    buckets = settings["eval"]["buckets"]
-    assert len(buckets) == NUM_BUCKETS and buckets[0] == "nominal" and "c2_azimuth/extrap" in buckets
-    assert settings["eval"]["tasks"] == config.render["settings"]["tasks"]
-    # the evaluation buckets come from the same carve file the render trains from
-    assert settings["eval"]["carve"] == config.render["settings"]["cameras"]["carve"]
-    assert config.train["reference_steps"] % config.train["checkpoint_every"] == 0
-
-
-def test_deep_merge_replaces_leaves_and_keeps_siblings():
-    base = {"a": {"b": 1, "c": [1, 2]}, "d": 3}
-    assert deep_merge(base, {"a": {"c": [9]}, "e": 4}) == {"a": {"b": 1, "c": [9]}, "d": 3, "e": 4}
-    assert base == {"a": {"b": 1, "c": [1, 2]}, "d": 3}
-
-
 @pytest.mark.parametrize("edit, message", [
-    ({"train": {"checkpoint_every": 3}}, "must divide train.reference_steps"),
-    ({"train": {"batch_size": 0}}, "train.batch_size must be an integer >= 1"),
-    ({"train": {"epochs": 3}}, "unknown key(s) ['epochs']"),
-    ({"eval": {"settings": {"tasks": ["Stack"]}}}, "eval.settings.tasks"),
-    ({"render": {"base": "/nonexistent/render.yaml"}}, "render.base: no file"),
-    ({"surprise": 1}, "unknown key(s) ['surprise']"),
+    (lambda d: d["grid"].update(seeds=[0, 1]), "at least 3 training seeds"),
+    (lambda d: d["grid"]["variants"]["paper_lr"].update(lambdas=[0.5, 2.0]), "must list the control 0"),
+    (lambda d: d["arms"].update(checkpoints=[2, 3]), "multiples of checkpoint_every"),
+    (lambda d: d["eval"]["settings"].update(workers=2), "eval.settings.workers"),
+    (lambda d: d.pop("endpoints"), "endpoints.primary"),
+    (lambda d: d.update(surprise=1), "unknown key(s) ['surprise']"),
+    (lambda d: d["grid"].update(aa_seeds=[1, 5, 6]), "none of them in grid.seeds"),
 ])
 def test_bad_configs_are_refused_with_the_key(tmp_path, edit, message):
-    with pytest.raises(ExperimentError, match=None) as info:
-        load_experiment(_variant(tmp_path, edit), str(OFFICIAL_TASKS))
-    assert message in str(info.value)
+    path = _edited(tmp_path, edit)
+    try:
+        with pytest.raises(ExperimentError) as raised:
+            load_experiment(path)
+        assert message in str(raised.value)
+    finally:
+        path.unlink()
 
 
-def test_arms_that_differ_beyond_lambda_are_refused(tmp_path):
-    wrong = REPO / "configs" / "arms" / "wrong_coordinate.yaml"
-    with pytest.raises(ExperimentError, match=r"differ in model.lambda_cv only, but differ in \['model.frames', "
-                                              r"'model.lambda_cv'\]"):
-        load_experiment(_variant(tmp_path, {"train": {"method": str(wrong)}}), str(OFFICIAL_TASKS))
-    swapped = {"train": {"control": None, "method": str(REPO / "configs" / "arms" / "control.yaml")}}
-    with pytest.raises(ExperimentError, match="needs model.lambda_cv 0"):
-        load_experiment(_variant(tmp_path, swapped), str(OFFICIAL_TASKS))
+def test_the_runs_configs_are_checked_to_differ_in_lambda_and_seed_only(tmp_path):
+    from scvc_lightning.report.experiment import check_saved_configs
+
+    def saved(lam, seed, lr=5e-5, root="a"):
+        path = tmp_path / f"{lam}-{seed}-{lr}-{root}.yaml"
+        path.write_text(yaml.safe_dump({"seed_everything": seed, "model": {"lambda_cv": lam, "noise_seed": seed,
+                                                                           "optimizer": {"lr": lr}},
+                                        "data": {"seed": seed}, "trainer": {"default_root_dir": f"/{root}/{lam}"}}))
+        return path
+
+    check_saved_configs({"v": [saved(0.0, 0), saved(2.0, 1, root="b")]})
+    with pytest.raises(ValueError, match=r"differ in \['model.optimizer.lr'\]"):
+        check_saved_configs({"v": [saved(0.0, 0), saved(2.0, 0, lr=3e-4)]})
 
 
-def test_each_fit_is_the_base_then_its_overlays(tmp_path):
-    config = load_experiment(SMOKE, str(OFFICIAL_TASKS))
-    method, control = REPO / "configs" / "method.yaml", REPO / "configs" / "arms" / "control.yaml"
-    assert experiment.fit_configs(config.train, "method") == [str(method)]
-    assert experiment.fit_configs(config.train, "control") == [str(method), str(control)]
-    assert experiment.fit_configs(config.train, "reference") == [str(method), str(control)]
-    settings = experiment.fit_settings(config, "control", "shards", "0", None)
-    assert settings["configs"] == [str(method), str(control)] and len(settings["configs_sha256"]) == 2
-    listed = load_experiment(_variant(tmp_path, {"train": {"method": [], "control": [str(control)]}}),
-                             str(OFFICIAL_TASKS))
-    assert listed.train["method"] == [] and listed.train["control"] == [str(control)]
-    with pytest.raises(ExperimentError, match="train.method must be an overlay path"):
-        load_experiment(_variant(tmp_path, {"train": {"method": 3}}), str(OFFICIAL_TASKS))
+# ---- jobs: skip, resume, refuse ------------------------------------------------------------------------------
 
 
-def test_a_stage_runs_once_then_skips_and_refuses_changed_settings(tmp_path):
+def test_a_job_runs_once_then_skips_and_refuses_changed_settings_or_inputs(tmp_path):
     calls = []
 
-    def body(stage_dir: Path) -> dict:
-        calls.append(stage_dir)
-        return {"value": 1}
+    def body(job, directory, inputs):
+        calls.append(job.name)
+        return {"value": job.settings["x"] + sum(i["value"] for i in inputs.values())}
 
-    timings: dict = {}
-    first = run_stage(tmp_path, "compare", {"seed": 0}, body, timings)
-    assert calls == [tmp_path / "compare"] and first["outputs"] == {"value": 1} and not timings["compare"]["skipped"]
-    again = run_stage(tmp_path, "compare", {"seed": 0}, body, timings)
-    assert len(calls) == 1 and again == first and timings["compare"]["skipped"]
-    with pytest.raises(ExperimentError, match=r"stage 'compare'.*seed: 0 -> 1.*guard, report"):
-        run_stage(tmp_path, "compare", {"seed": 1}, body, timings)
-    assert len(calls) == 1
-
-
-def test_a_started_stage_with_other_settings_is_refused(tmp_path):
-    (tmp_path / "render").mkdir()
-    (tmp_path / "render" / "settings.json").write_text(json.dumps({"stage": "render", "settings": {"n": 1}}))
-    assert check_stage(tmp_path, "render", {"n": 1}) is False  # started, same settings: resume
-    with pytest.raises(ExperimentError, match="stage 'render' .* started with other settings"):
-        check_stage(tmp_path, "render", {"n": 2})
-
-
-@pytest.mark.slow
-@pytest.mark.sim
-def test_smoke_experiment_writes_a_complete_report_and_a_rerun_skips_every_stage(tmp_path, capsys):
-    out = tmp_path / "exp"
-    argv = ["run", str(SMOKE), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]
-    assert experiment_command.main(argv) == 0
-    first = capsys.readouterr().out
-    for stage in STAGES:
-        done = json.loads((out / stage / "done.json").read_text())
-        assert done["stage"] == stage and done["seconds"] >= 0
-        assert f"] {stage}: finished in" in first
-
-    config = yaml.safe_load(SMOKE.read_text())
-    # the reference and both arms end at their step budget; the arms start from the reference's weights
-    for stage, steps in (("reference", config["train"]["reference_steps"]), ("control", config["train"]["arm_steps"]),
-                         ("method", config["train"]["arm_steps"])):
-        ckpt = torch.load(out / stage / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
-        assert ckpt["global_step"] == steps
-        assert ckpt["hyper_parameters"]["single_view"] is (stage == "reference")
-    control_hp = torch.load(out / "control" / "checkpoints" / "last.ckpt", weights_only=False)["hyper_parameters"]
-    method_hp = torch.load(out / "method" / "checkpoints" / "last.ckpt", weights_only=False)["hyper_parameters"]
-    assert control_hp["lambda_cv"] == 0.0 and method_hp["lambda_cv"] == 2.0
-    assert control_hp["init_weights"] == method_hp["init_weights"] == str(out / "reference" / "checkpoints" /
-                                                                          "last.ckpt")
-
-    # both arms evaluated on identical cells with identical seeds (paired)
-    cells = {}
-    for arm in ("control", "method"):
-        lines = (out / f"eval_{arm}" / "run" / "episodes.jsonl").read_text().splitlines()
-        records = [json.loads(line) for line in lines]
-        cells[arm] = sorted((r["task_id"], r["trial"], r["seed"], r["bucket"]) for r in records)
-        assert len({r["bucket"] for r in records}) == NUM_BUCKETS
-    assert cells["control"] == cells["method"]
-
-    comparison = json.loads((out / "compare" / "comparison.json").read_text())
-    assert len(comparison["rows"]) == NUM_BUCKETS
-    for name in ("table.md", "table.csv", "forest.png", "comparison.json"):
-        assert (out / "compare" / name).stat().st_size > 0
-    assert (out / "guard" / "guard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-    report = (out / "report.md").read_text()
-    for needle in ("git commit (when this report was written):", "## Wall time per stage", "| reference |",
-                   "in-distribution preservation", "C2 azimuth", "compare/forest.png", "guard/guard.png",
-                   "scvc experiment run", "## Guard at the final validation", "invariant disagreement: action"):
-        assert needle in report, needle
-    for link in ("compare/forest.png", "guard/guard.png", "eval_control/run/summary.md"):
-        assert (out / link).is_file()
-
-    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    assert experiment_command.main(argv) == 0
-    second = capsys.readouterr().out
-    for stage in STAGES:
-        assert f"] {stage}: done (" in second and f"] {stage}: running" not in second
-    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == mtimes
-
-    # a changed setting of a finished stage is refused, naming the stage
-    changed = _variant(tmp_path, {"eval": {"settings": {"trials": 2}}})
-    assert experiment_command.main(["run", str(changed), "--out", str(out), "--official-tasks", str(OFFICIAL_TASKS)]) == 2
-    assert "stage 'eval_control'" in capsys.readouterr().err
+    a, b = Job("a", "k", {"x": 1}), Job("b", "k", {"x": 10}, needs=("a",))
+    check_plan([a, b])
+    with pytest.raises(PlanError, match="planned at or after it"):
+        check_plan([b, a])
+    assert status(tmp_path, a) == "pending"
+    with pytest.raises(JobSettingsError, match="needs a, which is not done"):
+        run_job(b, tmp_path, body)
+    assert run_job(a, tmp_path, body) == {"value": 1} and run_job(b, tmp_path, body) == {"value": 11}
+    assert run_job(a, tmp_path, body) == {"value": 1} and calls == ["a", "b"]  # done: skipped
+    with pytest.raises(JobSettingsError, match=r"other settings \(x: 1 -> 2\)"):
+        status(tmp_path, Job("a", "k", {"x": 2}))
+    (tmp_path / "a" / "done.json").unlink()
+    assert status(tmp_path, a) == "started"  # cut off: runs again
+    run_job(a, tmp_path, lambda job, d, i: {"value": 5})
+    with pytest.raises(JobSettingsError, match=r"was done on other inputs: \['a'\]"):
+        status(tmp_path, b)
 
 
-def test_adopting_shards_and_rendering_them_are_exclusive(tmp_path):
-    shards = REPO / "shards"
-    with pytest.raises(ExperimentError, match="either shards .* or settings"):
-        load_experiment(_variant(tmp_path, {"render": {"shards": str(shards)}}), str(OFFICIAL_TASKS))
-    (tmp_path / "empty").mkdir()
-    data = yaml.safe_load(_variant(tmp_path, {}).read_text())
-    data["render"] = {"shards": str(tmp_path / "empty"), "workers": 1}
-    (tmp_path / "adopt.yaml").write_text(yaml.safe_dump(data))
-    with pytest.raises(ExperimentError, match=r"render.shards \(index.json\)"):
-        load_experiment(tmp_path / "adopt.yaml", str(OFFICIAL_TASKS))
+def test_the_local_executor_runs_jobs_in_processes_in_order_and_resumes(tmp_path, monkeypatch):
+    """submitit's local executor: at most max_parallel at a time, a job after its inputs, a failure blocks only
+    its dependants, and a second run submits only what is not done."""
+    from scvc_lightning.executor import ExecutionError, execute, raise_if_failed
+
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(REPO / "tests" / "data"), os.environ.get("PYTHONPATH", "")]))
+    from job_helpers import run_sleep_job
+
+    jobs = [Job("a", "sleep", {"seconds": 0.5}), Job("b", "sleep", {"seconds": 0.5}),
+            Job("c", "sleep", {"seconds": 0.1, "fail": True}, needs=("a",)),
+            Job("d", "sleep", {"seconds": 0.1}, needs=("c",)), Job("e", "sleep", {"seconds": 0.1}, needs=("a", "b"))]
+    report = execute(jobs, tmp_path, run_sleep_job, max_parallel=2, poll_seconds=0.2, log=lambda _: None)
+    assert sorted(report.done) == ["a", "b", "e"] and list(report.failed) == ["c"] and report.blocked == ["d"]
+    assert "RuntimeError: told to fail" in report.failed["c"] and "logs:" in report.failed["c"]
+    spans = {n: json.loads((tmp_path / n / "done.json").read_text())["outputs"] for n in ("a", "b", "e")}
+    assert spans["e"]["start"] >= max(spans["a"]["end"], spans["b"]["end"])  # after both inputs
+    assert spans["a"]["pid"] != spans["b"]["pid"] != os.getpid()  # separate processes
+    assert spans["b"]["start"] < spans["a"]["end"]  # side by side
+    with pytest.raises(ExecutionError, match="c: RuntimeError: told to fail"):
+        raise_if_failed(report)
+    jobs[2] = Job("c", "sleep", {"seconds": 0.1}, needs=("a",))  # fixed: its settings changed, so delete it first
+    (tmp_path / "c" / "settings.json").unlink()
+    again = execute(jobs, tmp_path, run_sleep_job, max_parallel=2, poll_seconds=0.2, log=lambda _: None)
+    assert sorted(again.skipped) == ["a", "b", "e"] and sorted(again.done) == ["c", "d"] and not again.failed
 
 
-def test_adopted_shards_are_leak_checked_and_hashed():
-    shards = REPO / "shards"
-    settings = {"adopt": str(shards), "render": json.loads((shards / "render_config.json").read_text())}
-    outputs = experiment._adopt_shards(settings)(shards)
-    index = json.loads((shards / "index.json").read_text())
-    assert outputs["adopted"] and outputs["index_sha256"] == experiment.sha256_file(shards / "index.json")
-    assert outputs["summary"]["num_pairs"] == sum(s["num_samples"] for s in index["shards"])
+# ---- the report's statistics on known records --------------------------------------------------------------
 
 
-def test_an_adopted_reference_must_be_single_view(tmp_path):
-    for single_view in (True, False):
-        path = tmp_path / f"sv_{single_view}.ckpt"
-        torch.save({"hyper_parameters": {"single_view": single_view}, "global_step": 700}, path)
-        body = experiment._adopt_checkpoint({"adopt": str(path), "sha256": experiment.sha256_file(path)})
-        if single_view:
-            outputs = body(tmp_path)
-            assert outputs["global_step"] == 700 and outputs["ckpt"] == str(path) and outputs["adopted"]
-        else:
-            with pytest.raises(ExperimentError, match="not a single-view reference"):
-                body(tmp_path)
+def _write_runs(tmp_path: Path, config: ExperimentConfig, outcome) -> dict[str, dict]:
+    """Merged-evaluation outputs whose episodes succeed as ``outcome(variant, lam, seed, step, bucket, cell, trial)``
+    says, for every result job of the plan; and fit outputs with an empty metrics file."""
+    inputs: dict[str, dict] = {}
+    cells = {"nominal": [[0, 0, 100, 0, 0]], "c2_azimuth/interp": [[25, 0, 100, 0, 0], [-25, 0, 100, 0, 0]],
+             "c2_azimuth/extrap": [[70, 0, 100, 0, 0], [-70, 0, 100, 0, 0]],
+             "c2_azimuth/in_dist": [[40, 0, 100, 0, 0], [-40, 0, 100, 0, 0]]}
+    for variant, lam, seed in arm_runs(config):
+        fit = fit_name(variant, lam, seed)
+        inputs[fit] = {"metrics": str(tmp_path / "none.csv")}
+        for step in config.arms["checkpoints"]:
+            for suite in config.eval["suites"]:
+                run = tmp_path / result_job(fit, step, suite, config.eval["parts"])
+                run.mkdir(parents=True)
+                for bucket, cams in cells.items():
+                    if (bucket == "nominal") != (suite == "nominal"):
+                        continue
+                    for c, cam in enumerate(cams):
+                        for k in range(4):
+                            append_record(run / "episodes.jsonl", EpisodeRecord(
+                                make_task_id("Lift", cam), "Lift", cam, bucket, k, 1000 + k,
+                                bool(outcome(variant, lam, seed, step, bucket, c, k)), 10))
+                inputs[result_job(fit, step, suite, config.eval["parts"])] = {"run": str(run)}
+    return inputs
 
 
-def test_a_fit_keeps_the_configs_callbacks_with_the_experiment_settings(tmp_path, monkeypatch):
-    """The arms' callbacks: method.yaml's four, with the experiment's EMA decay, checkpoint directory and interval
-    and guard batch cap; the guard keeps the config's sigma grid (so its dashboard matches plain `scvc fit`)."""
-    from scvc_lightning import fitting
+def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path):
+    from scvc_lightning.report.experiment import analyse
 
-    config = load_experiment(SMOKE, str(OFFICIAL_TASKS))
-    settings = experiment.fit_settings(config, "control", "shards", "0", ("ref.ckpt", "0"))
-    launched = {}
-    monkeypatch.setattr(fitting, "launch_fit", lambda configs, **kwargs: launched.update(configs=configs, **kwargs))
-    with pytest.raises(ExperimentError, match="wrote no"):
-        experiment._fit(settings)(tmp_path / "control")
-    argv = fitting.fit_argv(launched["configs"], overlay=launched["overlay"], callback_args=launched["callback_args"],
-                            overlay_path=launched["overlay_path"])
-    assert argv[:5] == ["fit", "--config", settings["configs"][0], "--config", settings["configs"][1]]
-    overlay = yaml.safe_load(Path(argv[6]).read_text())
-    sigmas = [0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0]  # configs/method.yaml's grid
-    assert overlay["trainer"]["callbacks"] == [
-        {"class_path": "scvc_lightning.callbacks.WarmupEMA", "init_args": {"decay": 0.9}},
-        {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
-         "init_args": {"save_last": True, "every_n_train_steps": 2, "save_top_k": -1,
-                       "dirpath": str(tmp_path / "control" / "checkpoints")}},
-        {"class_path": "lightning.pytorch.callbacks.LearningRateMonitor", "init_args": {"logging_interval": "step"}},
-        {"class_path": "scvc_lightning.callbacks.CovariantGuard", "init_args": {"sigmas": sigmas, "max_batches": None}},
-    ]
-    assert overlay["model"] == {"single_view": False, "noise_seed": 0, "init_weights": "ref.ckpt"}
-    assert overlay["trainer"]["max_steps"] == 4 and launched["ckpt_path"] is None
+    config = load_experiment(GRID)
+    config = ExperimentConfig(**{**config.__dict__, "variants": {"paper_lr": config.variants["paper_lr"]},
+                                 "stats": {**config.stats, "resamples": 2000}})
+
+    def outcome(variant, lam, seed, step, bucket, cell, trial):
+        if bucket == "c2_azimuth/extrap":  # the method always succeeds, the control never: +100 exactly
+            return lam > 0
+        if bucket == "c2_azimuth/interp":  # the method helps only at the last checkpoint: +50 on average
+            return lam > 0 and step == 1000
+        if bucket == "nominal":  # training seeds decide, the same way in both arms: Delta 0
+            return seed % 2 == 0
+        return (trial + seed) % 2 == 0  # in-dist: trial noise shared by the arms: Delta 0
+
+    results = analyse(config, _write_runs(tmp_path, config, outcome))
+    rows = results["variants"]["paper_lr"]["2.0"]["rows"]
+    extrap, interp = rows["c2_azimuth/extrap"], rows["c2_azimuth/interp"]
+    assert extrap["hierarchical"]["delta"] == 100.0 and extrap["hierarchical"]["low"] == pytest.approx(100.0)
+    assert interp["hierarchical"]["delta"] == 50.0
+    assert interp["per_step"]["500"]["delta"] == 0.0 and interp["per_step"]["1000"]["delta"] == 100.0
+    assert rows["nominal"]["hierarchical"]["delta"] == 0.0 and rows["nominal"]["control_per_seed"] == [100, 0, 100]
+    assert not rows["c2_azimuth/extrap"]["shared_trials"] is False  # every cell's trial k from one seed: shared
+    contrast = results["variants"]["paper_lr"]["2.0"]["interactions"]["c2_azimuth"]
+    assert contrast["delta"] == pytest.approx(100.0)  # extrap +100 minus in-dist 0
+    assert [p["delta"] for p in extrap["per_seed"]] == [100.0, 100.0, 100.0]
+    aa = results["aa"]["nominal"]  # seeds 0,1,2 against 3,4,5: 100/0/100 against 0/100/0 success
+    assert aa["hierarchical"]["low"] <= 0.0 <= aa["hierarchical"]["high"]
+    assert results["variants"]["paper_lr"]["2.0"]["rliable"]["c2_azimuth/extrap"]["probability_of_improvement"][
+        "value"] == pytest.approx(1.0)
+    assert np.isfinite(extrap["cell_only"]["delta"])

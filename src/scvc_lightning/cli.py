@@ -27,6 +27,7 @@ TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "report": ("scvc_lightning.commands.report", "guard dashboard, ghosting figure, on-model wrong-coordinate check"),
     "verify": ("scvc_lightning.commands.verify", "runnable checks of the paper's claims"),
     "liberoplus": ("scvc_lightning.commands.liberoplus", "set up the LIBERO-Plus extra (config, assets link)"),
+    "demos": ("scvc_lightning.commands.demos", "scripted LIBERO demonstrations in LIBERO's HDF5 format"),
     "bench": ("scvc_lightning.commands.bench", "performance benchmarks"),
     "experiment": ("scvc_lightning.commands.experiment", "the held-out viewpoint experiment end to end"),
 }

@@ -51,6 +51,15 @@ def make_executor(kind: str, folder: Path, *, timeout_min: float = 24 * 60, slur
     raise ValueError(f"executor must be one of {EXECUTORS}, got {kind!r}")
 
 
+def _cause(error: BaseException) -> str:
+    """The job's own exception line out of submitit's failure report (the last ``Name: message`` line of its trace)."""
+    import re
+
+    lines = [line for line in str(error).splitlines() if re.match(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt)\b",
+                                                                  line)]
+    return (lines[-1] if lines else f"{type(error).__name__}: {str(error).strip()[:200]}")[:400]
+
+
 def _log_of(handle: Any) -> str:
     paths = getattr(handle, "paths", None)
     return "" if paths is None else f" (logs: {paths.stdout}, {paths.stderr})"
@@ -67,7 +76,6 @@ def execute(jobs: Sequence[Job], out: str | Path, run: Callable[[dict[str, Any],
     out.mkdir(parents=True, exist_ok=True)
     executor = make_executor(kind, out / "_submitit", timeout_min=timeout_min, slurm=slurm)
     report = ExecutionReport()
-    by_name = {j.name: j for j in jobs}
     finished: set[str] = set()
     for job in jobs:
         if status(out, job) == "done":
@@ -113,10 +121,8 @@ def execute(jobs: Sequence[Job], out: str | Path, run: Callable[[dict[str, Any],
                 report.done.append(name)
                 log(f"    done     {name}  [{len(report.done)}/{total}, {time.perf_counter() - start:.0f} s]")
             else:
-                report.failed[name] = f"{type(error).__name__}: {str(error).strip().splitlines()[-1][:300]}" \
-                    f"{_log_of(handle)}"
+                report.failed[name] = f"{_cause(error)}{_log_of(handle)}"
                 log(f"    FAILED   {name}: {report.failed[name]}")
-    del by_name
     return report
 
 

@@ -266,6 +266,9 @@ class SCVCModule(L.LightningModule):
             summary = datamodule.training_summary([f.name for f in self.block_spec.frames])
             if summary is not None:
                 self.trained_on = summary.merged(self._init_trained_on)
+                check = getattr(self.denoiser, "check_instructions", None)
+                if check is not None:
+                    check(summary.instructions)
         if self.normalizer is None:
             if stats is not None:
                 self.set_normalization(stats)

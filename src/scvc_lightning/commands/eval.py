@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     parts.add_argument("--merge", action="store_true", help="merge the --num-shards parts into --out")
     benchmark = parser.add_argument_group("LIBERO-Plus (a config with benchmark: liberoplus, docs/liberoplus.md)")
     benchmark.add_argument("--suites", nargs="+", help="override suites")
+    benchmark.add_argument("--base-tasks", nargs="+",
+                           help="only the official camera tasks of these base tasks (grouped into the buckets; "
+                                "the summary names the buckets without a tuple)")
     return parser
 
 
@@ -77,7 +80,8 @@ def liberoplus_config_from_args(args: argparse.Namespace) -> LiberoEvalConfig:
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
               "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
               "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step,
-              "batch_size": args.batch_size, "allow_mismatch": True if args.allow_mismatch else None}
+              "batch_size": args.batch_size, "allow_mismatch": True if args.allow_mismatch else None,
+              "base_tasks": args.base_tasks}
     data.update({k: v for k, v in simple.items() if v is not None})
     if data.get("buckets") == [liberoplus.ALL_BUCKETS]:
         data["buckets"] = liberoplus.ALL_BUCKETS
@@ -115,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if liberoplus.is_liberoplus_config(args.config):
         return _main_liberoplus(args)
-    if args.suites:
-        print("scvc eval: --suites is for LIBERO-Plus configs (benchmark: liberoplus, e.g. "
+    if args.suites or args.base_tasks:
+        print("scvc eval: --suites and --base-tasks are for LIBERO-Plus configs (benchmark: liberoplus, e.g. "
               "configs/eval_liberoplus.yaml)", file=sys.stderr)
         return 2
     from scvc_lightning.sim.backend import RenderBackendError

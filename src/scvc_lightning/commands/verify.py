@@ -1,7 +1,8 @@
-"""``scvc verify shrinkage|noise-pairing|action-frame``: runnable checks of the paper's claims.
+"""``scvc verify shrinkage|noise-pairing|action-frame|premise``: runnable checks of the paper's claims.
 
 Exit status: 0 when every check passes, 1 when one misses its tolerance, 2 for bad arguments, 3 when
 ``action-frame`` finds recorded data too poorly excited to decide (INCONCLUSIVE; the frame itself verified).
+``premise`` is a measurement (exit 0 unless its arguments are bad).
 """
 
 from __future__ import annotations
@@ -67,7 +68,42 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-axis correlation below which a weakly-excited-axis warning is printed (not a failure)")
     a.add_argument("--max-anisotropy", type=float, default=None)
     a.add_argument("--json", action="store_true")
+
+    m = sub.add_parser("premise", help="the premise: the invariant block's conditional mean from both views, and "
+                                       "Lemma 1's prediction for the method's nominal branch (a measurement)")
+    m.add_argument("--control", required=True, help="a lambda-0 checkpoint (the estimate of each view's mean)")
+    m.add_argument("--method", nargs="*", default=[], metavar="LAMBDA=CKPT",
+                   help="method checkpoints trained from the same reference, e.g. 2=runs/.../last.ckpt")
+    m.add_argument("--shards", required=True, help="shard directory whose pairs are used")
+    m.add_argument("--split", choices=("train", "heldout"), default="train",
+                   help="train: the pairs the consistency term acted on (default); heldout: held-out cameras")
+    m.add_argument("--num-pairs", type=int, default=128)
+    m.add_argument("--sigmas", type=float, nargs="*", default=None,
+                   help="noise levels (default: the training schedule's quantiles over the sampler's range)")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--json", action="store_true")
     return p
+
+
+def _premise(args: argparse.Namespace) -> int:
+    from scvc_lightning.verify.premise import as_json, measure, table
+
+    methods = {}
+    for item in args.method:
+        lam, _, path = item.partition("=")
+        try:
+            methods[float(lam)] = path
+        except ValueError:
+            print(f"scvc verify premise: --method takes LAMBDA=CKPT, got {item!r}", file=sys.stderr)
+            return 2
+    try:
+        rows = measure(args.control, args.shards, methods=methods, split=args.split, num_pairs=args.num_pairs,
+                       sigmas=args.sigmas, seed=args.seed)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"scvc verify premise: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(as_json(rows), indent=1) if args.json else table(rows))
+    return 0
 
 
 def _shrinkage(args: argparse.Namespace) -> int:
@@ -228,6 +264,7 @@ def _action_frame(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    handlers = {"shrinkage": _shrinkage, "noise-pairing": _noise_pairing, "action-frame": _action_frame}
+    handlers = {"shrinkage": _shrinkage, "noise-pairing": _noise_pairing, "action-frame": _action_frame,
+                "premise": _premise}
     return handlers[args.check](args)
 

@@ -58,14 +58,28 @@ def copy_counts(length: int, frame_numel: int, device: torch.device) -> torch.Te
     return torch.bincount(torch.arange(frame_numel, device=device) % length, minlength=length)
 
 
+class UnknownInstructionError(ValueError):
+    """An instruction the denoiser's per-instruction embedding was not trained with; names it and the known ones."""
+
+
+def normalise_instruction(text: str) -> str:
+    return " ".join(re.findall(r"[a-z0-9]+", str(text).lower()))
+
+
 class FrameTransformer(nn.Module):
     """The token network inside :class:`ReferenceDenoiser`: returns preconditioned x0 predictions per frame."""
 
     def __init__(self, num_frames: int, frame_channels: int, frame_height: int, frame_width: int, patch_size: int,
                  dim: int, depth: int, num_heads: int, text_vocab_size: int, max_text_tokens: int,
                  text_embed_dim: int | None, max_vector_length: int, preconditioning: Preconditioning,
-                 vector_preconditioning: Preconditioning) -> None:
+                 vector_preconditioning: Preconditioning, instructions: list[str] | None = None) -> None:
         super().__init__()
+        self.instructions = None if instructions is None else [normalise_instruction(t) for t in instructions]
+        if self.instructions is not None and (not self.instructions or len(set(self.instructions)) !=
+                                              len(self.instructions)):
+            raise ValueError(f"instructions must list distinct instructions, got {instructions}")
+        self.instruction_index = {t: i for i, t in enumerate(self.instructions or [])}
+        self.instruction_embed = nn.Embedding(len(self.instructions), dim) if self.instructions else None
         if frame_height % patch_size or frame_width % patch_size:
             raise ValueError(f"frame {frame_height}x{frame_width} is not divisible by patch_size {patch_size}")
         self.num_frames, self.patch_size = num_frames, patch_size
@@ -105,6 +119,14 @@ class FrameTransformer(nn.Module):
             emb = self.text_proj(cond.text_embeddings.to(device).float())
             return emb, torch.zeros(emb.shape[:2], dtype=torch.bool, device=device)
         texts = cond.text if cond.text is not None else [""] * batch
+        if self.instruction_embed is not None:  # one learned token per training instruction
+            unknown = sorted({t for t in texts if normalise_instruction(t) not in self.instruction_index})
+            if unknown:
+                raise UnknownInstructionError(
+                    f"this policy knows the instructions {self.instructions} and was asked {unknown}; evaluate it on "
+                    "the tasks it was trained on (its checkpoint's trained_on), or train on these")
+            ids = torch.tensor([self.instruction_index[normalise_instruction(t)] for t in texts], device=device)
+            return self.instruction_embed(ids)[:, None], torch.zeros(batch, 1, dtype=torch.bool, device=device)
         ids, pad = hash_tokens(texts, self.text_vocab_size, self.max_text_tokens)
         ids, pad = ids.to(device), pad.to(device)
         pad[:, 0] = False  # keep one (zero) token so an empty instruction never masks a whole row
@@ -206,6 +228,8 @@ class ReferenceDenoiser(nn.Module):
         preconditioning: the parameterisation (:mod:`scvc_lightning.preconditioning`; default EDM at
             ``sigma_data``, exactly the functions of :mod:`scvc_lightning.edm`).
         text_vocab_size, max_text_tokens: hashed-word instruction embedding.
+        instructions: instead, one learned embedding per instruction of this list (the training tasks'; a
+            multi-task policy at this scale, issue 20); any other instruction is refused by name.
         text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch), if used.
         max_vector_length: the longest vector a vector frame may hold (the 16 x 7 action chunk: 112).
         vector_sigma_data: the data spread the vector frames are preconditioned for (None: under EDM
@@ -234,6 +258,7 @@ class ReferenceDenoiser(nn.Module):
         max_vector_length: int = 128,
         vector_sigma_data: float | None = None,
         preconditioning: Preconditioning | None = None,
+        instructions: list[str] | None = None,
     ) -> None:
         super().__init__()
         if preconditioning is None:
@@ -248,7 +273,18 @@ class ReferenceDenoiser(nn.Module):
         self.network = FrameTransformer(num_frames, frame_channels, frame_height, frame_width, patch_size, dim, depth,
                                         num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
                                         max_vector_length, preconditioning,
-                                        vector_preconditioning(preconditioning, vector_sigma_data))
+                                        vector_preconditioning(preconditioning, vector_sigma_data), instructions)
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.network(x_sigma, sigma, cond)
+
+    def check_instructions(self, texts: set[str] | list[str]) -> None:
+        """With a per-instruction embedding, refuse training data whose instructions it has no embedding for."""
+        known = self.network.instruction_index
+        if self.network.instruction_embed is None:
+            return
+        unknown = sorted(t for t in texts if normalise_instruction(t) not in known)
+        if unknown:
+            raise UnknownInstructionError(f"the training shards' instructions {unknown} are not among the "
+                                          f"denoiser's instructions {self.network.instructions}; add them to "
+                                          "model.denoiser.init_args.instructions")

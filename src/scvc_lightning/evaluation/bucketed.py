@@ -308,6 +308,8 @@ def summary_markdown(data: dict[str, Any]) -> str:
         "# scvc eval summary", "",
         f"- checkpoint: `{s['ckpt']}` (weights: {s['weights']})",
         f"- trained on: {_trained_on_line(s.get('trained_on'))}",
+        *([f"- buckets without a tuple among the evaluated tasks: {', '.join(s['empty_buckets'])}"]
+          if s.get("empty_buckets") else []),
         *[f"- does not fit: {problem}" for problem in s.get("fit_problems") or []],
         f"- mask: {mask}",
         f"- protocol: {s['trials']} trial(s) per (task, camera) cell, base seed {s['seed']}, "

@@ -62,6 +62,9 @@ class LiberoEvalConfig:
     suites: camera-track suites to draw tasks from (libero_spatial, libero_object, libero_goal, libero_10).
     tasks: explicit official names (camera tasks or base tasks), instead of buckets x suites; their buckets still
         come from the carve spec.
+    base_tasks: only the official camera tasks of these base tasks (and, for ``nominal``, the base tasks
+        themselves), bucketed by the carve spec; a bucket without a tuple among them is named (``empty_buckets``
+        in the summary) and evaluates nothing. The policy of issue 20 is trained on six base tasks.
     buckets: ``nominal`` and/or carve-spec buckets, or ``all`` (nominal plus every bucket: the 1,599 camera tasks
         and the 40 base tasks).
     tuples_per_bucket: distinct official cameras per bucket, spread over its range (every task with one of them
@@ -83,6 +86,7 @@ class LiberoEvalConfig:
     benchmark: str = BENCHMARK
     suites: list[str] = field(default_factory=lambda: ["libero_spatial", "libero_object", "libero_goal", "libero_10"])
     tasks: list[str] | None = None
+    base_tasks: list[str] | None = None
     buckets: list[str] | str = field(default_factory=lambda: [NOMINAL_BUCKET, "c2_azimuth/interp",
                                                                "c2_azimuth/extrap"])
     tuples_per_bucket: int | None = None
@@ -124,6 +128,9 @@ class LiberoEvalConfig:
              "suites", f"list some of {list(SUITES)}")
         need(self.tasks is None or (isinstance(self.tasks, list) and bool(self.tasks)), "tasks",
              "list official task names or use null")
+        need(self.base_tasks is None or (isinstance(self.base_tasks, list) and bool(self.base_tasks)), "base_tasks",
+             "list base task names (e.g. pick_up_the_ketchup_and_place_it_in_the_basket) or use null")
+        need(self.tasks is None or self.base_tasks is None, "base_tasks", "give tasks or base_tasks, not both")
         need(self.buckets == ALL_BUCKETS or (isinstance(self.buckets, list) and bool(self.buckets)), "buckets",
              f"list e.g. [nominal, c2_azimuth/extrap] or use {ALL_BUCKETS!r}")
         need(self.tuples_per_bucket is None or self.tuples_per_bucket >= 1, "tuples_per_bucket", "use >= 1 or null")
@@ -189,20 +196,41 @@ def plan_tasks(config: LiberoEvalConfig) -> list[tuple[Any, str]]:
     if unknown:
         raise EvalPlanError(f"unknown bucket(s) {unknown}; the carve spec defines {list(carve.bucket_names)} "
                             f"(plus {NOMINAL_BUCKET!r})")
+    wanted = None
+    if config.base_tasks is not None:
+        wanted = set()
+        for name in config.base_tasks:
+            task = resolve_task(name, config.official_tasks)
+            if not task.is_nominal:
+                raise EvalPlanError(f"base_tasks: {name} is a camera task; name its base task {task.base_task}")
+            wanted.add(task.base_task)
     out = []
     for suite in config.suites:
-        camera_tasks = cat.camera_tasks((suite,))
+        camera_tasks = [t for t in cat.camera_tasks((suite,)) if wanted is None or t.base_task in wanted]
         assignment = assign_buckets(carve, [parse_task_name(t.name, suite) for t in camera_tasks])
         by_name = {t.name: t for t in camera_tasks}
         for bucket in names:
             if bucket == NOMINAL_BUCKET:
-                out += [(t, bucket) for t in sorted(cat.base_tasks((suite,)), key=lambda t: t.name)]
+                out += [(t, bucket) for t in sorted(cat.base_tasks((suite,)), key=lambda t: t.name)
+                        if wanted is None or t.base_task in wanted]
                 continue
             members = assignment.buckets[bucket]
             chosen = set(select_tuples(sorted({t.camera for t in members}, key=CameraParams.as_list),
                                        config.tuples_per_bucket))
             out += [(by_name[t.name], bucket) for t in sorted(members, key=lambda t: t.name) if t.camera in chosen]
     return out
+
+
+def empty_buckets(config: LiberoEvalConfig, cells: Sequence[LiberoCell]) -> list[str]:
+    """The requested buckets that no planned cell falls in (e.g. no tuple among the chosen base tasks)."""
+    from scvc_lightning.protocol import CarveSpec
+
+    if config.tasks is not None:
+        return []
+    carve = CarveSpec.from_yaml(config.carve) if config.carve is not None else CarveSpec.default()
+    names = [NOMINAL_BUCKET, *carve.bucket_names] if config.buckets == ALL_BUCKETS else list(config.buckets)
+    present = {c.bucket for c in cells}
+    return [b for b in names if b not in present]
 
 
 def plan_cells(config: LiberoEvalConfig) -> list[LiberoCell]:
@@ -473,6 +501,7 @@ def _summary_settings(config: LiberoEvalConfig, ckpt: Path, records: list[Episod
                       num_run: int, start: float, fit: dict[str, Any]) -> dict[str, Any]:
     weights = sorted({r.extras.get("weights", config.weights) for r in records}) or [config.weights]
     return {**config.to_dict(), "ckpt": str(ckpt), "weights": ", ".join(weights), **fit,
+            "empty_buckets": empty_buckets(config, plan_cells(config)),
             "num_planned_episodes": num_planned, "num_run_now": num_run,
             "seconds_this_call": round(time.perf_counter() - start, 2)}
 

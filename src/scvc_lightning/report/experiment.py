@@ -136,10 +136,11 @@ def rliable_estimates(table: Mapping, variant: str, lam: float, seeds: tuple[int
                                                  random_state=rng)
     p_point, p_interval = rly.get_interval_estimates({"method>control": (scores["method"], scores["control"])},
                                                      metrics.probability_of_improvement, reps=reps, random_state=rng)
-    return {arm: {"mean": float(point[arm][0]), "low": float(interval[arm][0][0]), "high": float(interval[arm][1][0])}
+    first = lambda x: float(np.ravel(x)[0])  # noqa: E731  (rliable returns (1,) and (2, 1) arrays)
+    p_low, p_high = np.ravel(p_interval["method>control"])[:2]
+    return {arm: {"mean": first(point[arm]), "low": first(interval[arm][0]), "high": first(interval[arm][1])}
             for arm in scores} | {"probability_of_improvement": {
-                "value": float(p_point["method>control"]), "low": float(p_interval["method>control"][0]),
-                "high": float(p_interval["method>control"][1])}}
+                "value": first(p_point["method>control"]), "low": float(p_low), "high": float(p_high)}}
 
 
 def final_guard(metrics_csv: str) -> dict[str, float]:
@@ -156,14 +157,51 @@ def final_guard(metrics_csv: str) -> dict[str, float]:
     return last
 
 
+# keys two fits of one variant may differ in: lambda, the training seed, and where each run writes
+ALLOWED_DIFFERENCES = ("model.lambda_cv", "seed_everything", "model.noise_seed", "data.seed")
+RUN_PATH_MARKERS = ("default_root_dir", "save_dir", "dirpath", "init_weights")
+
+
+def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
+    """The configs LightningCLI saved for the fits of each variant differ in lambda and seed only (besides the
+    run's own directories); raises ``ValueError`` naming the first pair that differs in anything else."""
+    import yaml
+
+    from scvc_lightning.experiment import flatten
+
+    for variant, paths in configs_by_variant.items():
+        loaded = [(p, flatten(yaml.safe_load(Path(p).read_text()) or {})) for p in paths]
+        first_path, first = loaded[0]
+        for path, other in loaded[1:]:
+            differing = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k)
+                               and k not in ALLOWED_DIFFERENCES and not any(m in k for m in RUN_PATH_MARKERS))
+            if differing:
+                raise ValueError(f"variant {variant}: the fits {first_path} and {path} differ in {differing}, beyond "
+                                 "lambda and the training seed")
+
+
+def saved_configs(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, list[Path]]:
+    from scvc_lightning.experiment import arm_runs, fit_name
+
+    found: dict[str, list[Path]] = defaultdict(list)
+    for variant, lam, seed in arm_runs(config):
+        path = Path(inputs[fit_name(variant, lam, seed)]["metrics"]).parent / "config.yaml"
+        if path.is_file():
+            found[variant].append(path)
+    return dict(found)
+
+
 def analyse(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Every number of the report (``results.json``)."""
     from scvc_lightning.experiment import arm_runs, fit_name
 
     table = outcome_table(config, inputs)
+    saved = saved_configs(config, inputs)
+    check_saved_configs(saved)
     steps, stats, seeds = config.arms["checkpoints"], config.stats, config.seeds
     buckets = sorted({key[4] for key in table}, key=lambda b: (b != NOMINAL_BUCKET, b))
-    results: dict[str, Any] = {"buckets": buckets, "variants": {}, "guard": {}}
+    results: dict[str, Any] = {"buckets": buckets, "variants": {}, "guard": {},
+                               "configs_checked": {v: len(p) for v, p in saved.items()}}
     for variant, spec in config.variants.items():
         out: dict[str, Any] = {}
         for lam in [x for x in spec["lambdas"] if x != 0.0]:

@@ -53,6 +53,7 @@ class Episode:
     successes: np.ndarray  # bool (T + 1,), success predicate at each state
     values: np.ndarray  # float32 (T,), rescaled Monte-Carlo value of s_0 .. s_{T-1}
     frames: np.ndarray | None = None  # uint8 (T + 1, H, W, 3), optional nominal agentview renders
+    executed_actions: np.ndarray | None = None  # float32 (T, 7): what the robot applied, when it differs (DART)
 
     @property
     def num_steps(self) -> int:
@@ -107,7 +108,7 @@ def record_episode(
         raise ValueError(f"max_steps and num_hold_steps must be >= 1, got {max_steps} and {num_hold_steps}")
     env.reset(seed)
     expert.reset(env)
-    states, props, actions, env_rewards, successes, frames = [], [], [], [], [], []
+    states, props, actions, env_rewards, successes, frames, executed = [], [], [], [], [], [], []
 
     def observe() -> None:
         env.sim.forward()
@@ -125,9 +126,12 @@ def record_episode(
         # robosuite clips internally; store what was applied, or the expert's own action (DART labels)
         label = expert.intended if getattr(expert, "labels", "executed") == "intended" else action
         actions.append(np.clip(label, -1.0, 1.0))
+        executed.append(np.clip(action, -1.0, 1.0))
         env_rewards.append(reward)
         observe()
-        held = held + 1 if successes[-1] else 0
+        # an expert that knows when it has let go (the LIBERO experts) ends its episode only after that: "in the
+        # basket" already holds while the object hangs in the hand
+        held = held + 1 if successes[-1] and getattr(expert, "released", True) else 0
     success = held >= num_hold_steps
     rewards = np.zeros(len(actions), dtype=np.float64)
     rewards[-1] = 1.0 if success else 0.0
@@ -139,6 +143,7 @@ def record_episode(
         proprio=np.stack(props).astype(np.float32), rewards=rewards.astype(np.float32),
         env_rewards=np.asarray(env_rewards, dtype=np.float32), successes=np.asarray(successes, dtype=bool),
         values=values.astype(np.float32), frames=np.stack(frames) if record_frames else None,
+        executed_actions=np.stack(executed).astype(np.float32),
     )
 
 
@@ -169,7 +174,7 @@ def load_episode(path: Path) -> Episode:
     except (OSError, ValueError) as exc:
         raise ValueError(f"episode file {path} cannot be read ({exc}); delete it and re-run `scvc render` to "
                          "record it again") from None
-    required = [f.name for f in fields(Episode) if f.name != "frames"]
+    required = [f.name for f in fields(Episode) if f.name not in ("frames", "executed_actions")]
     missing = [k for k in required if k not in raw]
     if missing:
         raise ValueError(f"episode file {path} lacks {missing}; delete it and re-run `scvc render`")

@@ -255,10 +255,16 @@ EXPERTS: dict[str, type[WaypointExpert]] = {
 }
 
 
-def make_expert(task: str) -> WaypointExpert:
-    if task not in EXPERTS:
-        raise ValueError(f"no scripted expert for task {task!r}; available: {sorted(EXPERTS)}")
-    return EXPERTS[task]()
+def make_expert(task: str) -> Expert:
+    """The scripted expert of a robosuite task, or of a LIBERO pick-and-place base task (liberoplus extra)."""
+    if task in EXPERTS:
+        return EXPERTS[task]()
+    if "_" in task:  # a LIBERO base task name
+        from scvc_lightning.sim.liberoplus.experts import LiberoPickPlaceExpert
+
+        return LiberoPickPlaceExpert()
+    raise ValueError(f"no scripted expert for task {task!r}; available: {sorted(EXPERTS)} and the LIBERO "
+                     "pick-and-place base tasks (scvc_lightning.sim.liberoplus.experts)")
 
 
 class NoisyExpert:
@@ -289,6 +295,11 @@ class NoisyExpert:
     def reset(self, env: SimEnv) -> None:
         self.expert.reset(env)
         self._rng = np.random.default_rng(self.seed)
+
+    @property
+    def released(self) -> bool:
+        """The wrapped expert's ``released`` (True for experts that do not say)."""
+        return bool(getattr(self.expert, "released", True))
 
     def act(self, env: SimEnv) -> np.ndarray:
         action = np.array(self.expert.act(env), dtype=np.float64)

@@ -7,7 +7,8 @@ The layout LIBERO's dataset scripts write (one file per task, e.g. ``put_the_bow
                               env_args (JSON: env_name, problem_name, bddl_file, env_kwargs), macros_image_convention
     data/demo_<N>             attrs: num_samples, model_file (MJCF), init_state
     data/demo_<N>/states      float64 (T, 1 + nq + nv)   flattened MuJoCo state before each action
-    data/demo_<N>/actions     float (T, 7)               OSC_POSE deltas, 20 Hz
+    data/demo_<N>/actions     float (T, 7)               OSC_POSE deltas, 20 Hz (as executed)
+    data/demo_<N>/intended_actions  float (T, 7)         optional: DART labels (scvc demos); read instead
     data/demo_<N>/obs/...     agentview_rgb, eye_in_hand_rgb (T, H, W, 3), ee_pos, ee_ori, gripper_states, ...
 
 Only ``states`` and ``actions`` are read: every image is re-rendered from the restored state under the cameras a
@@ -140,7 +141,9 @@ def load_demo(demo_file: DemoFile, index: int) -> tuple[np.ndarray, np.ndarray, 
     with _h5py().File(demo_file.path, "r") as f:
         group = f["data"][demo_file.demos[index]]
         states = np.asarray(group["states"], dtype=np.float64)
-        actions = np.asarray(group["actions"], dtype=np.float32)
+        # DART demos (scvc demos) keep the expert's own actions beside the executed ones: those are the labels
+        key = "intended_actions" if "intended_actions" in group else "actions"
+        actions = np.asarray(group[key], dtype=np.float32)
         model_xml = group.attrs.get("model_file")
     if states.ndim != 2 or actions.shape != (states.shape[0], 7) or states.shape[0] < 2:
         raise DemoFileError(f"{demo_file.path}: {demo_file.demos[index]} has states {states.shape} and actions "

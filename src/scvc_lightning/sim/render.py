@@ -120,7 +120,8 @@ class RenderConfig:
     cameras: CameraOptions = field(default_factory=CameraOptions)
     # LIBERO demonstration HDF5 files (docs/liberoplus.md): when given, the episodes are their demos (in file order:
     # the first episodes.num_train train, the next num_heldout held out) and the tasks are their base tasks,
-    # rendered in the LIBERO-Plus environments (liberoplus extra) instead of scripted robosuite episodes.
+    # rendered in the LIBERO-Plus environments (liberoplus extra) instead of scripted robosuite episodes. Rollout
+    # rows (episodes.num_rollout) come from the LIBERO scripted expert with noise, recorded here as for Lift.
     libero_demos: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
@@ -218,9 +219,6 @@ def _validate_libero(config: RenderConfig) -> None:
     from scvc_lightning.sim.liberoplus.tasks import NotACameraTaskError, UnknownTaskError, resolve_task
 
     e = config.episodes
-    if e.num_rollout:
-        raise RenderConfigError("episodes.num_rollout must be 0 with libero_demos: rollout rows come from the scripted "
-                                "robosuite experts, which LIBERO tasks do not have")
     for path in config.libero_demos:
         try:
             demo_file = read_demo_file(path)
@@ -438,7 +436,7 @@ def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
     if path.is_file():
         return load_episode(path)
     env = _env_for(config, task)
-    if config.libero_demos:
+    if config.libero_demos and kind != schema.KIND_ROLLOUT:  # rollouts: the LIBERO expert, live, as for Lift
         from scvc_lightning.sim.hdf5_demos import demo_episode, read_demo_file
 
         demo_file = next(f for f in map(read_demo_file, config.libero_demos) if f.task == task)

@@ -171,6 +171,20 @@ def check_wand() -> None:
                                      f"({exc}); install the system library: {WAND_FIX}") from None
 
 
+def quiet_gym_import() -> None:
+    """Import ``gym`` once with its notice swallowed. The benchmark imports gym 0.26 (its env registry), which prints
+    a four-line "Gym has been unmaintained since 2022" notice to stderr at import; nothing here uses gym, and the
+    notice asks the benchmark's authors, not its users, to migrate."""
+    import contextlib
+    import io
+
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            import gym  # noqa: F401
+    except ImportError:
+        pass
+
+
 def ensure_liberoplus() -> LiberoPlusPaths:
     """Locate the install, write the config, link the assets and check ``wand``; cached per process."""
     global _READY
@@ -180,5 +194,6 @@ def ensure_liberoplus() -> LiberoPlusPaths:
     ensure_config(paths)
     ensure_assets_link(paths)
     check_wand()
+    quiet_gym_import()
     _READY = paths
     return paths

@@ -1,0 +1,47 @@
+"""The camera track of chosen base tasks, and a policy that knows its instructions (no simulator)."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import pytest
+import torch
+
+from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, empty_buckets, plan_cells
+
+BASES = ["pick_up_the_chocolate_pudding_and_place_it_in_the_basket", "pick_up_the_ketchup_and_place_it_in_the_basket"]
+
+
+def test_base_tasks_select_their_camera_tasks_and_name_the_empty_buckets():
+    config = LiberoEvalConfig(suites=["libero_object"], buckets="all", trials=1, base_tasks=BASES)
+    cells = plan_cells(config)
+    assert {c.base_task for c in cells} == set(BASES)
+    counts = Counter(c.bucket for c in cells)
+    # from the benchmark's classification: pudding has 9 azimuth-interpolation tuples and no extrapolation,
+    # ketchup 12 extrapolation and no interpolation; neither has a c3 endpoint +-2 tuple
+    assert counts["c2_azimuth/interp"] == 9 and counts["c2_azimuth/extrap"] == 12 and counts["nominal"] == 2
+    assert empty_buckets(config, cells) == ["c3_endpoint/pm2"]
+    with pytest.raises(Exception, match="camera task"):
+        plan_cells(LiberoEvalConfig(suites=["libero_object"], base_tasks=[
+            "pick_up_the_ketchup_and_place_it_in_the_basket_view_0_0_100_2_350_initstate_0"]))
+    with pytest.raises(Exception, match="not both"):
+        LiberoEvalConfig(tasks=BASES, base_tasks=BASES)
+
+
+def test_a_per_instruction_embedding_refuses_other_instructions_by_name():
+    from scvc_lightning.denoisers.base import Conditioning
+    from scvc_lightning.denoisers.reference import ReferenceDenoiser, UnknownInstructionError
+
+    known = ["pick up the ketchup and place it in the basket", "pick up the milk and place it in the basket"]
+    d = ReferenceDenoiser(frame_channels=12, dim=16, depth=1, num_heads=2, instructions=known)
+    x = torch.randn(2, 7, 12, 8, 8)
+    cond = Conditioning(frame_roles=torch.zeros(7, dtype=torch.long), conditioning_mask=torch.zeros(7, dtype=bool),
+                        text=["Pick up the ketchup and place it in the basket.", known[1]])
+    d(x, torch.ones(2, 7), cond)
+    tokens, _ = d.network._text_tokens(cond, 2, torch.device("cpu"))
+    assert tokens.shape == (2, 1, 16) and not torch.equal(tokens[0], tokens[1])  # one learned token each
+    with pytest.raises(UnknownInstructionError, match="asked \\['lift the red cube'\\]"):
+        d.network._text_tokens(Conditioning(frame_roles=cond.frame_roles, conditioning_mask=cond.conditioning_mask,
+                                            text=["lift the red cube", known[0]]), 2, torch.device("cpu"))
+    with pytest.raises(UnknownInstructionError, match="add them to model.denoiser.init_args.instructions"):
+        d.check_instructions({"lift the red cube"})
