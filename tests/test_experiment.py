@@ -153,13 +153,18 @@ def test_the_local_executor_runs_jobs_in_processes_in_order_and_resumes(tmp_path
 # ---- the report's statistics on known records --------------------------------------------------------------
 
 
-def _write_runs(tmp_path: Path, config: ExperimentConfig, outcome) -> dict[str, dict]:
+LIFT_CELLS = {"nominal": [("Lift", [0, 0, 100, 0, 0])],
+              "c2_azimuth/interp": [("Lift", [25, 0, 100, 0, 0]), ("Lift", [-25, 0, 100, 0, 0])],
+              "c2_azimuth/extrap": [("Lift", [70, 0, 100, 0, 0]), ("Lift", [-70, 0, 100, 0, 0])],
+              "c2_azimuth/in_dist": [("Lift", [40, 0, 100, 0, 0]), ("Lift", [-40, 0, 100, 0, 0])]}
+
+
+def _write_runs(tmp_path: Path, config: ExperimentConfig, outcome, cells=LIFT_CELLS,
+                trial_seed=lambda task, k: 1000 + k) -> dict[str, dict]:
     """Merged-evaluation outputs whose episodes succeed as ``outcome(variant, lam, seed, step, bucket, cell, trial)``
-    says, for every result job of the plan; and fit outputs with an empty metrics file."""
+    says, for every result job of the plan; and fit outputs with an empty metrics file. ``cells``: bucket ->
+    [(task, camera)], ``trial_seed(task, k)``: the episode seed of trial k (shared states: the same for all)."""
     inputs: dict[str, dict] = {}
-    cells = {"nominal": [[0, 0, 100, 0, 0]], "c2_azimuth/interp": [[25, 0, 100, 0, 0], [-25, 0, 100, 0, 0]],
-             "c2_azimuth/extrap": [[70, 0, 100, 0, 0], [-70, 0, 100, 0, 0]],
-             "c2_azimuth/in_dist": [[40, 0, 100, 0, 0], [-40, 0, 100, 0, 0]]}
     for variant, lam, seed in arm_runs(config):
         fit = fit_name(variant, lam, seed)
         inputs[fit] = {"metrics": str(tmp_path / "none.csv")}
@@ -170,10 +175,10 @@ def _write_runs(tmp_path: Path, config: ExperimentConfig, outcome) -> dict[str, 
                 for bucket, cams in cells.items():
                     if (bucket == "nominal") != (suite == "nominal"):
                         continue
-                    for c, cam in enumerate(cams):
+                    for c, (task, cam) in enumerate(cams):
                         for k in range(4):
                             append_record(run / "episodes.jsonl", EpisodeRecord(
-                                make_task_id("Lift", cam), "Lift", cam, bucket, k, 1000 + k,
+                                make_task_id(task, cam), task, cam, bucket, k, trial_seed(task, k),
                                 bool(outcome(variant, lam, seed, step, bucket, c, k)), 10))
                 inputs[result_job(fit, step, suite, config.eval["parts"])] = {"run": str(run)}
     return inputs
@@ -202,7 +207,8 @@ def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path
     assert interp["hierarchical"]["delta"] == 50.0
     assert interp["per_step"]["500"]["delta"] == 0.0 and interp["per_step"]["1000"]["delta"] == 100.0
     assert rows["nominal"]["hierarchical"]["delta"] == 0.0 and rows["nominal"]["control_per_seed"] == [100, 0, 100]
-    assert not rows["c2_azimuth/extrap"]["shared_trials"] is False  # every cell's trial k from one seed: shared
+    # every cell's trial k from one seed: shared initial states
+    assert rows["c2_azimuth/extrap"]["shared_trials"] and rows["c2_azimuth/extrap"]["initial_states"] == "shared"
     contrast = results["variants"]["paper_lr"]["2.0"]["interactions"]["c2_azimuth"]
     assert contrast["delta"] == pytest.approx(100.0)  # extrap +100 minus in-dist 0
     assert [p["delta"] for p in extrap["per_seed"]] == [100.0, 100.0, 100.0]
@@ -211,3 +217,30 @@ def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path
     assert results["variants"]["paper_lr"]["2.0"]["rliable"]["c2_azimuth/extrap"]["probability_of_improvement"][
         "value"] == pytest.approx(1.0)
     assert np.isfinite(extrap["cell_only"]["delta"])
+
+
+def test_the_report_contrasts_within_each_base_task_and_groups_its_initial_states(tmp_path):
+    """LIBERO-Plus-like records: two base tasks with their own initial states, each with cameras in the extrap
+    and in-dist buckets. The method helps task A's extrapolation only: the contrast within A is +100, within B 0,
+    and the pooled one the cell-weighted mean (2 of 3 cells); the trials are grouped by base task."""
+    from scvc_lightning.report.experiment import analyse
+
+    config = load_experiment(GRID)
+    config = ExperimentConfig(**{**config.__dict__, "variants": {"paper_lr": config.variants["paper_lr"]},
+                                 "stats": {**config.stats, "resamples": 2000}})
+    cells = {"nominal": [("task_a", [0, 0, 100, 0, 0]), ("task_b", [0, 0, 100, 0, 0])],
+             "c2_azimuth/extrap": [("task_a", [70, 0, 100, 0, 0]), ("task_a", [75, 0, 100, 0, 0]),
+                                   ("task_b", [-70, 0, 100, 0, 0])],
+             "c2_azimuth/in_dist": [("task_a", [40, 0, 100, 0, 0]), ("task_b", [-40, 0, 100, 0, 0])],
+             "c2_azimuth/interp": [("task_a", [25, 0, 100, 0, 0])]}
+
+    def outcome(variant, lam, seed, step, bucket, cell, trial):
+        return lam > 0 and bucket == "c2_azimuth/extrap" and cell < 2  # task A's two extrapolation cameras
+
+    inputs = _write_runs(tmp_path, config, outcome, cells, trial_seed=lambda task, k: hash(task) % 1000 * 10 + k)
+    results = analyse(config, inputs)["variants"]["paper_lr"]["0.1"]
+    assert results["rows"]["c2_azimuth/extrap"]["initial_states"] == "shared within 2 groups"
+    within = results["interactions_within_task"]["c2_azimuth"]
+    assert sorted(within) == ["task_a", "task_b"]
+    assert within["task_a"]["delta"] == pytest.approx(100.0) and within["task_b"]["delta"] == pytest.approx(0.0)
+    assert results["interactions"]["c2_azimuth"]["delta"] == pytest.approx(200.0 / 3)

@@ -310,3 +310,29 @@ def test_a_contrast_resamples_the_seeds_of_both_buckets_together():
     assert contrast.standard_error < 0.25 * each.standard_error and contrast.low > 0.3
     with pytest.raises(ValueError, match="same seeds and trials"):
         hierarchical_bootstrap([a, a[:2]], shared_trials=True)
+
+
+def test_trial_groups_share_initial_states_within_a_group_across_buckets():
+    """LIBERO-Plus: camera tasks of one base task start from its initial states. With the base task as the
+    label, the trials level matches its closed form sum_g (n_g / C)^2 var(t_g) / K; one label for every cell is
+    shared_trials=True draw for draw; and a contrast of two buckets holding the same groups' effects cancels them."""
+    rng = np.random.default_rng(7)
+    effects = rng.normal(0, 1, (2, 8))  # two base tasks, 8 initial states each
+    groups = ["pudding"] * 4 + ["ketchup"] * 2
+    d = np.stack([effects[0]] * 4 + [effects[1]] * 2)[None].repeat(3, 0)  # (3 seeds, 6 cells, 8 trials)
+    grouped = hierarchical_bootstrap([d], trial_groups=[groups], levels=("trials",), num_resamples=40_000, seed=8)
+    closed = np.sqrt((4 / 6) ** 2 * effects[0].var() / 8 + (2 / 6) ** 2 * effects[1].var() / 8)
+    assert grouped.standard_error == pytest.approx(closed, rel=0.03) and grouped.num_trial_groups == 2
+    one = hierarchical_bootstrap([d], trial_groups=[["x"] * 6], num_resamples=500, seed=9)
+    shared = hierarchical_bootstrap([d], shared_trials=True, num_resamples=500, seed=9)
+    assert (one.low, one.high, one.standard_error) == (shared.low, shared.high, shared.standard_error)
+    other = d[:, [0, 1, 4]]  # a second bucket with the base tasks in the same proportions (2:1)
+    contrast = hierarchical_bootstrap([d, other], [1.0, -1.0], trial_groups=[groups, ["pudding"] * 2 + ["ketchup"]],
+                                      levels=("trials",), num_resamples=5000, seed=10)
+    apart = hierarchical_bootstrap([d, other], [1.0, -1.0], shared_trials=False, levels=("trials",),
+                                   num_resamples=5000, seed=10)
+    assert contrast.standard_error < 1e-9 < 0.1 < apart.standard_error
+    with pytest.raises(ValueError, match="one label per cell"):
+        hierarchical_bootstrap([d], trial_groups=[groups[:5]])
+    with pytest.raises(ValueError, match="not both"):
+        hierarchical_bootstrap([d], shared_trials=True, trial_groups=[groups])

@@ -1,9 +1,9 @@
 # The LIBERO reference policy (issue 20): one single-view multi-task policy for the six base tasks of
-# configs/libero/demos.yaml, conditioned on the task's instruction through one learned embedding per training
-# instruction (any other instruction is refused by name). An overlay on the method config, as the Lift reference:
+# configs/libero/demos.yaml, conditioned on the task's instruction (configs/libero/model.yaml). Overlays on the
+# method config, as the Lift reference:
 #   scvc demos --config configs/libero/demos.yaml --workers 2
 #   scvc render --config configs/libero/render.yaml --workers 2
-#   OMP_NUM_THREADS=1 scvc fit --config configs/method.yaml --config configs/libero/reference.yaml
+#   OMP_NUM_THREADS=1 scvc fit --config configs/method.yaml --config configs/libero/model.yaml --config configs/libero/reference.yaml
 # The curve of success against step and what limits it: docs/results.md ("LIBERO scenes").
 trainer:
   max_steps: 30000
@@ -20,18 +20,6 @@ trainer:
 model:
   lambda_cv: 0.0
   single_view: true
-  denoiser:
-    init_args:
-      vector_sigma_data: 0.05
-      instructions:
-        - pick up the chocolate pudding and place it in the basket
-        - pick up the ketchup and place it in the basket
-        - pick up the tomato sauce and place it in the basket
-        - pick up the milk and place it in the basket
-        - pick up the black bowl next to the ramekin and place it on the plate
-        - pick up the black bowl on the ramekin and place it on the plate
 data:
-  shards: data/libero_pairs
   batch_size: 32
   num_workers: 1
-  shuffle_buffer: 1000

@@ -259,12 +259,27 @@ def check_fits_differ_in_lambda_and_seed(config: ExperimentConfig) -> None:
                                       f"{runs[0][0]}, seed {runs[0][1]} differ in {differing}, beyond lambda and seed")
 
 
+def _eval_modules(settings: Mapping[str, Any]):
+    """(config class, evaluation module) of an evaluation's settings: LIBERO-Plus for ``benchmark: liberoplus``."""
+    if settings.get("benchmark") == "liberoplus":
+        from scvc_lightning.evaluation import liberoplus
+
+        return liberoplus.LiberoEvalConfig, liberoplus
+    from scvc_lightning.evaluation import bucketed
+
+    return bucketed.EvalConfig, bucketed
+
+
 def eval_config_dict(config: ExperimentConfig, suite: str) -> dict[str, Any]:
-    """The ``scvc eval`` settings of one suite (``nominal`` or ``buckets``), validated."""
-    from scvc_lightning.evaluation.bucketed import EvalConfig
+    """The ``scvc eval`` settings of one suite (``nominal`` or ``buckets``), validated. The base eval YAML decides
+    the benchmark: robosuite's carve cells (``configs/eval.yaml``) or the official LIBERO-Plus camera tasks
+    (``benchmark: liberoplus``, e.g. of given ``base_tasks``; a bucket without a tuple among them is left out and
+    named by the evaluation's summary)."""
     from scvc_lightning.protocol import CarveSpec
 
-    data = EvalConfig.from_yaml(config.eval["base"]).to_dict()
+    base = yaml.safe_load(Path(config.eval["base"]).read_text()) or {}
+    config_class, _ = _eval_modules({**base, **config.eval["settings"]})
+    data = config_class.from_dict(dict(base), str(config.eval["base"])).to_dict()
     data.update({k: v for k, v in config.eval["settings"].items()})
     data["seed"] = config.eval["seed"]
     data["workers"] = 1  # parallelism is the executor's: one job, one process
@@ -275,7 +290,7 @@ def eval_config_dict(config: ExperimentConfig, suite: str) -> dict[str, Any]:
         spec = CarveSpec.from_yaml(carve) if carve else CarveSpec.default()
         data["buckets"] = list(spec.bucket_names) if data.get("buckets") in (None, "all") else [
             b for b in data["buckets"] if b != NOMINAL_BUCKET]
-    EvalConfig.from_dict(data, f"eval ({suite})")
+    config_class.from_dict(data, f"eval ({suite})")
     return data
 
 
@@ -430,34 +445,32 @@ def _fit(job: Job, directory: Path, inputs: dict) -> dict[str, Any]:
                                                                           "metrics.csv")}
 
 
-def _eval_inputs(job: Job, inputs: dict) -> tuple[Any, str]:
-    from scvc_lightning.evaluation.bucketed import EvalConfig
-
+def _eval_inputs(job: Job, inputs: dict) -> tuple[Any, Any, str]:
+    config_class, module = _eval_modules(job.settings["eval"])
     fit = next(v for k, v in inputs.items() if k.startswith("fit/"))
-    return EvalConfig.from_dict(dict(job.settings["eval"]), job.name), fit["checkpoints"][str(job.settings["step"])]
+    return (config_class.from_dict(dict(job.settings["eval"]), job.name), module,
+            fit["checkpoints"][str(job.settings["step"])])
 
 
 def _eval(job: Job, directory: Path, inputs: dict) -> dict[str, Any]:
-    from scvc_lightning.evaluation.bucketed import evaluate, part_dir
+    from scvc_lightning.evaluation.bucketed import part_dir
 
-    config, ckpt = _eval_inputs(job, inputs)
+    config, module, ckpt = _eval_inputs(job, inputs)
     index, num_parts = job.settings["part"]
     run = directory.parent / "run"
     if num_parts == 1:  # the whole evaluation: no part directory, nothing to merge
-        evaluate(config, ckpt["path"], run, show_progress=False)
+        module.evaluate(config, ckpt["path"], run, show_progress=False)
         return {"run": str(run), "episodes_sha256": sha256_file(run / "episodes.jsonl")}
-    evaluate(config, ckpt["path"], run, show_progress=False, shard_index=index, num_shards=num_parts)
+    module.evaluate(config, ckpt["path"], run, show_progress=False, shard_index=index, num_shards=num_parts)
     part = part_dir(run, index, num_parts)
     return {"run": str(part), "episodes_sha256": sha256_file(part / "episodes.jsonl")}
 
 
 def _merge(job: Job, directory: Path, inputs: dict) -> dict[str, Any]:
-    from scvc_lightning.evaluation.bucketed import merge
-
-    config, ckpt = _eval_inputs(job, inputs)
+    config, module, ckpt = _eval_inputs(job, inputs)
     out = directory.parents[len(Path(job.name).parts) - 1]
     run = out / job.name.replace("merge/", "eval/", 1) / "run"
-    summary = merge(config, ckpt["path"], run, job.settings["parts"])
+    summary = module.merge(config, ckpt["path"], run, job.settings["parts"])
     return {"run": str(run), "episodes_sha256": sha256_file(run / "episodes.jsonl"),
             "buckets": {b: {k: v[k] for k in ("successes", "trials")} for b, v in summary["buckets"].items()}}
 

@@ -7,6 +7,8 @@ Two estimators, both pure numpy:
 * :func:`paired_task_bootstrap` -- the paired task bootstrap behind every Delta in Table II: tasks are resampled
   with replacement, both arms with the same indices, and the mean method-minus-control difference is recomputed;
   the interval is the percentile interval of those resampled differences.
+* :func:`hierarchical_bootstrap` -- the paired bootstrap of a seeds x cells x trials experiment (issue 19): it
+  resamples training seeds, cells and initial states, so the interval carries every source of noise.
 
 Deltas come out in the units of the inputs: pass task success rates in percent to get percentage points.
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from statistics import NormalDist
+from typing import Hashable, Sequence
 
 import numpy as np
 
@@ -87,6 +90,7 @@ class BootstrapResult:
     num_tasks: int
     num_resamples: int
     seed: int
+    num_trial_groups: int = 1  # sets of cells sharing their initial states (1: shared, num cells: per cell)
 
     @property
     def excludes_zero(self) -> bool:
@@ -193,6 +197,7 @@ class HierarchicalResult:
     levels: tuple[str, ...]
     num_resamples: int
     seed: int
+    num_trial_groups: int = 1  # sets of cells sharing their initial states (1: shared, num cells: per cell)
 
     @property
     def excludes_zero(self) -> bool:
@@ -207,7 +212,8 @@ def _counts(rng: np.random.Generator, num_resamples: int, n: int, shape: tuple[i
     return rng.multinomial(n, np.full(n, 1.0 / n), size=(num_resamples, *shape)).astype(np.float64)
 
 
-def hierarchical_bootstrap(differences, weights=None, *, shared_trials: bool, num_resamples: int = 10_000,
+def hierarchical_bootstrap(differences, weights=None, *, shared_trials: bool | None = None,
+                           trial_groups: Sequence[Sequence[Hashable]] | None = None, num_resamples: int = 10_000,
                            seed: int = 0, confidence: float = 0.95, levels: tuple[str, ...] = LEVELS,
                            seed_correction: bool = True) -> HierarchicalResult:
     """Paired hierarchical bootstrap of ``sum_b w_b mean(D_b)`` for a crossed seeds x cells x trials design.
@@ -220,8 +226,11 @@ def hierarchical_bootstrap(differences, weights=None, *, shared_trials: bool, nu
     * ``seeds``: S of the S training seeds, the same draw for every bucket (a seed is one training run of each arm);
     * ``cells``: C_b of each bucket's cells, independently per bucket;
     * ``trials``: K of the K trials, once for every cell when ``shared_trials`` (trial k starts from the same
-      initial state in every cell: the default robosuite evaluation and LIBERO-Plus camera tasks of one base task),
-      else independently per cell (initial states per cell). Either way this carries the binomial trial noise.
+      initial state in every cell: the default robosuite evaluation), else independently per cell (initial states
+      per cell). ``trial_groups`` (one sequence of labels per bucket, one label per cell) states it in between:
+      cells with the same label, in any bucket, share their initial states and one trial draw (LIBERO-Plus camera
+      tasks use their base task's initial states: the label is the base task). Either way this carries the
+      binomial trial noise.
 
     Leaving a level out of ``levels`` holds it fixed. The statistic of a resample is the weighted sum of each
     bucket's mean over its resampled (seed, cell, trial) triples, computed from resampling counts in one einsum.
@@ -252,26 +261,36 @@ def hierarchical_bootstrap(differences, weights=None, *, shared_trials: bool, nu
             seed_w = 1.0 / num_seeds + (seed_w - 1.0 / num_seeds) * np.sqrt(num_seeds / (num_seeds - 1))
     else:
         seed_w = np.full((num_resamples, num_seeds), 1.0 / num_seeds)
-    shared_w = (_counts(rng, num_resamples, num_trials) / num_trials if "trials" in levels
-                else np.full((num_resamples, num_trials), 1.0 / num_trials))
+    if trial_groups is None:
+        if shared_trials is None:
+            raise ValueError("say how initial states are shared: shared_trials=True/False or trial_groups")
+        trial_groups = ([[0] * a.shape[1] for a in arrays] if shared_trials else
+                        [[(b, c) for c in range(a.shape[1])] for b, a in enumerate(arrays)])
+    elif shared_trials is not None:
+        raise ValueError("give shared_trials or trial_groups, not both")
+    if len(trial_groups) != len(arrays) or any(len(g) != a.shape[1] for g, a in zip(trial_groups, arrays)):
+        raise ValueError(f"trial_groups needs one label per cell of each bucket {[a.shape[1] for a in arrays]}, got "
+                         f"{[len(g) for g in trial_groups]}")
+    labels: dict[Hashable, int] = {}
+    group_index = [np.array([labels.setdefault(g, len(labels)) for g in groups]) for groups in trial_groups]
+    group_w = (_counts(rng, num_resamples, num_trials, (len(labels),)) / num_trials if "trials" in levels
+               else np.full((num_resamples, len(labels), num_trials), 1.0 / num_trials))  # (R, G, K)
     stats = np.zeros(num_resamples)
-    for w, a in zip(weights, arrays):
+    for w, a, index in zip(weights, arrays, group_index):
         num_cells = a.shape[1]
         cell_w = (_counts(rng, num_resamples, num_cells) / num_cells if "cells" in levels
                   else np.full((num_resamples, num_cells), 1.0 / num_cells))
-        if shared_trials:
-            stats += w * np.einsum("rs,rc,rk,sck->r", seed_w, cell_w, shared_w, a, optimize=True)
+        if len(labels) == 1:
+            stats += w * np.einsum("rs,rc,rk,sck->r", seed_w, cell_w, group_w[:, 0], a, optimize=True)
         else:
-            trial_w = (_counts(rng, num_resamples, num_trials, (num_cells,)) / num_trials if "trials" in levels
-                       else np.full((num_resamples, num_cells, num_trials), 1.0 / num_trials))
-            stats += w * np.einsum("rs,rc,rck,sck->r", seed_w, cell_w, trial_w, a, optimize=True)
+            stats += w * np.einsum("rs,rc,rck,sck->r", seed_w, cell_w, group_w[:, index], a, optimize=True)
     alpha = 1.0 - confidence
     low, high = np.quantile(stats, [alpha / 2.0, 1.0 - alpha / 2.0])
     return HierarchicalResult(delta=observed, low=float(low), high=float(high), confidence=confidence,
                               standard_error=float(stats.std()), num_seeds=num_seeds,
                               num_cells=tuple(a.shape[1] for a in arrays), num_trials=num_trials,
-                              shared_trials=bool(shared_trials), levels=tuple(levels),
-                              num_resamples=int(num_resamples), seed=int(seed))
+                              shared_trials=len(labels) == 1, levels=tuple(levels),
+                              num_resamples=int(num_resamples), seed=int(seed), num_trial_groups=len(labels))
 
 
 __all__ = [

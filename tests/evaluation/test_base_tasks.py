@@ -28,6 +28,25 @@ def test_base_tasks_select_their_camera_tasks_and_name_the_empty_buckets():
         LiberoEvalConfig(tasks=BASES, base_tasks=BASES)
 
 
+def test_tuples_per_base_task_keep_every_base_task_of_a_bucket():
+    """Per suite, 1 tuple per bucket keeps one base task's camera; per base task, every base task with tuples in
+    a bucket keeps one (the within-task contrasts need both sides); spread as select_tuples spreads them."""
+    both = BASES + ["pick_up_the_milk_and_place_it_in_the_basket"]
+    per_suite = plan_cells(LiberoEvalConfig(suites=["libero_object"], buckets=["c2_azimuth/in_dist"], trials=1,
+                                            base_tasks=both, tuples_per_bucket=1))
+    per_task = plan_cells(LiberoEvalConfig(suites=["libero_object"], buckets=["c2_azimuth/in_dist"], trials=1,
+                                           base_tasks=both, tuples_per_bucket=1, tuples_per="base_task"))
+    everything = plan_cells(LiberoEvalConfig(suites=["libero_object"], buckets=["c2_azimuth/in_dist"], trials=1,
+                                             base_tasks=both))
+    assert len({c.camera for c in per_suite}) == 1
+    with_tuples = {c.base_task for c in everything}
+    assert len(with_tuples) == 3  # pudding 3, ketchup 2, milk 14 in-distribution azimuth tuples
+    assert {c.base_task for c in per_task} == with_tuples
+    assert all(len({c.camera for c in per_task if c.base_task == b}) == 1 for b in with_tuples)
+    with pytest.raises(Exception, match="tuples_per"):
+        LiberoEvalConfig(tuples_per="bucket")
+
+
 def test_a_per_instruction_embedding_refuses_other_instructions_by_name():
     from scvc_lightning.denoisers.base import Conditioning
     from scvc_lightning.denoisers.reference import ReferenceDenoiser, UnknownInstructionError

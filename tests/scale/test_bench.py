@@ -66,7 +66,7 @@ def test_table_rows_and_bad_skip(capsys) -> None:
     assert "| render | not measured: no OpenGL |" in text and "- cpu: 2 cores" in text and "Note: shared." in text
     with pytest.raises(SystemExit):
         bench.main(["--skip", "gpu"])
-    assert "--skip ['gpu']: choose from data, render, eval, large, liberoplus, cosmos" in capsys.readouterr().err
+    assert "--skip ['gpu']: choose from data, fit, render, eval, large, liberoplus, cosmos" in capsys.readouterr().err
 
 
 def test_three_arms_take_every_position_equally_often() -> None:

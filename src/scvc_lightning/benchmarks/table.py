@@ -14,7 +14,7 @@ from scvc_lightning.benchmarks.evaluation import bench_env_step, bench_eval
 from scvc_lightning.benchmarks.render import bench_render
 from scvc_lightning.benchmarks.step import LARGER_DENOISER, bench_bf16, bench_branches, bench_train_step
 
-SKIP_NAMES = ("data", "render", "eval", "large", "liberoplus", "cosmos")  # the rows `scvc bench --skip` leaves out
+SKIP_NAMES = ("data", "fit", "render", "eval", "large", "liberoplus", "cosmos")  # the rows `scvc bench --skip` leaves out
 
 
 def markdown(rows: list[Row], facts: dict[str, str], command: str, shared_note: str | None) -> str:
@@ -84,6 +84,10 @@ def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str
         rows += bench_bf16(dev, batch_size, rounds)
     if "data" not in skip:
         rows += bench_data(shards, batch_size, num_workers=2, repeats=1 if quick else 3, method_step_s=method_step)
+    if "fit" not in skip:
+        from scvc_lightning.benchmarks.fit_profile import bench_fit
+
+        rows += bench_fit(shards, quick)
     rows += (bench_render(num_procs, quick) if "render" not in skip
              else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
     rows += (bench_env_step(quick) + bench_eval(num_procs, quick, shards) if "eval" not in skip

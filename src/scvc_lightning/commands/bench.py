@@ -19,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--shards", type=Path, default=Path("shards"),
                         help="shard directory for the data and eval rows (default: %(default)s)")
     parser.add_argument("--skip", default="",
-                        help="comma-separated rows to skip: data, render, eval, large, liberoplus, cosmos")
+                        help="comma-separated rows to skip: data, fit, render, eval, large, liberoplus, cosmos")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     return parser
 

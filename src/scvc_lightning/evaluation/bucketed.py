@@ -225,7 +225,7 @@ def fingerprint(config: EvalConfig, ckpt: Path) -> dict[str, Any]:
 
 # result keys added after run directories were written, with the value those runs had: a directory without the key
 # is the same evaluation as one with its default
-ADDED_RESULT_KEYS = {"init_states": "shared"}
+ADDED_RESULT_KEYS = {"init_states": "shared", "tuples_per": "suite"}  # (the LIBERO-Plus config's tuples_per)
 
 
 def _same_evaluation(stored: dict[str, Any], current: dict[str, Any]) -> bool:

@@ -69,6 +69,9 @@ class LiberoEvalConfig:
         and the 40 base tasks).
     tuples_per_bucket: distinct official cameras per bucket, spread over its range (every task with one of them
         runs); null = every official task of the bucket.
+    tuples_per: where ``tuples_per_bucket`` counts: ``suite`` (default: per bucket of each suite) or ``base_task``
+        (per bucket of each base task, so that every base task with tuples in a bucket keeps some: the
+        within-task contrasts of ``scvc experiment`` need them).
     official_tasks: the benchmark's task_classification.json; null = the packaged copy.
     trials: initial states per task (trial k = the benchmark's state k); 1 as LIBERO-Plus asks.
     max_steps: policy steps per suite after the wait (the LIBERO evaluation scripts' limits).
@@ -90,6 +93,7 @@ class LiberoEvalConfig:
     buckets: list[str] | str = field(default_factory=lambda: [NOMINAL_BUCKET, "c2_azimuth/interp",
                                                                "c2_azimuth/extrap"])
     tuples_per_bucket: int | None = None
+    tuples_per: str = "suite"
     official_tasks: str | None = None
     carve: str | None = None
     trials: int = 1
@@ -134,6 +138,7 @@ class LiberoEvalConfig:
         need(self.buckets == ALL_BUCKETS or (isinstance(self.buckets, list) and bool(self.buckets)), "buckets",
              f"list e.g. [nominal, c2_azimuth/extrap] or use {ALL_BUCKETS!r}")
         need(self.tuples_per_bucket is None or self.tuples_per_bucket >= 1, "tuples_per_bucket", "use >= 1 or null")
+        need(self.tuples_per in ("suite", "base_task"), "tuples_per", "use suite or base_task")
         need(1 <= self.trials <= 50, "trials", "use 1..50 (the benchmark ships 50 initial states per task)")
         need(isinstance(self.max_steps, dict) and all(self.max_steps.get(s, 0) >= 1 for s in self.suites),
              "max_steps", "map every suite to a positive step limit, e.g. {libero_goal: 300}")
@@ -215,9 +220,13 @@ def plan_tasks(config: LiberoEvalConfig) -> list[tuple[Any, str]]:
                         if wanted is None or t.base_task in wanted]
                 continue
             members = assignment.buckets[bucket]
-            chosen = set(select_tuples(sorted({t.camera for t in members}, key=CameraParams.as_list),
-                                       config.tuples_per_bucket))
-            out += [(by_name[t.name], bucket) for t in sorted(members, key=lambda t: t.name) if t.camera in chosen]
+            strata = ([members] if config.tuples_per == "suite" else
+                      [[t for t in members if by_name[t.name].base_task == b]
+                       for b in sorted({by_name[t.name].base_task for t in members})])
+            chosen = {(id(stratum), camera) for stratum in strata for camera in select_tuples(
+                sorted({t.camera for t in stratum}, key=CameraParams.as_list), config.tuples_per_bucket)}
+            out += [(by_name[t.name], bucket) for stratum in strata for t in sorted(stratum, key=lambda t: t.name)
+                    if (id(stratum), t.camera) in chosen]
     return out
 
 

@@ -44,7 +44,8 @@ def _records(run_dir: str) -> list[Any]:
 
 
 def outcome_table(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[tuple, dict[str, Any]]:
-    """(variant, lambda, seed, step, bucket) -> {"cells": [...], "y": (C, K) 0/1, "seeds": (C, K) episode seeds}."""
+    """(variant, lambda, seed, step, bucket) -> {"cells": [...], "tasks": [...] (each cell's simulator or base task),
+    "y": (C, K) 0/1, "seeds": (C, K) episode seeds}."""
     from scvc_lightning.experiment import arm_runs, fit_name, result_job
 
     table: dict[tuple, dict[str, Any]] = {}
@@ -62,62 +63,79 @@ def outcome_table(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[
                     if any(sorted(cells[n]) != trials for n in names):
                         raise ReportDataError(f"{run} step {step}: the cells of {bucket} ran different trials")
                     table[(variant, lam, seed, step, bucket)] = {
-                        "cells": names, "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
+                        "cells": names, "tasks": [cells[n][trials[0]].env_task for n in names], "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
                         "seeds": np.array([[cells[n][k].seed for k in trials] for n in names])}
     return table
 
 
-def arm_array(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int], bucket: str
-              ) -> tuple[np.ndarray, list[str], bool]:
-    """(S, C, K) success averaged over the checkpoints, the cells, and whether trials share initial states."""
+def arm_array(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int], bucket: str,
+              task: str | None = None) -> tuple[np.ndarray, list[str], list[tuple[int, ...]]]:
+    """(S, C, K) success averaged over the checkpoints, the cells, and each cell's trial group: the episode seeds
+    of its trials, so that cells whose trial k starts from the same initial state share a label (every cell of
+    the default robosuite evaluation; the camera tasks of one LIBERO-Plus base task; none with per-cell states).
+    ``task`` keeps the cells of one simulator or base task only."""
     entries = [[table[(variant, lam, s, step, bucket)] for step in steps] for s in seeds]
     cells = entries[0][0]["cells"]
     if any(e["cells"] != cells for row in entries for e in row):
         raise ReportDataError(f"{variant} {lam}: the runs evaluated different cells in {bucket}")
-    y = np.stack([np.mean([e["y"] for e in row], axis=0) for row in entries])  # (S, C, K)
-    trial_seeds = entries[0][0]["seeds"]
-    shared = bool(np.all(trial_seeds == trial_seeds[:1]))  # every cell's trial k from one initial state
-    return y, cells, shared
+    keep = [i for i, t in enumerate(entries[0][0]["tasks"]) if task is None or t == task]
+    if not keep:
+        raise ReportDataError(f"{bucket} has no cell of task {task}")
+    y = np.stack([np.mean([e["y"] for e in row], axis=0) for row in entries])[:, keep]  # (S, C, K)
+    groups = [tuple(int(x) for x in entries[0][0]["seeds"][i]) for i in keep]
+    return y, [cells[i] for i in keep], groups
+
+
+def bucket_tasks(table: Mapping, bucket: str) -> set[str]:
+    """The simulator or base tasks with a cell in ``bucket``."""
+    return {t for key, entry in table.items() if key[4] == bucket for t in entry["tasks"]}
+
+
+def _sharing(groups: list[tuple[int, ...]]) -> str:
+    n = len(set(groups))
+    return "shared" if n == 1 else "per cell" if n == len(groups) else f"shared within {n} groups"
 
 
 def compare(table: Mapping, variant: str, lam: float, control_seeds: tuple[int, ...], method_seeds: tuple[int, ...],
             steps: list[int], bucket: str, stats: Mapping[str, Any], control_lambda: float = 0.0) -> dict[str, Any]:
     """One row: method (lambda ``lam``, ``method_seeds``) against the control, paired seed by seed."""
-    yc, cells, shared = arm_array(table, variant, control_lambda, control_seeds, steps, bucket)
+    yc, cells, groups = arm_array(table, variant, control_lambda, control_seeds, steps, bucket)
     ym, _, _ = arm_array(table, variant, lam, method_seeds, steps, bucket)
     d = 100.0 * (ym - yc)
     kw = {"num_resamples": stats["resamples"], "seed": stats["seed"], "confidence": stats["confidence"]}
-    hier = hierarchical_bootstrap([d], shared_trials=shared, **kw)
+    hier = hierarchical_bootstrap([d], trial_groups=[groups], **kw)
     cell = paired_task_bootstrap(100 * yc.mean((0, 2)), 100 * ym.mean((0, 2)), **kw)
     per_step = {}
     for step in steps:
         c1, _, _ = arm_array(table, variant, control_lambda, control_seeds, [step], bucket)
         m1, _, _ = arm_array(table, variant, lam, method_seeds, [step], bucket)
-        per_step[str(step)] = hierarchical_bootstrap([100 * (m1 - c1)], shared_trials=shared, **kw).__dict__
+        per_step[str(step)] = hierarchical_bootstrap([100 * (m1 - c1)], trial_groups=[groups], **kw).__dict__
     per_seed = [{"control_seed": int(sc), "method_seed": int(sm), "control": float(100 * yc[i].mean()),
                  "method": float(100 * ym[i].mean()),
-                 **{k: v for k, v in hierarchical_bootstrap([d[i:i + 1]], shared_trials=shared,
+                 **{k: v for k, v in hierarchical_bootstrap([d[i:i + 1]], trial_groups=[groups],
                                                             levels=("cells", "trials"), **kw).__dict__.items()
                     if k in ("delta", "low", "high")}}
                 for i, (sc, sm) in enumerate(zip(control_seeds, method_seeds))]
-    return {"bucket": bucket, "num_cells": len(cells), "num_trials": int(yc.shape[2]), "shared_trials": shared,
+    return {"bucket": bucket, "num_cells": len(cells), "num_trials": int(yc.shape[2]),
+            "shared_trials": len(set(groups)) == 1, "initial_states": _sharing(groups),
             "control": float(100 * yc.mean()), "method": float(100 * ym.mean()), "hierarchical": hier.__dict__,
             "cell_only": {"delta": cell.delta, "low": cell.low, "high": cell.high}, "per_step": per_step,
             "per_seed": per_seed, "control_per_seed": [float(100 * x) for x in yc.mean((1, 2))]}
 
 
 def contrast(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int], held_out: str,
-             in_dist: str, stats: Mapping[str, Any]) -> dict[str, Any]:
-    """The interaction contrast: (held-out difference) - (in-distribution difference), seeds resampled jointly."""
-    arrays, shared_all = [], True
+             in_dist: str, stats: Mapping[str, Any], task: str | None = None) -> dict[str, Any]:
+    """The interaction contrast: (held-out difference) - (in-distribution difference), seeds resampled jointly;
+    with ``task``, within that task's cells (a LIBERO-Plus base task with tuples in both buckets)."""
+    arrays, groups = [], []
     for bucket in (held_out, in_dist):
-        yc, _, shared = arm_array(table, variant, 0.0, seeds, steps, bucket)
-        ym, _, _ = arm_array(table, variant, lam, seeds, steps, bucket)
+        yc, _, g = arm_array(table, variant, 0.0, seeds, steps, bucket, task)
+        ym, _, _ = arm_array(table, variant, lam, seeds, steps, bucket, task)
         arrays.append(100.0 * (ym - yc))
-        shared_all &= shared
-    result = hierarchical_bootstrap(arrays, [1.0, -1.0], shared_trials=shared_all, num_resamples=stats["resamples"],
+        groups.append(g)
+    result = hierarchical_bootstrap(arrays, [1.0, -1.0], trial_groups=groups, num_resamples=stats["resamples"],
                                     seed=stats["seed"], confidence=stats["confidence"])
-    return {"held_out": held_out, "in_dist": in_dist, **result.__dict__}
+    return {"held_out": held_out, "in_dist": in_dist, **({"task": task} if task else {}), **result.__dict__}
 
 
 def rliable_estimates(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int],
@@ -206,10 +224,18 @@ def analyse(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, A
         out: dict[str, Any] = {}
         for lam in [x for x in spec["lambdas"] if x != 0.0]:
             rows = {b: compare(table, variant, lam, seeds, seeds, steps, b, stats) for b in buckets}
+            interactions = {a: c for a, c in dict(config.endpoints.get("interactions") or {}).items()
+                            if c["held_out"] in buckets and c["in_dist"] in buckets}
             contrasts = {axis: contrast(table, variant, lam, seeds, steps, c["held_out"], c["in_dist"], stats)
-                         for axis, c in dict(config.endpoints.get("interactions") or {}).items()
-                         if c["held_out"] in buckets and c["in_dist"] in buckets}
-            out[str(lam)] = {"rows": rows, "interactions": contrasts,
+                         for axis, c in interactions.items()}
+            # within each task that has tuples on both sides (LIBERO-Plus base tasks; one task: the same as above)
+            within = {axis: {task: contrast(table, variant, lam, seeds, steps, c["held_out"], c["in_dist"], stats,
+                                            task)
+                             for task in sorted(bucket_tasks(table, c["held_out"]) & bucket_tasks(table, c["in_dist"]))}
+                      for axis, c in interactions.items()}
+            within = {axis: by_task for axis, by_task in within.items()
+                      if len(by_task) > 1 or len(bucket_tasks(table, NOMINAL_BUCKET)) > 1}
+            out[str(lam)] = {"rows": rows, "interactions": contrasts, "interactions_within_task": within,
                              "rliable": {b: rliable_estimates(table, variant, lam, seeds, steps, b,
                                                               reps=min(2000, stats["resamples"]))
                                          for b in [NOMINAL_BUCKET, *config.endpoints["primary"]] if b in buckets}}
@@ -244,13 +270,15 @@ def markdown(config: Any, results: Mapping[str, Any]) -> str:
     for variant, by_lambda in results["variants"].items():
         for lam, data in by_lambda.items():
             lines += [f"## {variant}: lambda {lam} against lambda 0", "",
-                      "| bucket | cells x trials | control % | method % | Delta, hierarchical | Delta, cell-only | "
+                      "| bucket | cells x trials (initial states) | control % | method % | Delta, hierarchical | "
+                      "Delta, cell-only | "
                       + " | ".join(f"step {s}" for s in config.arms["checkpoints"]) + " |",
                       "|---|---|---:|---:|---|---|" + "---|" * len(config.arms["checkpoints"])]
             for bucket, row in data["rows"].items():
                 mark = "**" if bucket in primary else ""
-                lines.append(f"| {mark}{bucket}{mark} | {row['num_cells']} x {row['num_trials']}"
-                             f"{' (shared states)' if row['shared_trials'] else ''} | {row['control']:.1f} | "
+                lines.append(f"| {mark}{bucket}{mark} | {row['num_cells']} x {row['num_trials']} "
+                             f"({row.get('initial_states', 'shared' if row['shared_trials'] else 'per cell')}) | "
+                             f"{row['control']:.1f} | "
                              f"{row['method']:.1f} | {_pm(row['hierarchical'])} | {_pm(row['cell_only'])} | "
                              + " | ".join(_pm(row["per_step"][str(s)]) for s in config.arms["checkpoints"]) + " |")
             lines += ["", "Per seed (difference averaged over checkpoints; interval over cells and trials only):", "",
@@ -265,6 +293,9 @@ def markdown(config: Any, results: Mapping[str, Any]) -> str:
                 lines += ["", "| interaction contrast | Delta(held-out) - Delta(in-dist), hierarchical |", "|---|---|"]
                 for axis, c in data["interactions"].items():
                     lines.append(f"| {axis}: {c['held_out']} - {c['in_dist']} | {_pm(c)} |")
+                for axis, by_task in (data.get("interactions_within_task") or {}).items():
+                    for task, c in by_task.items():
+                        lines.append(f"| {axis} within {task} | {_pm(c)} |")
             estimates = {b: e for b, e in data["rliable"].items() if e}
             if estimates:
                 lines += ["", "rliable (unpaired: each arm's runs resampled on their own):", "",

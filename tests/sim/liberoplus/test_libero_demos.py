@@ -104,3 +104,29 @@ def test_pairs_render_from_the_demo_file_with_long_names(liberoplus_paths, tmp_p
     kinds = [json.loads(s["meta.json"])["kind"] for s in samples]
     assert kinds.count("rollout") == 2 and kinds.count("demo") == 3
     assert_no_leak(CarveSpec.default(), read_shard_rows(tmp_path / "shards"))
+
+
+def test_scvc_demos_records_measures_and_refuses_bad_configs(liberoplus_paths, tmp_path):
+    """The installed command: one demo of one task into LIBERO's layout, the expert on one official state (the
+    table and expert_success.json), and a config key it does not know named."""
+    import shutil
+    import subprocess
+
+    import yaml
+
+    scvc = shutil.which("scvc")
+    assert scvc, "the scvc entry point is not installed (pip install -e .)"
+    config = tmp_path / "demos.yaml"
+    config.write_text(yaml.safe_dump({"out": str(tmp_path / "demos"), "work": str(tmp_path / "work"),
+                                      "num_demos": 1, "measure_states": 1, "tasks": [OBJECT_TASK]}))
+    run = subprocess.run([scvc, "demos", "--config", str(config), "--no-progress"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert (tmp_path / "demos" / "libero_object" / f"{OBJECT_TASK}_demo.hdf5").is_file()
+    assert json.loads(run.stdout)[0]["num_demos"] == 1
+    run = subprocess.run([scvc, "demos", "--config", str(config), "--measure"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert f"| {OBJECT_TASK} | 1/1 |" in run.stdout
+    assert json.loads((tmp_path / "demos" / "expert_success.json").read_text())[0]["successes"] == 1
+    config.write_text(yaml.safe_dump({"tasks": [OBJECT_TASK], "num_demo": 3}))
+    run = subprocess.run([scvc, "demos", "--config", str(config)], capture_output=True, text=True)
+    assert run.returncode == 2 and "unknown key(s) ['num_demo']" in run.stderr
