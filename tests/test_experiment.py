@@ -40,6 +40,41 @@ def test_the_shipped_grid_plans_every_fit_and_evaluation():
     assert set(by_name["report"].needs) >= {j.name for j in jobs if j.kind in ("fit", "eval")}
 
 
+def test_the_first_stage_of_the_grid_is_its_paper_lr_jobs_job_for_job():
+    """configs/experiment/grid_lift_paper_lr.yaml: every job but the report is a job of grid_lift.yaml with the same
+    settings and inputs, so the full grid run into the same --out skips them (docs/experiment.md, stages)."""
+    full = {j.name: j for j in plan(load_experiment(GRID))}
+    stage = [j for j in plan(load_experiment(REPO / "configs" / "experiment" / "grid_lift_paper_lr.yaml"))
+             if j.kind != "report"]
+    assert sum(j.kind == "fit" for j in stage) == 12 and sum(j.kind == "eval" for j in stage) == 48
+    for job in stage:
+        assert job.name in full, job.name
+        assert job.to_dict() == full[job.name].to_dict(), job.name
+
+
+def test_the_libero_grid_plans_the_benchmarks_own_evaluations():
+    """configs/experiment/grid_libero.yaml: LIBERO-Plus evaluations of the six base tasks (nominal: their own
+    initial states 0-9; buckets: one official camera tuple per base task and bucket), validated at planning."""
+    from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, empty_buckets, plan_cells
+
+    config = load_experiment(REPO / "configs" / "experiment" / "grid_libero.yaml")
+    jobs = plan(config)
+    check_plan(jobs)
+    by_name = {j.name: j for j in jobs}
+    assert by_name["reference"].kind == "fit" and by_name["reference"].settings["steps"] == 20000
+    assert sum(j.kind == "fit" for j in jobs) == 1 + 6 and sum(j.kind == "eval" for j in jobs) == 6 * 2 * 2
+    fit = fit_name("paper_lr", 0.1, 1)
+    nominal = LiberoEvalConfig.from_dict(by_name[result_job(fit, 500, "nominal", 1)].settings["eval"])
+    buckets = LiberoEvalConfig.from_dict(by_name[result_job(fit, 1000, "buckets", 1)].settings["eval"])
+    assert nominal.trials == 10 and {c.bucket for c in plan_cells(nominal)} == {"nominal"}
+    assert len(nominal.base_tasks) == 6 and len(plan_cells(nominal)) == 60
+    cells = plan_cells(buckets)
+    assert buckets.tuples_per == "base_task" and buckets.trials == 3 and "nominal" not in {c.bucket for c in cells}
+    assert empty_buckets(buckets, cells) == ["c3_endpoint/pm2"]  # no tuple of the six base tasks there
+    merged = flatten(merged_fit_config(config, "paper_lr", 0.1, 1))
+    assert merged["data.shards"] == "data/libero_pairs" and len(merged["model.denoiser.init_args.instructions"]) == 6
+
+
 def test_the_fits_of_a_variant_differ_in_lambda_and_seed_only():
     config = load_experiment(GRID)
     for variant, spec in config.variants.items():
@@ -84,16 +119,23 @@ def test_bad_configs_are_refused_with_the_key(tmp_path, edit, message):
 def test_the_runs_configs_are_checked_to_differ_in_lambda_and_seed_only(tmp_path):
     from scvc_lightning.report.experiment import check_saved_configs
 
-    def saved(lam, seed, lr=5e-5, root="a"):
-        path = tmp_path / f"{lam}-{seed}-{lr}-{root}.yaml"
+    def saved(lam, seed, lr=5e-5, root="a", every=500):
+        path = tmp_path / f"{lam}-{seed}-{lr}-{root}-{every}.yaml"
+        run = f"/{root}/{lam}/{seed}"  # each run's own directories sit inside the callback and logger lists
+        trainer = {"default_root_dir": run,
+                   "logger": [{"class_path": "CSVLogger", "init_args": {"save_dir": run, "name": "logs"}}],
+                   "callbacks": [{"class_path": "ModelCheckpoint",
+                                  "init_args": {"dirpath": f"{run}/ckpt", "every_n_train_steps": every}}]}
         path.write_text(yaml.safe_dump({"seed_everything": seed, "model": {"lambda_cv": lam, "noise_seed": seed,
                                                                            "optimizer": {"lr": lr}},
-                                        "data": {"seed": seed}, "trainer": {"default_root_dir": f"/{root}/{lam}"}}))
+                                        "data": {"seed": seed}, "trainer": trainer}))
         return path
 
     check_saved_configs({"v": [saved(0.0, 0), saved(2.0, 1, root="b")]})
     with pytest.raises(ValueError, match=r"differ in \['model.optimizer.lr'\]"):
         check_saved_configs({"v": [saved(0.0, 0), saved(2.0, 0, lr=3e-4)]})
+    with pytest.raises(ValueError, match=r"differ in \['trainer.callbacks.0.init_args.every_n_train_steps'\]"):
+        check_saved_configs({"v": [saved(0.0, 0), saved(2.0, 1, every=250)]})
 
 
 # ---- jobs: skip, resume, refuse ------------------------------------------------------------------------------
@@ -219,6 +261,29 @@ def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path
     assert np.isfinite(extrap["cell_only"]["delta"])
 
 
+def test_the_report_tables_every_run_and_how_often_nominal_outcomes_agree(tmp_path):
+    from scvc_lightning.report.experiment import per_run, per_run_markdown
+
+    config = load_experiment(GRID)
+    config = ExperimentConfig(**{**config.__dict__, "variants": {"paper_lr": config.variants["paper_lr"]}})
+
+    def outcome(variant, lam, seed, step, bucket, cell, trial):
+        if bucket == "nominal":  # control seeds 0 and 2 succeed from every state, seed 1 from trials 0-1 only;
+            return trial < 2 if (seed == 1 and lam == 0) else lam < 2  # lambda 2 never succeeds
+        return lam == 0
+
+    table = per_run(config, _write_runs(tmp_path, config, outcome))
+    assert table["runs"][fit_name("paper_lr", 0.0, 1)]["step1000/nominal"] == {
+        "successes": 2, "episodes": 4, "mean_steps": 10.0}
+    assert table["runs"][fit_name("paper_lr", 0.5, 0)]["step500/buckets"]["successes"] == 0
+    agreement = table["nominal_agreement"]
+    assert agreement["paper_lr lambda 0: seed 0 vs seed 2"] == 1.0
+    assert agreement["paper_lr lambda 0: seed 0 vs seed 1"] == 0.5
+    assert agreement["paper_lr lambda 2 vs lambda 0: seed 0"] == 0.0
+    assert agreement["paper_lr lambda 0.1 vs lambda 0: seed 1"] == 0.5  # its own seed's control, not seed 0's
+    assert "| fit/paper_lr/lambda0/seed1 | 2/4 (10) | 2/4 (10) |" in per_run_markdown(config, table)
+
+
 def test_the_report_contrasts_within_each_base_task_and_groups_its_initial_states(tmp_path):
     """LIBERO-Plus-like records: two base tasks with their own initial states, each with cameras in the extrap
     and in-dist buckets. The method helps task A's extrapolation only: the contrast within A is +100, within B 0,
@@ -244,3 +309,19 @@ def test_the_report_contrasts_within_each_base_task_and_groups_its_initial_state
     assert sorted(within) == ["task_a", "task_b"]
     assert within["task_a"]["delta"] == pytest.approx(100.0) and within["task_b"]["delta"] == pytest.approx(0.0)
     assert results["interactions"]["c2_azimuth"]["delta"] == pytest.approx(200.0 / 3)
+
+
+def test_the_report_sums_what_each_kind_of_job_cost(tmp_path):
+    from scvc_lightning.report.experiment import costs, costs_markdown
+
+    for name, kind, seconds in [("fit/a", "fit", 100.0), ("fit/b", "fit", 300.0),
+                                ("eval/a/step5/nominal/part0", "eval", 20.0), ("eval/a/step5/buckets/part0", "eval", 50.0),
+                                ("eval/b/step5/buckets/part0", "eval", 70.0)]:
+        (tmp_path / name).mkdir(parents=True)
+        (tmp_path / name / "done.json").write_text(json.dumps({"kind": kind, "seconds": seconds}))
+    table = costs(tmp_path, ["fit/a", "fit/b", "eval/a/step5/nominal/part0", "eval/a/step5/buckets/part0",
+                             "eval/b/step5/buckets/part0", "never/ran"])
+    assert table == {"eval (buckets)": {"jobs": 2, "seconds": 120.0, "median_seconds": 60.0},
+                     "eval (nominal)": {"jobs": 1, "seconds": 20.0, "median_seconds": 20.0},
+                     "fit": {"jobs": 2, "seconds": 400.0, "median_seconds": 200.0}}
+    assert "| fit | 2 | 400 | 200.0 |" in costs_markdown(table)

@@ -50,6 +50,16 @@ def lightning_cli(args: list[str] | None = None, run: bool = True):
     return build(args, run=run)
 
 
+def _close_process_group() -> None:
+    """Destroy the DDP process group a strategy left open. Lightning keeps it for reuse after ``fit``; left to the
+    interpreter's exit, gloo's worker threads are torn down unjoined and one exit in six aborted here with
+    "terminate called without an active exception" (SIGABRT) after a successful fit (2 CPU ranks,
+    tests/scale/test_strategies.py)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+
+
 def main(argv: list[str] | None = None) -> int:
     from_command_line = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -58,7 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name = argv[0]
     if name in LIGHTNING_SUBCOMMANDS:
-        lightning_cli(None if from_command_line else argv)
+        try:
+            lightning_cli(None if from_command_line else argv)
+        finally:
+            _close_process_group()
         return 0
     if name not in TOOL_SUBCOMMANDS:
         print(f"scvc: unknown subcommand {name!r}.\n\n{_usage()}", file=sys.stderr)

@@ -66,7 +66,7 @@ def test_it_loads_as_any_checkpoint_does():
         SCVCPolicy.from_checkpoint(CKPT, weights="current")
 
 
-def test_init_weights_and_the_powered_experiment_take_it():
+def test_init_weights_and_the_lift_grid_take_it():
     import yaml
 
     from scvc_lightning.cli import lightning_cli
@@ -77,9 +77,9 @@ def test_init_weights_and_the_powered_experiment_take_it():
     own = cli.model.state_dict()
     assert all(torch.equal(own[k], v) for k, v in state.items())
     assert cli.model.trained_on == TrainedOn.from_dict(torch.load(CKPT, weights_only=True)["scvc"]["trained_on"])
-    powered = REPO / "configs" / "experiment" / "heldout_powered.yaml"
-    reference = yaml.safe_load(powered.read_text())["train"]["reference_init"]
-    assert (powered.parent / reference).resolve() == CKPT.resolve()
+    grid = REPO / "configs" / "experiment" / "grid_lift.yaml"
+    reference = yaml.safe_load(grid.read_text())["reference"]["init"]
+    assert (grid.parent / reference).resolve() == CKPT.resolve()
 
 
 @pytest.mark.sim

@@ -46,13 +46,15 @@ def test_too_short_a_profile_is_refused() -> None:
 
 @pytest.mark.slow
 def test_a_real_fit_is_profiled(tmp_path, monkeypatch) -> None:
-    """configs/method.yaml on the shipped shards: the phases add up to the step, validation ran twice and the
+    """configs/method.yaml on the shipped shards: the phases fit inside the step, validation ran twice and the
     guard is part of it, amortised at the config's val_check_interval (100)."""
     monkeypatch.chdir(REPO)
     profile = fit_profile.profile_fit(["configs/method.yaml"], "shards", steps=8, warmup=2, work_dir=tmp_path)
     assert profile.val_every == 100 and profile.steps >= 4
     assert 0 < profile.compute_s < profile.step_s and 0 < profile.data_s < profile.step_s
     assert 0 < profile.guard_s < profile.validation_s
-    parts = profile.compute_s + profile.data_s + profile.ema_s + profile.checkpoint_s + profile.loop_logging_s
-    assert parts == pytest.approx(profile.step_s)
+    # the phases are timed inside the same steps as the wall clock, so they fit inside it with the loop's own
+    # time left over (a phase taken from other steps than the wall clock could exceed it)
+    inside = profile.compute_s + profile.data_s + profile.ema_s + profile.checkpoint_s
+    assert 0 < profile.loop_logging_s < 0.5 * profile.step_s and inside < profile.step_s
     assert not list(tmp_path.iterdir())  # the profile's run directory is removed

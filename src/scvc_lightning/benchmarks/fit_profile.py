@@ -105,14 +105,20 @@ class FitProfile:
         return {**asdict(self), "amortised_step_s": self.amortised_step_s, "shares": self.shares()}
 
 
-def _hook_per_step(durations: dict[str, list[float]], callback: str, count: int, skip: int) -> float:
-    """Mean seconds per step of ``callback``'s ``on_train_batch_end`` (one record per step, after ``skip``)."""
-    return sum(sum(values[skip:]) for name, values in durations.items()
-               if name.startswith("[Callback]") and callback in name and name.endswith(".on_train_batch_end")) / count
+def _hook_records(durations: dict[str, list[float]], callback: str) -> list[float]:
+    """Seconds of ``callback``'s ``on_train_batch_end`` step by step (one record per step; zeros when absent)."""
+    names = [n for n in durations if n.startswith("[Callback]") and callback in n and n.endswith(".on_train_batch_end")]
+    length = max((len(durations[n]) for n in names), default=0)
+    return [sum(durations[n][i] for n in names if i < len(durations[n])) for i in range(length)]
 
 
 def summarise(record: dict[str, Any]) -> FitProfile:
-    """The phases of a :class:`FitPhaseTimer` record, in mean seconds per step over the steps after the warm-up."""
+    """The phases of a :class:`FitPhaseTimer` record, in mean seconds per step over the steps after the warm-up.
+
+    Step ``k``'s wall clock runs from its batch start to the next one's. It holds step ``k``'s training batch and
+    batch-end hooks and the fetch of batch ``k + 1``, so each phase is taken from the same steps as the wall clock
+    (gaps that hold a validation are measured as validations instead, :attr:`FitPhaseTimer.validations`), and the
+    loop and logging share is what remains of those same steps."""
     starts, warmup, durations = record["step_starts"], record["warmup"], record["durations"]
     if len(starts) <= warmup + 2:
         raise ValueError(f"{len(starts)} steps recorded; profile at least {warmup + 3} (--steps)")
@@ -121,22 +127,28 @@ def summarise(record: dict[str, Any]) -> FitProfile:
     if not batch or not data:
         raise ValueError("the trainer recorded no run_training_batch / train_dataloader_next durations: profile "
                          "with trainer.profiler=simple (Lightning >= 2.0)")
-    # step i's wall clock runs from its batch start to the next one's; the gaps that hold a validation are
-    # measured as validations instead (FitPhaseTimer.validations)
-    gaps = [b - a for a, b in zip(starts[warmup:-1], starts[warmup + 1:])]
     validations = record["validations"]
     val = statistics.median(validations) if validations else 0.0
-    plain = [g for g in gaps if not val or g < 0.5 * val]
-    count = len(plain)
-    step = statistics.mean(plain)
-    compute = statistics.mean(batch[warmup:warmup + count])
-    data_s = statistics.mean(data[warmup:warmup + count])
-    ema = _hook_per_step(durations, "WarmupEMA", len(batch) - warmup, warmup)
-    ckpt = _hook_per_step(durations, "ModelCheckpoint", len(batch) - warmup, warmup)
+    ema_records, ckpt_records = _hook_records(durations, "WarmupEMA"), _hook_records(durations, "ModelCheckpoint")
+
+    def at(values: list[float], k: int) -> float:
+        return values[k] if k < len(values) else 0.0
+
+    steps = [k for k in range(warmup, len(starts) - 1)
+             if k < len(batch) and k + 1 < len(data) and not (val and starts[k + 1] - starts[k] >= 0.5 * val)]
+    if not steps:
+        raise ValueError("no step after the warm-up ran without a validation: profile more --steps")
+    gap = [starts[k + 1] - starts[k] for k in steps]
+    compute = [batch[k] for k in steps]
+    data_s = [data[k + 1] for k in steps]
+    ema = [at(ema_records, k) for k in steps]
+    ckpt = [at(ckpt_records, k) for k in steps]
+    rest = [g - c - d - e - p for g, c, d, e, p in zip(gap, compute, data_s, ema, ckpt)]
     guard_runs = [v for k, vs in durations.items() if "CovariantGuard" in k and k.endswith(".on_validation_epoch_end")
                   for v in vs]
-    return FitProfile(steps=count, step_s=step, compute_s=compute, data_s=data_s, ema_s=ema, checkpoint_s=ckpt,
-                      loop_logging_s=max(0.0, step - compute - data_s - ema - ckpt), validation_s=val,
+    mean = statistics.mean
+    return FitProfile(steps=len(steps), step_s=mean(gap), compute_s=mean(compute), data_s=mean(data_s),
+                      ema_s=mean(ema), checkpoint_s=mean(ckpt), loop_logging_s=mean(rest), validation_s=val,
                       guard_s=statistics.median(guard_runs) if guard_runs else 0.0,
                       val_every=int(record["val_check_interval"]))
 

@@ -63,7 +63,8 @@ def outcome_table(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[
                     if any(sorted(cells[n]) != trials for n in names):
                         raise ReportDataError(f"{run} step {step}: the cells of {bucket} ran different trials")
                     table[(variant, lam, seed, step, bucket)] = {
-                        "cells": names, "tasks": [cells[n][trials[0]].env_task for n in names], "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
+                        "cells": names, "tasks": [cells[n][trials[0]].env_task for n in names],
+                        "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
                         "seeds": np.array([[cells[n][k].seed for k in trials] for n in names])}
     return table
 
@@ -180,15 +181,30 @@ ALLOWED_DIFFERENCES = ("model.lambda_cv", "seed_everything", "model.noise_seed",
 RUN_PATH_MARKERS = ("default_root_dir", "save_dir", "dirpath", "init_weights")
 
 
+def _flatten_all(value: Any, prefix: str = "") -> dict[str, Any]:
+    """Mappings and lists flattened to dotted keys (``trainer.callbacks.2.init_args.dirpath``), so a run's own
+    directories inside the callback and logger lists are told apart from the settings beside them."""
+    if isinstance(value, (Mapping, list)) and not value:
+        return {prefix.rstrip("."): value}
+    if isinstance(value, Mapping):
+        items = value.items()
+    elif isinstance(value, list):
+        items = ((str(i), v) for i, v in enumerate(value))
+    else:
+        return {prefix.rstrip("."): value}
+    out: dict[str, Any] = {}
+    for key, child in items:
+        out.update(_flatten_all(child, f"{prefix}{key}."))
+    return out
+
+
 def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
     """The configs LightningCLI saved for the fits of each variant differ in lambda and seed only (besides the
     run's own directories); raises ``ValueError`` naming the first pair that differs in anything else."""
     import yaml
 
-    from scvc_lightning.experiment import flatten
-
     for variant, paths in configs_by_variant.items():
-        loaded = [(p, flatten(yaml.safe_load(Path(p).read_text()) or {})) for p in paths]
+        loaded = [(p, _flatten_all(yaml.safe_load(Path(p).read_text()) or {})) for p in paths]
         first_path, first = loaded[0]
         for path, other in loaded[1:]:
             differing = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k)
@@ -342,6 +358,7 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
                             fmt="o-", capsize=3, label=variant)
         ax.axhline(0, color="k", lw=0.8)
         ax.set_xscale("symlog", linthresh=0.1)
+        ax.margins(x=0.08)  # the largest lambda's interval is not cut at the axis edge
         ax.set_title(bucket, fontsize=9)
         ax.set_xlabel("lambda")
         ax.set_ylabel("method - control (points)")
@@ -369,13 +386,97 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
     return {"dose_response": str(dose), "endpoints": str(forest)}
 
 
+SUITES = ("nominal", "buckets")
+
+
+def per_run(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Each run's successes, episodes and mean episode length per checkpoint and suite, and how often two runs'
+    nominal outcomes agree on the same initial states (control seed against control seed, each lambda against the
+    control of its seed), at the last checkpoint."""
+    from scvc_lightning.experiment import arm_runs, fit_name, result_job
+
+    runs: dict[str, dict[str, dict[str, float]]] = {}
+    nominal: dict[tuple, dict[tuple, bool]] = {}
+    last = config.arms["checkpoints"][-1]
+    for variant, lam, seed in arm_runs(config):
+        fit = fit_name(variant, lam, seed)
+        for step in config.arms["checkpoints"]:
+            for suite in config.eval["suites"]:
+                records = _records(inputs[result_job(fit, step, suite, config.eval["parts"])]["run"])
+                runs.setdefault(fit, {})[f"step{step}/{suite}"] = {
+                    "successes": int(sum(r.success for r in records)), "episodes": len(records),
+                    "mean_steps": float(np.mean([r.steps for r in records])) if records else float("nan")}
+                if suite == "nominal" and step == last:
+                    nominal[(variant, float(lam), seed)] = {(r.task_id, r.trial): bool(r.success) for r in records}
+
+    def agree(a: Mapping[tuple, bool], b: Mapping[tuple, bool]) -> float:
+        keys = sorted(set(a) & set(b))
+        return float(np.mean([a[k] == b[k] for k in keys])) if keys else float("nan")
+
+    agreement: dict[str, float] = {}
+    for variant, spec in config.variants.items():
+        controls = [s for s in config.seeds if (variant, 0.0, s) in nominal]
+        for i, a in enumerate(controls):
+            for b in controls[i + 1:]:
+                agreement[f"{variant} lambda 0: seed {a} vs seed {b}"] = agree(nominal[(variant, 0.0, a)],
+                                                                              nominal[(variant, 0.0, b)])
+        for lam in spec["lambdas"]:
+            for s in config.seeds if float(lam) != 0.0 else []:
+                if (variant, float(lam), s) in nominal and (variant, 0.0, s) in nominal:
+                    agreement[f"{variant} lambda {lam:g} vs lambda 0: seed {s}"] = agree(
+                        nominal[(variant, float(lam), s)], nominal[(variant, 0.0, s)])
+    return {"runs": runs, "nominal_agreement": agreement, "agreement_step": last}
+
+
+def per_run_markdown(config: Any, table: Mapping[str, Any]) -> str:
+    keys = [f"step{step}/{suite}" for suite in config.eval["suites"] for step in config.arms["checkpoints"]]
+    lines = ["## Per run: successes / episodes (mean episode length in steps)", "",
+             "| fit | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for fit, cells in table["runs"].items():
+        lines.append(f"| {fit} | " + " | ".join(
+            f"{cells[k]['successes']}/{cells[k]['episodes']} ({cells[k]['mean_steps']:.0f})" if k in cells else "-"
+            for k in keys) + " |")
+    if table["nominal_agreement"]:
+        lines += ["", f"Nominal outcomes that agree on the same initial states (step {table['agreement_step']}):",
+                  "", "| runs | agreement |", "|---|---:|"]
+        lines += [f"| {name} | {100 * value:.1f}% |" for name, value in table["nominal_agreement"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def costs(out: Path, names: list[str]) -> dict[str, dict[str, float]]:
+    """Per job kind (evaluations and merges per suite): how many jobs, and the seconds their last run took
+    (``done.json``), in all and per job."""
+    import json
+
+    by_kind: dict[str, list[float]] = defaultdict(list)
+    for name in names:
+        done = Path(out) / name / "done.json"
+        if done.is_file():
+            record = json.loads(done.read_text())
+            kind = record.get("kind", name.split("/")[0])
+            suite = [p for p in name.split("/") if p in SUITES]
+            by_kind[f"{kind} ({suite[0]})" if suite else kind].append(float(record.get("seconds", 0.0)))
+    return {kind: {"jobs": len(v), "seconds": float(sum(v)), "median_seconds": float(np.median(v))}
+            for kind, v in sorted(by_kind.items())}
+
+
+def costs_markdown(table: Mapping[str, Mapping[str, float]]) -> str:
+    lines = ["## What each kind of job cost (the last run of each, from its done.json)", "",
+             "| kind | jobs | seconds in all | median seconds per job |", "|---|---:|---:|---:|"]
+    lines += [f"| {kind} | {c['jobs']} | {c['seconds']:.0f} | {c['median_seconds']:.1f} |" for kind, c in table.items()]
+    return "\n".join(lines) + "\n"
+
+
 def write_report(config: Any, out: Path, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Analyse, then write ``report.md``, ``results.json`` and the figures under ``out``; returns their paths."""
     out = Path(out)
     results = analyse(config, inputs)
+    results["costs"] = costs(out, sorted(inputs))
+    results["per_run"] = per_run(config, inputs)
     write_json_atomic(out / "results.json", results)
     paths = figures(config, results, out)
-    write_atomic(out / "report.md", markdown(config, results)
+    write_atomic(out / "report.md", markdown(config, results) + "\n" + per_run_markdown(config, results["per_run"])
+                 + "\n" + costs_markdown(results["costs"])
                  + f"\n![dose response]({Path(paths['dose_response']).name})\n\n"
                    f"![endpoints]({Path(paths['endpoints']).name})\n")
     return {"report": str(out / "report.md"), "results": str(out / "results.json"), **paths}

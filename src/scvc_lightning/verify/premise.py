@@ -9,7 +9,7 @@ place of the targets says what the consistency term then does to the pointwise o
     D0* - Dp* = (m0 - mp) / (1 + 4 lambda)          the cross-view gap shrinks
     D0* - m0  = -2 lambda / (1 + 4 lambda) (m0 - mp)  the nominal branch moves toward the perturbed view's mean
 
-(0.44 of the gap at lambda 2, 0.083 at lambda 0.1): the nominal policy inherits the perturbed view's uncertainty.
+(0.44 of the gap at lambda 2, 0.14 at lambda 0.1): the nominal policy inherits the perturbed view's uncertainty.
 
 :func:`measure` evaluates a control checkpoint (lambda 0, the estimate of m0 and mp) and, optionally, method
 checkpoints trained from the same reference, on same-state pairs at the sampler's noise levels (the training
