@@ -62,6 +62,9 @@ def test_the_libero_grid_plans_the_benchmarks_own_evaluations():
     check_plan(jobs)
     by_name = {j.name: j for j in jobs}
     assert by_name["reference"].kind == "fit" and by_name["reference"].settings["steps"] == 20000
+    reference = by_name["reference"].settings["overlay"]
+    assert reference["data"]["batch_size"] == 32 and reference["model"]["single_view"]  # its own batch, not 16 pairs
+    assert by_name[fit_name("paper_lr", 0.1, 1)].settings["overlay"]["data"]["batch_size"] == 16
     assert sum(j.kind == "fit" for j in jobs) == 1 + 6 and sum(j.kind == "eval" for j in jobs) == 6 * 2 * 2
     fit = fit_name("paper_lr", 0.1, 1)
     nominal = LiberoEvalConfig.from_dict(by_name[result_job(fit, 500, "nominal", 1)].settings["eval"])

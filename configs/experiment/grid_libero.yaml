@@ -12,6 +12,7 @@ data:
 reference:                      # fitted as the first job; a shipped LIBERO reference would be adopted (init: ...)
   overlays: [../libero/model.yaml, ../libero/reference.yaml]
   steps: 20000                  # 35% of 60 nominal episodes at step 5,000 (docs/results.md, "LIBERO scenes")
+  batch_size: 32                # configs/libero/reference.yaml's batch of 32 single views (the arms: 16 pairs)
 arms:
   base: ../method.yaml
   steps: 1000

@@ -159,12 +159,14 @@ def load_experiment(path: str | Path) -> ExperimentConfig:
         raise ExperimentError(f"{path}: data is empty; name at least one shard directory (data: {{default: "
                               "{shards: ...}}})")
     ref = dict(raw.get("reference") or {})
-    _keys("reference", ref, {"init", "overlays", "steps", "data"})
+    _keys("reference", ref, {"init", "overlays", "steps", "data", "batch_size"})
     if "init" in ref:
         reference = {"init": _path(root, ref["init"], "reference.init")}
     else:
         reference = {"overlays": _paths(root, ref.get("overlays"), "reference.overlays"),
                      "steps": _int("reference.steps", ref.get("steps")), "data": ref.get("data", next(iter(data)))}
+        if "batch_size" in ref:  # a single-view reference's own batch (rows), instead of the arms' (pairs)
+            reference["batch_size"] = _int("reference.batch_size", ref["batch_size"])
     arms = {**_ARM_DEFAULTS, **dict(raw.get("arms") or {})}
     _keys("arms", arms, set(_ARM_DEFAULTS) | {"base", "steps", "checkpoints", "checkpoint_every"})
     arms["base"] = _path(root, arms.get("base"), "arms.base")
@@ -326,6 +328,8 @@ def plan(config: ExperimentConfig) -> list[Job]:
                                                                            "noise_seed": 0}},
                     "checkpoints": [ref["steps"]], "arms": {k: config.arms[k] for k in _ARM_DEFAULTS}}
         settings["overlay"]["trainer"]["max_steps"] = ref["steps"]
+        if "batch_size" in ref:
+            settings["overlay"]["data"]["batch_size"] = ref["batch_size"]
         jobs.append(Job("reference", "fit", settings, needs=(f"data/{ref['data']}",), cost=f"{ref['steps']} steps"))
     suites = {suite: eval_config_dict(config, suite) for suite in config.eval["suites"]}
     num_parts = config.eval["parts"]
