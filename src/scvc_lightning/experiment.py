@@ -62,11 +62,14 @@ def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str
     return out
 
 
-def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten(d: Mapping[str, Any], prefix: str = "", lists: bool = False) -> dict[str, Any]:
+    """Nested mappings as dotted keys; with ``lists``, non-empty lists too (``trainer.callbacks.2.init_args``)."""
     out: dict[str, Any] = {}
-    for key, value in d.items():
+    items = enumerate(d) if isinstance(d, list) else d.items()
+    for key, value in items:
         name = f"{prefix}{key}"
-        out.update(flatten(value, name + ".") if isinstance(value, Mapping) else {name: value})
+        nested = (isinstance(value, Mapping) or (lists and isinstance(value, list))) and bool(value)
+        out.update(flatten(value, name + ".", lists) if nested else {name: value})
     return out
 
 

@@ -181,30 +181,16 @@ ALLOWED_DIFFERENCES = ("model.lambda_cv", "seed_everything", "model.noise_seed",
 RUN_PATH_MARKERS = ("default_root_dir", "save_dir", "dirpath", "init_weights")
 
 
-def _flatten_all(value: Any, prefix: str = "") -> dict[str, Any]:
-    """Mappings and lists flattened to dotted keys (``trainer.callbacks.2.init_args.dirpath``), so a run's own
-    directories inside the callback and logger lists are told apart from the settings beside them."""
-    if isinstance(value, (Mapping, list)) and not value:
-        return {prefix.rstrip("."): value}
-    if isinstance(value, Mapping):
-        items = value.items()
-    elif isinstance(value, list):
-        items = ((str(i), v) for i, v in enumerate(value))
-    else:
-        return {prefix.rstrip("."): value}
-    out: dict[str, Any] = {}
-    for key, child in items:
-        out.update(_flatten_all(child, f"{prefix}{key}."))
-    return out
-
-
 def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
     """The configs LightningCLI saved for the fits of each variant differ in lambda and seed only (besides the
     run's own directories); raises ``ValueError`` naming the first pair that differs in anything else."""
     import yaml
 
+    from scvc_lightning.experiment import flatten
+
     for variant, paths in configs_by_variant.items():
-        loaded = [(p, _flatten_all(yaml.safe_load(Path(p).read_text()) or {})) for p in paths]
+        # lists flattened too: each run's own directories sit inside the callback and logger lists
+        loaded = [(p, flatten(yaml.safe_load(Path(p).read_text()) or {}, lists=True)) for p in paths]
         first_path, first = loaded[0]
         for path, other in loaded[1:]:
             differing = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k)
@@ -386,9 +372,6 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
     return {"dose_response": str(dose), "endpoints": str(forest)}
 
 
-SUITES = ("nominal", "buckets")
-
-
 def per_run(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Each run's successes, episodes and mean episode length per checkpoint and suite, and how often two runs'
     nominal outcomes agree on the same initial states (control seed against control seed, each lambda against the
@@ -447,6 +430,8 @@ def costs(out: Path, names: list[str]) -> dict[str, dict[str, float]]:
     """Per job kind (evaluations and merges per suite): how many jobs, and the seconds their last run took
     (``done.json``), in all and per job."""
     import json
+
+    from scvc_lightning.experiment import SUITES
 
     by_kind: dict[str, list[float]] = defaultdict(list)
     for name in names:
