@@ -61,11 +61,9 @@ def test_the_libero_grid_plans_the_benchmarks_own_evaluations():
     jobs = plan(config)
     check_plan(jobs)
     by_name = {j.name: j for j in jobs}
-    assert by_name["reference"].kind == "fit" and by_name["reference"].settings["steps"] == 20000
-    reference = by_name["reference"].settings["overlay"]
-    assert reference["data"]["batch_size"] == 32 and reference["model"]["single_view"]  # its own batch, not 16 pairs
+    assert by_name["reference"].kind == "adopt_reference"  # the shipped checkpoints/libero_reference.ckpt
     assert by_name[fit_name("paper_lr", 0.1, 1)].settings["overlay"]["data"]["batch_size"] == 16
-    assert sum(j.kind == "fit" for j in jobs) == 1 + 6 and sum(j.kind == "eval" for j in jobs) == 6 * 2 * 2
+    assert sum(j.kind == "fit" for j in jobs) == 6 and sum(j.kind == "eval" for j in jobs) == 6 * 2 * 2
     fit = fit_name("paper_lr", 0.1, 1)
     nominal = LiberoEvalConfig.from_dict(by_name[result_job(fit, 500, "nominal", 1)].settings["eval"])
     buckets = LiberoEvalConfig.from_dict(by_name[result_job(fit, 1000, "buckets", 1)].settings["eval"])
@@ -76,6 +74,29 @@ def test_the_libero_grid_plans_the_benchmarks_own_evaluations():
     assert empty_buckets(buckets, cells) == ["c3_endpoint/pm2"]  # no tuple of the six base tasks there
     merged = flatten(merged_fit_config(config, "paper_lr", 0.1, 1))
     assert merged["data.shards"] == "data/libero_pairs" and len(merged["model.denoiser.init_args.instructions"]) == 6
+
+
+def test_the_libero_grid_can_fit_its_reference_at_the_references_own_batch(tmp_path):
+    """The form grid_libero.yaml's comment offers instead of the shipped checkpoint: the reference as its first job,
+    20,000 steps at configs/libero/reference.yaml's batch of 32 single views (the arms: 16 pairs)."""
+    grid = REPO / "configs" / "experiment" / "grid_libero.yaml"
+    data = yaml.safe_load(grid.read_text())
+    data["reference"] = {"overlays": ["../libero/model.yaml", "../libero/reference.yaml"], "steps": 20000,
+                         "batch_size": 32}
+    path = grid.parent / f"_test_{tmp_path.name}.yaml"  # beside the shipped one: its relative paths resolve
+    path.write_text(yaml.safe_dump(data))
+    try:
+        jobs = plan(load_experiment(path))
+    finally:
+        path.unlink()
+    check_plan(jobs)
+    by_name = {j.name: j for j in jobs}
+    assert by_name["reference"].kind == "fit" and by_name["reference"].settings["steps"] == 20000
+    reference = by_name["reference"].settings["overlay"]
+    assert reference["data"]["batch_size"] == 32 and reference["model"]["single_view"]  # its own batch, not 16 pairs
+    assert by_name[fit_name("paper_lr", 0.1, 1)].settings["overlay"]["data"]["batch_size"] == 16
+    assert sum(j.kind == "fit" for j in jobs) == 1 + 6
+    assert all("reference" in by_name[fit_name("paper_lr", lam, s)].needs for lam in (0.0, 0.1) for s in (0, 1, 2))
 
 
 def test_the_fits_of_a_variant_differ_in_lambda_and_seed_only():

@@ -1,7 +1,8 @@
 # The held-out experiment on real LIBERO scenes (issue 20): lambda 0 against the best lambda of the Lift grid
-# (docs/results.md), 3 training seeds each, from a LIBERO reference fitted here first (configs/libero/reference.yaml
-# on the six base tasks of libero_object and libero_spatial, single view), evaluated through the benchmark's own build on the base tasks
-# (nominal camera, the benchmark's initial states) and on their official camera tasks in every measurable bucket.
+# (docs/results.md), 3 training seeds each, from the shipped LIBERO reference (configs/libero/reference.yaml on the
+# six base tasks of libero_object and libero_spatial, single view), evaluated through the benchmark's own build on
+# the base tasks (nominal camera, the benchmark's initial states) and on their official camera tasks in every
+# measurable bucket.
 #   scvc demos --config configs/libero/demos.yaml --workers 2
 #   scvc render --config configs/libero/render.yaml --workers 2              # data/libero_pairs
 #   scvc experiment plan configs/experiment/grid_libero.yaml --out runs/grid_libero
@@ -9,10 +10,12 @@
 # Every job resumes where it stopped. Paths are relative to this file.
 data:
   libero: {shards: ../../data/libero_pairs}
-reference:                      # fitted as the first job; a shipped LIBERO reference would be adopted (init: ...)
-  overlays: [../libero/model.yaml, ../libero/reference.yaml]
-  steps: 20000                  # 35% of 60 nominal episodes at step 5,000 (docs/results.md, "LIBERO scenes")
-  batch_size: 32                # configs/libero/reference.yaml's batch of 32 single views (the arms: 16 pairs)
+reference:                      # the shipped LIBERO reference (checkpoints/libero_reference.json), adopted as is;
+  init: ../../checkpoints/libero_reference.ckpt
+  # to fit it here as the first job instead (about 40 min for 20,000 steps on 2 cores), replace init with:
+  #   overlays: [../libero/model.yaml, ../libero/reference.yaml]
+  #   steps: 20000
+  #   batch_size: 32              # the reference's batch of 32 single views (the arms: 16 pairs)
 arms:
   base: ../method.yaml
   steps: 1000

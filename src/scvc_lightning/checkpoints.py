@@ -292,6 +292,7 @@ def evaluation_record(eval_dir: str | Path, ckpt_sha256: str) -> dict[str, Any]:
     summary = json.loads(summary_path.read_text())
     overall, settings = summary["overall"], summary["settings"]
     keep = ("tasks", "buckets", "trials", "seed", "max_steps", "num_execute_steps", "weights", "batch_size")
+    benchmark = ("benchmark", "suites", "base_tasks")  # what a LIBERO-Plus evaluation ran (absent for robosuite)
     return {"dir": str(eval_dir), **{k: overall[k] for k in ("successes", "trials", "rate", "low", "high")},
-            "settings": {k: settings.get(k) for k in keep},
+            "settings": {**{k: settings.get(k) for k in keep}, **{k: settings[k] for k in benchmark if k in settings}},
             "buckets": {name: {k: b[k] for k in ("successes", "trials")} for name, b in summary["buckets"].items()}}

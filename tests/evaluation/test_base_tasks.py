@@ -64,3 +64,45 @@ def test_a_per_instruction_embedding_refuses_other_instructions_by_name():
                                             text=["lift the red cube", known[0]]), 2, torch.device("cpu"))
     with pytest.raises(UnknownInstructionError, match="add them to model.denoiser.init_args.instructions"):
         d.check_instructions({"lift the red cube"})
+
+
+def test_the_instruction_bias_starts_as_a_no_op_and_then_conditions_every_token():
+    from scvc_lightning.denoisers.base import Conditioning
+    from scvc_lightning.denoisers.reference import ReferenceDenoiser
+
+    known = ["pick up the black bowl next to the ramekin and place it on the plate",
+             "pick up the black bowl on the ramekin and place it on the plate"]
+    torch.manual_seed(0)
+    plain = ReferenceDenoiser(frame_channels=12, dim=16, depth=1, num_heads=2, instructions=known)
+    with torch.no_grad():  # the output layers start at zero (D = c_skip x): give the tokens a say
+        plain.network.patch_out.weight.normal_(0, 0.1)
+        plain.network.vector_out.normal_(0, 0.1)
+    torch.manual_seed(0)
+    biased = ReferenceDenoiser(frame_channels=12, dim=16, depth=1, num_heads=2, instructions=known,
+                               instruction_bias=True)
+    missing = biased.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing == ["network.instruction_bias.weight"]  # its own table; everything else is the plain network's
+    x, sigma = torch.randn(2, 7, 12, 8, 8), torch.full((2, 7), 1.5)
+    cond = Conditioning(frame_roles=torch.zeros(7, dtype=torch.long), conditioning_mask=torch.zeros(7, dtype=bool),
+                        text=known)
+    assert torch.equal(plain(x, sigma, cond), biased(x, sigma, cond))  # zero at the start
+    with torch.no_grad():
+        biased.network.instruction_bias.weight[1] = 1.0  # the second instruction only
+    moved = (biased(x, sigma, cond) - plain(x, sigma, cond)).abs().flatten(1).amax(dim=1)
+    assert moved[0] == 0 and moved[1] > 0
+    with pytest.raises(ValueError, match="instruction_bias adds the per-instruction embedding"):
+        ReferenceDenoiser(frame_channels=12, dim=16, depth=1, num_heads=2, instruction_bias=True)
+
+
+def test_the_biased_libero_reference_config_builds_the_biased_denoiser():
+    from pathlib import Path
+
+    from scvc_lightning.cli import lightning_cli
+
+    repo = Path(__file__).resolve().parents[2]
+    configs = ["method.yaml", "libero/model.yaml", "libero/reference.yaml", "libero/reference_bias.yaml"]
+    argv = [a for c in configs for a in ("--config", str(repo / "configs" / c))]
+    cli = lightning_cli([*argv, "--data.shards", str(repo / "shards")], run=False)
+    network = cli.model.denoiser.network
+    assert network.instruction_bias is not None and network.instruction_bias.num_embeddings == 6
+    assert cli.model.single_view and cli.trainer.max_steps == 10000

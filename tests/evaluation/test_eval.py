@@ -263,3 +263,18 @@ def test_masking_audit_blanks_the_scene_and_says_so(ckpt, tmp_path, capsys):
     assert (frame[:, : frame.shape[0]] == GRAY_LEVEL).all()  # what the policy saw: the gray fill, no scene
     rc = main(eval_args(ckpt, tmp_path / "wrist", "--mask", "wrist"))
     assert rc == 2 and "never sees the wrist camera" in capsys.readouterr().err
+
+
+def test_num_execute_steps_is_overridden_from_the_command_line():
+    from scvc_lightning.commands.eval import build_parser, config_from_args, liberoplus_config_from_args
+
+    repo = Path(__file__).resolve().parents[2]
+    lift = build_parser().parse_args(["--config", str(repo / "configs" / "lift" / "eval_nominal.yaml"), "--ckpt", "x",
+                                      "--out", "y", "--num-execute-steps", "4"])
+    assert config_from_args(lift).num_execute_steps == 4
+    libero = build_parser().parse_args(["--config", str(repo / "configs" / "libero" / "eval_nominal.yaml"),
+                                        "--ckpt", "x", "--out", "y", "--num-execute-steps", "4"])
+    assert liberoplus_config_from_args(libero).num_execute_steps == 4
+    as_shipped = build_parser().parse_args(["--config", str(repo / "configs" / "libero" / "eval_nominal.yaml"),
+                                            "--ckpt", "x", "--out", "y"])
+    assert liberoplus_config_from_args(as_shipped).num_execute_steps == 8

@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tuples-per-bucket", type=int, help="override tuples_per_bucket")
     parser.add_argument("--max-steps", type=int, help="one step limit for every task (overrides max_steps)")
     parser.add_argument("--num-sample-steps", type=int, help="override num_sample_steps")
+    parser.add_argument("--num-execute-steps", type=int,
+                        help="override num_execute_steps (actions of each sampled chunk run before replanning)")
     parser.add_argument("--seed", type=int, help="override the base seed")
     parser.add_argument("--weights", choices=("ema", "current"), help="override weights")
     parser.add_argument("--mask", choices=(*MASK_TARGETS, "none"), help="masking audit: blank this stream")
@@ -62,9 +64,9 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     simple = {"workers": args.workers, "batch_size": args.batch_size, "official_tasks": args.official_tasks,
               "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
-              "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos, "env_step": args.env_step,
-              "allow_mismatch": True if args.allow_mismatch else None}
+              "num_sample_steps": args.num_sample_steps, "num_execute_steps": args.num_execute_steps,
+              "seed": args.seed, "weights": args.weights, "fill": args.fill, "videos": args.videos,
+              "env_step": args.env_step, "allow_mismatch": True if args.allow_mismatch else None}
     data.update({k: v for k, v in simple.items() if v is not None})
     if args.mask is not None:
         data["mask"] = None if args.mask == "none" else args.mask
@@ -78,7 +80,8 @@ def liberoplus_config_from_args(args: argparse.Namespace) -> LiberoEvalConfig:
     data = yaml.safe_load(Path(args.config).read_text()) or {}
     simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
               "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
-              "num_sample_steps": args.num_sample_steps, "seed": args.seed, "weights": args.weights,
+              "num_sample_steps": args.num_sample_steps, "num_execute_steps": args.num_execute_steps,
+              "seed": args.seed, "weights": args.weights,
               "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step,
               "batch_size": args.batch_size, "allow_mismatch": True if args.allow_mismatch else None,
               "base_tasks": args.base_tasks}

@@ -12,6 +12,8 @@ import json
 import sys
 from typing import Sequence
 
+from scvc_lightning.data.schema import CAMERA_FIELDS
+
 FRAME_CHOICES = ("invariant", "covariant", "all")
 
 
@@ -81,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--sigmas", type=float, nargs="*", default=None,
                    help="noise levels (default: the training schedule's quantiles over the sampler's range)")
     m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--by", choices=CAMERA_FIELDS, default=None,
+                   help="also report each level per quantile group of the pairs' perturbation of this camera parameter")
+    m.add_argument("--bins", type=int, default=4, help="groups of --by (default 4, of about equal size)")
     m.add_argument("--json", action="store_true")
     return p
 
@@ -98,7 +103,7 @@ def _premise(args: argparse.Namespace) -> int:
             return 2
     try:
         rows = measure(args.control, args.shards, methods=methods, split=args.split, num_pairs=args.num_pairs,
-                       sigmas=args.sigmas, seed=args.seed)
+                       sigmas=args.sigmas, seed=args.seed, by=args.by, bins=args.bins)
     except (FileNotFoundError, ValueError) as exc:
         print(f"scvc verify premise: {exc}", file=sys.stderr)
         return 2

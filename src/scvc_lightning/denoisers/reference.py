@@ -72,7 +72,8 @@ class FrameTransformer(nn.Module):
     def __init__(self, num_frames: int, frame_channels: int, frame_height: int, frame_width: int, patch_size: int,
                  dim: int, depth: int, num_heads: int, text_vocab_size: int, max_text_tokens: int,
                  text_embed_dim: int | None, max_vector_length: int, preconditioning: Preconditioning,
-                 vector_preconditioning: Preconditioning, instructions: list[str] | None = None) -> None:
+                 vector_preconditioning: Preconditioning, instructions: list[str] | None = None,
+                 instruction_bias: bool = False) -> None:
         super().__init__()
         self.instructions = None if instructions is None else [normalise_instruction(t) for t in instructions]
         if self.instructions is not None and (not self.instructions or len(set(self.instructions)) !=
@@ -80,6 +81,13 @@ class FrameTransformer(nn.Module):
             raise ValueError(f"instructions must list distinct instructions, got {instructions}")
         self.instruction_index = {t: i for i, t in enumerate(self.instructions or [])}
         self.instruction_embed = nn.Embedding(len(self.instructions), dim) if self.instructions else None
+        if instruction_bias and self.instruction_embed is None:
+            raise ValueError("instruction_bias adds the per-instruction embedding to every token; it needs "
+                             "instructions (the training tasks' instruction list)")
+        # its own table, zero at the start: a bias that begins as a no-op and learns what the instruction changes
+        self.instruction_bias = nn.Embedding(len(self.instructions), dim) if instruction_bias else None
+        if self.instruction_bias is not None:
+            nn.init.zeros_(self.instruction_bias.weight)
         if frame_height % patch_size or frame_width % patch_size:
             raise ValueError(f"frame {frame_height}x{frame_width} is not divisible by patch_size {patch_size}")
         self.num_frames, self.patch_size = num_frames, patch_size
@@ -177,6 +185,10 @@ class FrameTransformer(nn.Module):
                 tokens.append(self.patch_in(patches) + self.patch_embed[None] + frame_bias[:, f, None])
             spans.append((f, tokens[-1].shape[1]))
         text, text_pad = self._text_tokens(cond, b, device)
+        if self.instruction_bias is not None:  # the instruction on every frame token, as sigma (instruction_bias)
+            texts = cond.text if cond.text is not None else [""] * b  # known: _text_tokens refused the others
+            ids = torch.tensor([self.instruction_index[normalise_instruction(t)] for t in texts], device=device)
+            tokens = [token + self.instruction_bias(ids)[:, None] for token in tokens]
         seq = torch.cat([text, *tokens], dim=1)
         pad = torch.cat([text_pad, torch.zeros(b, seq.shape[1] - text.shape[1], dtype=torch.bool, device=device)], 1)
         out = self.norm(self.blocks(seq, src_key_padding_mask=pad))
@@ -230,6 +242,9 @@ class ReferenceDenoiser(nn.Module):
         text_vocab_size, max_text_tokens: hashed-word instruction embedding.
         instructions: instead, one learned embedding per instruction of this list (the training tasks'; a
             multi-task policy at this scale, issue 20); any other instruction is refused by name.
+        instruction_bias: with ``instructions``, also add a learned per-instruction vector to every frame token
+            (as the noise level is), not only one token the others may attend to. Tasks that share a scene (two
+            libero_spatial tasks with the same two bowls) differ only in the instruction.
         text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch), if used.
         max_vector_length: the longest vector a vector frame may hold (the 16 x 7 action chunk: 112).
         vector_sigma_data: the data spread the vector frames are preconditioned for (None: under EDM
@@ -259,6 +274,7 @@ class ReferenceDenoiser(nn.Module):
         vector_sigma_data: float | None = None,
         preconditioning: Preconditioning | None = None,
         instructions: list[str] | None = None,
+        instruction_bias: bool = False,
     ) -> None:
         super().__init__()
         if preconditioning is None:
@@ -273,7 +289,8 @@ class ReferenceDenoiser(nn.Module):
         self.network = FrameTransformer(num_frames, frame_channels, frame_height, frame_width, patch_size, dim, depth,
                                         num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
                                         max_vector_length, preconditioning,
-                                        vector_preconditioning(preconditioning, vector_sigma_data), instructions)
+                                        vector_preconditioning(preconditioning, vector_sigma_data), instructions,
+                                        instruction_bias)
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.network(x_sigma, sigma, cond)

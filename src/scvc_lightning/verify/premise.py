@@ -18,7 +18,8 @@ views and the checkpoints. Per level it reports, for the action chunk in raw uni
 control, the control's cross-view gap, the premise ratio gap / error (0 when the premise holds; about 1 or more
 when the views disagree as much as they err), and per method checkpoint the measured shift of the nominal branch
 regressed on the predicted one (slope 1 when Lemma 1's pointwise optimum is reached, 0 when the term did nothing
-to the nominal branch) and the gap ratio against 1 / (1 + 4 lambda).
+to the nominal branch) and the gap ratio against 1 / (1 + 4 lambda). With ``by``, the same per quantile group of
+the pairs' perturbation along one camera parameter: where (for which cameras) the premise holds better.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class PremiseRow:
     gap: float  # mean |D0 - Dp| of the control
     premise_ratio: float  # gap / error_nominal
     methods: dict[str, dict[str, float]] = field(default_factory=dict)  # lambda -> measured vs predicted
+    group: str = "all"  # the pairs measured: all, or a range of one camera parameter's perturbation (``by``)
 
 
 def lemma_shift(lam: float) -> float:
@@ -85,10 +87,45 @@ def _actions(module: Any, batch: Mapping[str, Any], sigma: float, noise: torch.T
             batch[schema.ACTIONS].float())
 
 
+def camera_deviation(batch: Mapping[str, Any], field: str) -> torch.Tensor:
+    """|perturbed - nominal| of one LIBERO-Plus camera parameter (``schema.CAMERA_FIELDS``) per pair row."""
+    from scvc_lightning.data import schema
+
+    if field not in schema.CAMERA_FIELDS:
+        raise ValueError(f"--by {field!r}: not a camera parameter; choose one of {', '.join(schema.CAMERA_FIELDS)}")
+    index = schema.CAMERA_FIELDS.index(field)
+    cameras = batch[schema.CAMERA]
+    return (cameras[:, 1, index] - cameras[:, 0, index]).abs().float()
+
+
+def perturbation_groups(deviation: torch.Tensor, by: str, bins: int) -> list[tuple[str, torch.Tensor]]:
+    """Up to ``bins`` groups of pairs of about equal size by their perturbation ``deviation``: (label, mask).
+
+    Cut at the quantiles of ``deviation``; where values tie (many pairs leave a parameter at nominal), equal cuts
+    merge, so fewer groups come back, each labelled with the range its pairs actually span."""
+    if bins < 1:
+        raise ValueError(f"--bins must be >= 1, got {bins}")
+    values = deviation.double()
+    cuts = torch.unique(torch.quantile(values, torch.linspace(0, 1, bins + 1, dtype=torch.float64))[1:-1])
+    member = torch.bucketize(values, cuts)  # group k: cuts[k - 1] < d <= cuts[k] (ties at nominal: group 0)
+    groups = []
+    for k in range(len(cuts) + 1):
+        mask = member == k
+        if bool(mask.any()):
+            low, high = float(values[mask].min()), float(values[mask].max())
+            span = f"{low:.3g}" if low == high else f"{low:.3g}-{high:.3g}"
+            groups.append((f"|{by}| {span}", mask))
+    return groups
+
+
 def measure(control: str | Path, shards: str | Path, *, methods: Mapping[float, str | Path] | None = None,
             split: str = "train", num_pairs: int = 128, sigmas: Sequence[float] | None = None,
-            seed: int = 0) -> list[PremiseRow]:
-    """The premise and Lemma 1's prediction at each noise level (module docstring)."""
+            seed: int = 0, by: str | None = None, bins: int = 4) -> list[PremiseRow]:
+    """The premise and Lemma 1's prediction at each noise level (module docstring).
+
+    With ``by`` (a camera parameter), each level also gets one row per quantile group of the pairs' perturbation
+    along that parameter (``group`` names its range), from the same pairs and noise draws as the level's ``all``
+    row: where the premise holds better, the gap / error ratio of that group is lower."""
     from scvc_lightning.module import SCVCModule
 
     control_module = SCVCModule.load_for_inference(str(control))
@@ -96,10 +133,14 @@ def measure(control: str | Path, shards: str | Path, *, methods: Mapping[float, 
     if sigmas is None:
         sigmas = control_module.noise_schedule.quantile_grid(8, num_frames=control_module.block_spec.num_frames)
     batches = pair_batches(shards, split, num_pairs)
+    groups: list[tuple[str, torch.Tensor]] = []
+    if by is not None:
+        groups = perturbation_groups(torch.cat([camera_deviation(b, by) for b in batches]), by, bins)
     rows = []
     for level, sigma in enumerate(sigmas):
-        sums = {"e0": 0.0, "ep": 0.0, "gap": 0.0, "n": 0}
-        shift: dict[float, dict[str, float]] = {lam: {"xy": 0.0, "xx": 0.0, "gap": 0.0} for lam in method_modules}
+        stats: dict[str, list[torch.Tensor]] = {"e0": [], "ep": [], "gap": []}
+        for lam in method_modules:
+            stats.update({f"xy{lam}": [], f"xx{lam}": [], f"gap{lam}": []})
         for index, batch in enumerate(batches):
             frame = control_module.assembler(batch).assemble(
                 batch, torch.zeros(batch["is_pair"].shape[0], dtype=torch.long),
@@ -107,36 +148,44 @@ def measure(control: str | Path, shards: str | Path, *, methods: Mapping[float, 
             generator = torch.Generator().manual_seed(derive_seed(seed, "premise", level, index))
             noise = torch.randn(frame.shape, generator=generator)
             d0, dp, truth = _actions(control_module, batch, float(sigma), noise)
-            sums["e0"] += float((d0 - truth).abs().mean(dim=(1, 2)).sum())
-            sums["ep"] += float((dp - truth).abs().mean(dim=(1, 2)).sum())
-            sums["gap"] += float((d0 - dp).abs().mean(dim=(1, 2)).sum())
-            sums["n"] += int(d0.shape[0])
+            stats["e0"].append((d0 - truth).abs().mean(dim=(1, 2)))
+            stats["ep"].append((dp - truth).abs().mean(dim=(1, 2)))
+            stats["gap"].append((d0 - dp).abs().mean(dim=(1, 2)))
             predicted = -(d0 - dp)  # the direction Lemma 1 moves the nominal branch, per unit of 2l / (1 + 4l)
             for lam, module in method_modules.items():
                 m0, mp, _ = _actions(module, batch, float(sigma), noise)
-                shift[lam]["xy"] += float(((m0 - d0) * predicted).sum())
-                shift[lam]["xx"] += float((predicted * predicted).sum())
-                shift[lam]["gap"] += float((m0 - mp).abs().mean(dim=(1, 2)).sum())
-        n = sums["n"]
-        row = PremiseRow(float(sigma), n, sums["e0"] / n, sums["ep"] / n, sums["gap"] / n,
-                         sums["gap"] / max(sums["e0"], 1e-12))
-        for lam, s in shift.items():
-            measured = s["xy"] / max(s["xx"], 1e-24)  # regression slope of the nominal branch's shift
-            row.methods[f"{lam:g}"] = {"shift_measured": measured, "shift_predicted": lemma_shift(lam),
-                                       "gap_ratio_measured": (s["gap"] / n) / max(row.gap, 1e-12),
-                                       "gap_ratio_predicted": 1.0 / (1.0 + 4.0 * lam)}
-        rows.append(row)
+                stats[f"xy{lam}"].append(((m0 - d0) * predicted).sum(dim=(1, 2)))
+                stats[f"xx{lam}"].append((predicted * predicted).sum(dim=(1, 2)))
+                stats[f"gap{lam}"].append((m0 - mp).abs().mean(dim=(1, 2)))
+        per_pair = {k: torch.cat(v).double() for k, v in stats.items()}
+        everyone = torch.ones_like(per_pair["e0"], dtype=torch.bool)
+        for name, mask in [("all", everyone)] + groups:
+            rows.append(_row(float(sigma), name, {k: v[mask] for k, v in per_pair.items()}, method_modules))
     return rows
+
+
+def _row(sigma: float, group: str, pairs: Mapping[str, torch.Tensor], methods: Mapping[float, Any]) -> PremiseRow:
+    n = int(pairs["e0"].numel())
+    e0, ep, gap = (float(pairs[k].sum()) / n for k in ("e0", "ep", "gap"))
+    row = PremiseRow(sigma, n, e0, ep, gap, gap / max(e0, 1e-12), group=group)
+    for lam in methods:
+        measured = float(pairs[f"xy{lam}"].sum()) / max(float(pairs[f"xx{lam}"].sum()), 1e-24)  # regression slope
+        row.methods[f"{lam:g}"] = {"shift_measured": measured, "shift_predicted": lemma_shift(lam),
+                                   "gap_ratio_measured": (float(pairs[f"gap{lam}"].sum()) / n) / max(gap, 1e-12),
+                                   "gap_ratio_predicted": 1.0 / (1.0 + 4.0 * lam)}
+    return row
 
 
 def table(rows: Sequence[PremiseRow]) -> str:
     lams = sorted({lam for r in rows for lam in r.methods}, key=float)
-    head = "| sigma | pairs | control error, nominal | perturbed | cross-view gap | gap / error |" + "".join(
-        f" lambda {lam}: shift measured (predicted) | gap ratio measured (predicted) |" for lam in lams)
-    lines = [head, "|" + "---:|" * (6 + 2 * len(lams))]
+    grouped = any(r.group != "all" for r in rows)
+    head = ("| sigma |" + (" pairs measured |" if grouped else "")
+            + " pairs | control error, nominal | perturbed | cross-view gap | gap / error |"
+            + "".join(f" lambda {lam}: shift measured (predicted) | gap ratio measured (predicted) |" for lam in lams))
+    lines = [head, "|" + "---:|" * (6 + grouped + 2 * len(lams))]
     for r in rows:
-        cells = [f"{r.sigma:g}", str(r.num_pairs), f"{r.error_nominal:.4f}", f"{r.error_perturbed:.4f}",
-                 f"{r.gap:.4f}", f"{r.premise_ratio:.2f}"]
+        cells = [f"{r.sigma:g}", *([r.group] if grouped else []), str(r.num_pairs), f"{r.error_nominal:.4f}",
+                 f"{r.error_perturbed:.4f}", f"{r.gap:.4f}", f"{r.premise_ratio:.2f}"]
         for lam in lams:
             m = r.methods[lam]
             cells += [f"{m['shift_measured']:.3f} ({m['shift_predicted']:.3f})",
