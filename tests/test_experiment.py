@@ -161,6 +161,24 @@ def test_the_runs_configs_are_checked_to_differ_in_lambda_and_seed_only(tmp_path
     with pytest.raises(ValueError, match=r"differ in \['trainer.callbacks.0.init_args.every_n_train_steps'\]"):
         check_saved_configs({"v": [saved(0.0, 0), saved(2.0, 1, every=250)]})
 
+    # a fit saved by a newer denoiser that writes its new argument down at the default is the same setting
+    def denoiser(path, **extra):
+        data = yaml.safe_load(path.read_text())
+        data["model"]["denoiser"] = {"class_path": "scvc_lightning.denoisers.ReferenceDenoiser",
+                                     "init_args": {"dim": 128, **extra}}
+        path.write_text(yaml.safe_dump(data))
+        return path
+
+    older, newer = denoiser(saved(0.0, 0)), denoiser(saved(0.1, 1, root="b"), instruction_bias=False)
+    check_saved_configs({"v": [older, newer]})
+    changed = denoiser(saved(0.1, 2, root="c"), instruction_bias=True)
+    with pytest.raises(ValueError, match=r"differ in \['model.denoiser.init_args.instruction_bias'\]"):
+        check_saved_configs({"v": [older, changed]})
+    other_default = denoiser(saved(0.1, 2, root="d"), depth=4)  # ReferenceDenoiser's default depth is 4 too
+    check_saved_configs({"v": [older, other_default]})
+    with pytest.raises(ValueError, match=r"differ in \['model.denoiser.init_args.depth'\]"):
+        check_saved_configs({"v": [older, denoiser(saved(0.1, 3, root="e"), depth=2)]})
+
 
 # ---- jobs: skip, resume, refuse ------------------------------------------------------------------------------
 

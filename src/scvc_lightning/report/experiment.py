@@ -181,9 +181,36 @@ ALLOWED_DIFFERENCES = ("model.lambda_cv", "seed_everything", "model.noise_seed",
 RUN_PATH_MARKERS = ("default_root_dir", "save_dir", "dirpath", "init_weights")
 
 
+_ABSENT = object()
+
+
+def _absent_at_default(key: str, first: Mapping[str, Any], other: Mapping[str, Any]) -> bool:
+    """A class argument saved by one fit and absent from the other's config, at the class's default: the same
+    setting, written down by a newer version of the class (which LightningCLI saves with all its arguments)."""
+    if (key in first) == (key in other) or ".init_args." not in key:
+        return False
+    present = first if key in first else other
+    prefix, _, name = key.rpartition(".init_args.")
+    class_path = present.get(f"{prefix}.class_path")
+    if "." in name or not isinstance(class_path, str) or class_path != (first if key in other else other).get(
+            f"{prefix}.class_path"):
+        return False
+    import importlib
+    import inspect
+
+    module, _, attr = class_path.rpartition(".")
+    try:
+        parameter = inspect.signature(getattr(importlib.import_module(module), attr)).parameters.get(name)
+    except (ImportError, AttributeError, ValueError, TypeError):
+        return False
+    return parameter is not None and parameter.default is not inspect.Parameter.empty and \
+        parameter.default == present[key]
+
+
 def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
     """The configs LightningCLI saved for the fits of each variant differ in lambda and seed only (besides the
-    run's own directories); raises ``ValueError`` naming the first pair that differs in anything else."""
+    run's own directories, and class arguments one config leaves out at their default); raises ``ValueError``
+    naming the first pair that differs in anything else."""
     import yaml
 
     from scvc_lightning.experiment import flatten
@@ -193,8 +220,9 @@ def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
         loaded = [(p, flatten(yaml.safe_load(Path(p).read_text()) or {}, lists=True)) for p in paths]
         first_path, first = loaded[0]
         for path, other in loaded[1:]:
-            differing = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k)
-                               and k not in ALLOWED_DIFFERENCES and not any(m in k for m in RUN_PATH_MARKERS))
+            differing = sorted(k for k in set(first) | set(other) if first.get(k, _ABSENT) != other.get(k, _ABSENT)
+                               and k not in ALLOWED_DIFFERENCES and not any(m in k for m in RUN_PATH_MARKERS)
+                               and not _absent_at_default(k, first, other))
             if differing:
                 raise ValueError(f"variant {variant}: the fits {first_path} and {path} differ in {differing}, beyond "
                                  "lambda and the training seed")
