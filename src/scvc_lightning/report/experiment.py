@@ -181,9 +181,6 @@ ALLOWED_DIFFERENCES = ("model.lambda_cv", "seed_everything", "model.noise_seed",
 RUN_PATH_MARKERS = ("default_root_dir", "save_dir", "dirpath", "init_weights")
 
 
-_ABSENT = object()
-
-
 def _absent_at_default(key: str, first: Mapping[str, Any], other: Mapping[str, Any]) -> bool:
     """A class argument saved by one fit and absent from the other's config, at the class's default: the same
     setting, written down by a newer version of the class (which LightningCLI saves with all its arguments)."""
@@ -220,7 +217,7 @@ def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
         loaded = [(p, flatten(yaml.safe_load(Path(p).read_text()) or {}, lists=True)) for p in paths]
         first_path, first = loaded[0]
         for path, other in loaded[1:]:
-            differing = sorted(k for k in set(first) | set(other) if first.get(k, _ABSENT) != other.get(k, _ABSENT)
+            differing = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k)
                                and k not in ALLOWED_DIFFERENCES and not any(m in k for m in RUN_PATH_MARKERS)
                                and not _absent_at_default(k, first, other))
             if differing:
