@@ -52,6 +52,24 @@ def test_the_first_stage_of_the_grid_is_its_paper_lr_jobs_job_for_job():
         assert job.to_dict() == full[job.name].to_dict(), job.name
 
 
+def test_the_mild_camera_grid_is_the_paper_lr_grid_on_other_shards():
+    """configs/experiment/grid_lift_mild.yaml (issue 19, item 9): job for job the paper_lr stage with the variant
+    renamed and the training shards swapped for the mild-camera ones; fits, evaluations and buckets unchanged."""
+    paper = {j.name: j.to_dict() for j in plan(load_experiment(REPO / "configs" / "experiment" /
+                                                                "grid_lift_paper_lr.yaml"))}
+    mild = {j.name: j.to_dict() for j in plan(load_experiment(REPO / "configs" / "experiment" / "grid_lift_mild.yaml"))}
+    renamed = {name.replace("/paper_lr/", "/mild/").replace("data/dart", "data/mild"): job
+               for name, job in paper.items()}
+    assert set(mild) == set(renamed)
+    assert mild["data/mild"]["settings"]["shards"] == str(REPO / "data" / "lift_dart_mild")
+    assert sum(job["kind"] == "fit" for job in mild.values()) == 12
+    for name, job in mild.items():
+        if job["kind"] in ("fit", "eval"):
+            expected = json.loads(json.dumps(renamed[name]).replace("/paper_lr/", "/mild/")
+                                  .replace('"data/dart"', '"data/mild"'))
+            assert job == expected, name
+
+
 def test_the_libero_grid_plans_the_benchmarks_own_evaluations():
     """configs/experiment/grid_libero.yaml: LIBERO-Plus evaluations of the six base tasks (nominal: their own
     initial states 0-9; buckets: one official camera tuple per base task and bucket), validated at planning."""

@@ -169,3 +169,42 @@ def test_a_family_without_trained_mass_or_flip_target_is_an_error(carve):
     below = OfficialMarginal((FamilyMarginal("azimuth+elevation", ("azimuth", "elevation"), (((10.0, -15.0), 1),)),))
     with pytest.raises(MarginalError, match="elevation -15 has no trained value of the same sign"):
         sample_training_cameras(carve, 1, 0, official=below)
+
+
+def test_families_and_max_offset_keep_the_official_density_inside_the_restriction(carve, official_params):
+    """Restricted draws are the official marginal conditioned on the restriction: the two azimuth families in
+    their official ratio (443 : 549), and within the pure azimuth family the official histogram of |H| <= 15."""
+    mild = sample_training_cameras(carve, NUM, seed=11, jitter=0.0, families=["azimuth", "azimuth+elevation"],
+                                   max_offset={"azimuth": 15})
+    families = Counter(carve.family(c) for c in mild)
+    assert set(families) == {"azimuth", "azimuth+elevation"}
+    assert families["azimuth"] / NUM == pytest.approx(443 / (443 + 549), abs=0.015)
+    assert all(abs(c.azimuth) <= 15 and c.scale == 100 and c.endpoint_yaw == c.endpoint_pitch == 0 for c in mild)
+    assert {c.elevation for c in mild} == {0.0, 8.0}  # elevation 15 still flipped to 8
+    expected = Counter(h for h, v, s, er, ev in official_params
+                       if v == 0 and s == 100 and not er and not ev and abs(h) <= 15)
+    observed = Counter(c.azimuth for c in mild if carve.family(c) == "azimuth")
+    assert set(observed) == set(expected)
+    values = sorted(expected)
+    f_obs = np.array([observed[v] for v in values], dtype=float)
+    f_exp = np.array([expected[v] for v in values], dtype=float)
+    assert chisquare(f_obs, f_exp / f_exp.sum() * f_obs.sum()).pvalue > 1e-4
+    # with jitter the bound is still exact, and without options the draws are the unrestricted ones
+    jittered = sample_training_cameras(carve, 2000, seed=5, families=["azimuth"], max_offset={"azimuth": 15})
+    assert all(abs(c.azimuth) <= 15 for c in jittered) and max(abs(c.azimuth) for c in jittered) > 14.5
+    assert sample_training_cameras(carve, 300, 9, families=None, max_offset=None) == \
+        sample_training_cameras(carve, 300, 9)
+
+
+def test_bad_restrictions_are_named(carve):
+    with pytest.raises(MarginalError, match=r"families \['dolly'\] are not in the official marginal.*'scale'"):
+        sample_training_cameras(carve, 10, 0, families=["dolly"])
+    with pytest.raises(MarginalError, match="non-empty list"):
+        sample_training_cameras(carve, 10, 0, families="azimuth")
+    with pytest.raises(ValueError, match="'yaw' is not a camera field"):
+        sample_training_cameras(carve, 10, 0, max_offset={"yaw": 3})
+    with pytest.raises(ValueError, match=r"max_offset.azimuth must be a number >= 0"):
+        sample_training_cameras(carve, 10, 0, max_offset={"azimuth": -1})
+    # official azimuth values are never 0, so |azimuth| <= 0.1 leaves the family nothing
+    with pytest.raises(MarginalError, match=r"family 'azimuth'.*max_offset \{'azimuth': 0.1\}.*widen max_offset"):
+        sample_training_cameras(carve, 5, 0, jitter=0.0, families=["azimuth"], max_offset={"azimuth": 0.1})

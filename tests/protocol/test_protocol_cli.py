@@ -109,6 +109,24 @@ def test_sample_prints_a_clean_coverage_report(capsys):
     assert json.loads(capsys.readouterr().out)["num_untrained"] == 200
 
 
+def test_sample_narrowed_to_mild_azimuths(capsys):
+    argv = ["sample", "--num", "400", "--seed", "2", "--families", "azimuth", "azimuth+elevation",
+            "--max-offset", "azimuth=15"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["families"]) == {"azimuth", "azimuth+elevation"} and report["num_untrained"] == 0
+    low, high = report["ranges"]["azimuth"]
+    assert -15 <= low < -10 and 10 < high <= 15 and report["ranges"]["scale"] == [100.0, 100.0]
+    assert report["coverage"]["severe_azimuth"]["count"] == 0
+    assert main(["sample", "--num", "5", "--max-offset", "tilt=3"]) == 2
+    assert "'tilt' is not a camera field" in capsys.readouterr().err
+    assert main(["sample", "--num", "5", "--heldout", "--families", "scale"]) == 2
+    assert "narrow the training cameras" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        main(["sample", "--num", "5", "--max-offset", "azimuth"])
+    assert err.value.code == 2
+
+
 def test_missing_task_file_is_exit_2(tmp_path, capsys):
     assert main(["buckets", "--tasks", str(tmp_path / "none.json")]) == 2
     assert "does not exist" in capsys.readouterr().err

@@ -102,6 +102,30 @@ def test_plan_cameras_guards_training_rows_against_heldout_values(tmp_path):
     assert all(r["camera_perturbed"] == [5.0, 0.0, 100.0, 0.0, 0.0] for r in injected[:4])
 
 
+def test_render_config_narrows_training_cameras_and_keeps_old_fingerprints(tmp_path):
+    from scvc_lightning.sim.render import RenderConfigError, load_config, plan_cameras
+
+    rows = [{"key": f"k{i}", "task": "Lift", "kind": "demo", "episode": e, "split": split,
+             "camera_nominal": [0, 0, 100, 0, 0], "camera_perturbed": None}
+            for e, split in ((0, "train"), (1, "train"), (2, "heldout")) for i in range(40)]
+    mild = load_config(None, {"cameras": {"carve": "default", "train_families": ["azimuth", "azimuth+elevation"],
+                                          "train_max_offset": {"azimuth": 15}}})
+    planned = plan_cameras(mild, rows)
+    train = [r["camera_perturbed"] for r in planned if r["split"] == "train"]
+    assert all(abs(h) <= 15 and v in (0, 8) and s == 100 and er == ev == 0 for h, v, s, er, ev in train)
+    plain = plan_cameras(load_config(None, {"cameras": {"carve": "default"}}), rows)
+    assert [r["camera_perturbed"] for r in planned if r["split"] == "heldout"] == \
+        [r["camera_perturbed"] for r in plain if r["split"] == "heldout"]  # held-out rows unchanged
+    assert "train_families" not in load_config(None, {"cameras": {"carve": "default"}}).fingerprint()["cameras"]
+    assert mild.fingerprint()["cameras"]["train_max_offset"] == {"azimuth": 15}
+    with pytest.raises(RenderConfigError, match="do not apply to cameras.explicit"):
+        load_config(None, tiny_config(tmp_path, train_families=["azimuth"]))
+    with pytest.raises(RenderConfigError, match="cameras.train_families must be a non-empty list"):
+        load_config(None, {"cameras": {"carve": "default", "train_families": []}})
+    with pytest.raises(RenderConfigError, match="cameras.train_max_offset: 'tilt' is not a camera field"):
+        load_config(None, {"cameras": {"carve": "default", "train_max_offset": {"tilt": 5}}})
+
+
 def test_carve_sampler_cameras_pass_the_guard():
     from scvc_lightning.protocol import CarveSpec
     from scvc_lightning.sim.render import sample_cameras

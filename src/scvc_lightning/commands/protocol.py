@@ -4,6 +4,7 @@
     scvc protocol check MANIFEST_OR_SHARDS [--carve YAML] [--json]
     scvc protocol fit-marginal [--tasks PATH] --out YAML [--carve YAML]
     scvc protocol sample --num N --seed S [--official PATH] [--heldout] [--jitter J] [--carve YAML]
+                         [--families NAME ...] [--max-offset FIELD=D ...]
 
 Exit codes: 0 success; 1 the check failed (a leak, or tasks that parse into no bucket without
 ``--allow-unknown``); 2 unusable input (missing file, invalid carve, malformed manifest).
@@ -66,8 +67,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="marginal YAML or task list (default: the packaged official marginal)")
     p.add_argument("--jitter", type=float, default=0.5, help="half-width of the dense-axis jitter")
     p.add_argument("--heldout", action="store_true", help="draw official held-out cameras instead of training ones")
+    p.add_argument("--families", nargs="+", default=None, metavar="NAME",
+                   help="training cameras from these perturbation families only (e.g. azimuth azimuth+elevation); "
+                        "the render option cameras.train_families")
+    p.add_argument("--max-offset", nargs="+", default=None, metavar="FIELD=D", type=_offset,
+                   help="training cameras with |value - nominal| <= D along FIELD (e.g. azimuth=15); the render "
+                        "option cameras.train_max_offset")
     carve_arg(p)
     return parser
+
+
+def _offset(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give FIELD=D, e.g. azimuth=15") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
         return {"buckets": _buckets, "check": _check, "fit-marginal": _fit_marginal, "sample": _sample}[
             args.command](args, carve)
     except (CarveError, TaskListError, ManifestError, MarginalError) as err:
+        print(f"scvc protocol {args.command}: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as err:  # a bad sampler argument (max_offset, jitter): named by the sampler
+        if args.command != "sample":
+            raise
         print(f"scvc protocol {args.command}: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
@@ -171,9 +193,14 @@ def _fit_marginal(args: argparse.Namespace, carve: CarveSpec) -> int:
 
 def _sample(args: argparse.Namespace, carve: CarveSpec) -> int:
     if args.heldout:
+        if args.families is not None or args.max_offset is not None:
+            raise MarginalError("--families / --max-offset narrow the training cameras; held-out cameras (--heldout) "
+                                "are the official ones the carve does not train")
         cameras = sample_heldout_cameras(carve, args.num, args.seed, args.official)
     else:
-        cameras = sample_training_cameras(carve, args.num, args.seed, args.official, jitter=args.jitter)
+        cameras = sample_training_cameras(carve, args.num, args.seed, args.official, jitter=args.jitter,
+                                          families=args.families,
+                                          max_offset=None if args.max_offset is None else dict(args.max_offset))
     print(json.dumps(coverage_report(cameras, carve), indent=2))
     return EXIT_OK
 

@@ -13,6 +13,12 @@ the held-out regions:
    replaced by the nearest trained non-nominal value of the same sign (ties drawn uniformly), e.g. endpoint
    4 -> 3 or 5, 10 -> 7, elevation 15 -> 8 under the default carve.
 
+Two options narrow the training cameras further without changing the carve (so the leak guard and the evaluation
+buckets stay the paper's): ``families`` keeps only the named perturbation families (their official proportions
+renormalised), and ``max_offset`` rejects a draw whose value of a field lies farther than the given amount from
+the nominal camera (e.g. ``{"azimuth": 15}`` keeps |azimuth| <= 15 degrees). Both default to no restriction, and
+then the draws are the same as without them.
+
 Everything is drawn from one ``numpy.random.default_rng(seed)``, so a seed fixes the list.
 """
 
@@ -20,13 +26,13 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from scvc_lightning.cameras import CameraParams
+from scvc_lightning.cameras import NOMINAL, CameraParams
 from scvc_lightning.protocol.carve import IN_DIST, OUTSIDE_TRAIN, CarveSpec
 from scvc_lightning.protocol.marginal import (FamilyMarginal, MarginalError, OfficialMarginal, describe_source,
                                               fit_marginal)
@@ -58,24 +64,64 @@ def resolve_marginal(carve: CarveSpec, official: Official = None) -> OfficialMar
 
 
 def sample_training_cameras(
-    carve: CarveSpec, num: int, seed: int, official: Official = None, jitter: float = 0.5
+    carve: CarveSpec, num: int, seed: int, official: Official = None, jitter: float = 0.5,
+    families: Sequence[str] | None = None, max_offset: Mapping[str, float] | None = None,
 ) -> list[CameraParams]:
-    """``num`` trained cameras, official-marginal density with the held-out regions removed (module docstring)."""
+    """``num`` trained cameras, official-marginal density with the held-out regions removed (module docstring).
+
+    ``families``: draw only from these families of the marginal (e.g. ``["azimuth", "azimuth+elevation"]``).
+    ``max_offset``: ``{field: d}``, reject draws with ``|value - nominal| > d`` (degrees or percent).
+    """
     _check_count(num, seed)
     if not (isinstance(jitter, (int, float)) and math.isfinite(jitter) and jitter >= 0):
         raise ValueError(f"jitter is a half-width in degrees / percent and must be >= 0, got {jitter!r}")
+    limits = check_max_offset(max_offset)
     marginal = resolve_marginal(carve, official)
     rng = np.random.default_rng(seed)
-    families = marginal.families
+    families = select_families(marginal, families)
     proportions = np.array([f.num_tasks for f in families], dtype=float)
     choice = rng.choice(len(families), size=num, p=proportions / proportions.sum())
     flips: dict[tuple[str, float], tuple[float, ...]] = {}
     cumulative = [np.cumsum([c for _, c in f.counts]) / f.num_tasks for f in families]
-    return [_draw_trained(carve, families[i], cumulative[i], rng, jitter, flips) for i in choice]
+    return [_draw_trained(carve, families[i], cumulative[i], rng, jitter, flips, limits) for i in choice]
+
+
+def select_families(marginal: OfficialMarginal, names: Sequence[str] | None) -> tuple[FamilyMarginal, ...]:
+    """The marginal's families named in ``names`` (all of them for ``None``), in the marginal's order."""
+    if names is None:
+        return marginal.families
+    if isinstance(names, str) or not names:
+        raise MarginalError(f"families must be a non-empty list of family names, got {names!r}; the marginal's "
+                            f"families are {[f.name for f in marginal.families]}")
+    known = {f.name for f in marginal.families}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise MarginalError(f"families {unknown} are not in the official marginal; its families are "
+                            f"{[f.name for f in marginal.families]}")
+    return tuple(f for f in marginal.families if f.name in set(names))
+
+
+def check_max_offset(max_offset: Mapping[str, float] | None) -> dict[str, float]:
+    """``max_offset`` validated: camera field names mapped to finite offsets >= 0."""
+    if max_offset is None:
+        return {}
+    if not isinstance(max_offset, Mapping):
+        raise ValueError(f"max_offset maps camera fields to the largest |value - nominal|, e.g. {{azimuth: 15}}; "
+                         f"got {max_offset!r}")
+    fields = list(NOMINAL.__dataclass_fields__)
+    out = {}
+    for name, limit in max_offset.items():
+        if name not in fields:
+            raise ValueError(f"max_offset: {name!r} is not a camera field; use one of {fields}")
+        if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not math.isfinite(limit) or limit < 0:
+            raise ValueError(f"max_offset.{name} must be a number >= 0 (degrees or percent), got {limit!r}")
+        out[name] = float(limit)
+    return out
 
 
 def _draw_trained(carve: CarveSpec, family: FamilyMarginal, cumulative: np.ndarray, rng: np.random.Generator,
-                  jitter: float, flips: dict[tuple[str, float], tuple[float, ...]]) -> CameraParams:
+                  jitter: float, flips: dict[tuple[str, float], tuple[float, ...]],
+                  limits: Mapping[str, float]) -> CameraParams:
     """One trained camera of ``family``; ``cumulative`` is the family's cumulative tuple distribution."""
     for _ in range(MAX_REJECTIONS):
         row = min(int(np.searchsorted(cumulative, rng.random(), side="right")), len(family.counts) - 1)
@@ -92,10 +138,13 @@ def _draw_trained(carve: CarveSpec, family: FamilyMarginal, cumulative: np.ndarr
                 drawn.append(x + float(rng.uniform(-jitter, jitter)) if jitter > 0 else x)
         # Fields outside the family stay nominal, which the carve validates as trained.
         if all(carve.axis_of_field(f).is_trained(carve.axis_of_field(f).transform(f, x))
-               for f, x in zip(family.fields, drawn)):
+               for f, x in zip(family.fields, drawn)) and all(
+                abs(x - getattr(NOMINAL, f)) <= limits[f] for f, x in zip(family.fields, drawn) if f in limits):
             return family.camera(tuple(drawn))
-    raise MarginalError(f"family {family.name!r}: {MAX_REJECTIONS} consecutive draws all fell in held-out regions; "
-                        "the carve leaves this family no trained mass")
+    limited = f" or beyond max_offset {dict(limits)}" if limits else ""
+    raise MarginalError(f"family {family.name!r}: {MAX_REJECTIONS} consecutive draws all fell in held-out regions"
+                        f"{limited}; the carve leaves this family no trained mass (leave the family out with "
+                        "families, or widen max_offset)")
 
 
 def _flip_options(carve: CarveSpec, field: str, x: float) -> tuple[float, ...]:

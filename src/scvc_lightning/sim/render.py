@@ -100,12 +100,17 @@ class CameraOptions:
     ``sample_training_cameras``, held-out rows ``sample_heldout_cameras(..., which=heldout_which)``, and every
     training row is leak-checked. ``explicit``: ``{train: [[5 numbers], ...], heldout: [...]}`` lists to draw from
     instead (tests, custom studies); the carve, when also given, still guards the training rows.
+    ``train_families`` / ``train_max_offset``: narrow the training cameras within the carve (only these
+    perturbation families; ``{field: d}`` keeps ``|value - nominal| <= d``), e.g. a mild-camera training set
+    (configs/lift/render_dart_mild.yaml); held-out rows and the evaluation buckets are unchanged.
     """
 
     carve: str | None = "configs/protocol/carve.yaml"
     jitter: float = 0.5
     heldout_which: str = "heldout"
     explicit: Mapping[str, Sequence[Sequence[float]]] | None = None
+    train_families: Sequence[str] | None = None
+    train_max_offset: Mapping[str, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -135,6 +140,9 @@ class RenderConfig:
         out = self.to_dict()
         out.pop("output_dir")
         out.pop("work_dir")
+        for key in ("train_families", "train_max_offset"):  # unset: as before these options existed
+            if out["cameras"][key] is None:
+                out["cameras"].pop(key)
         return out
 
 
@@ -199,6 +207,17 @@ def _validate(config: RenderConfig) -> None:
                                 "or 'default') or cameras.explicit camera lists")
     if c.heldout_which not in ("heldout", "all"):
         raise RenderConfigError(f"cameras.heldout_which must be 'heldout' or 'all', got {c.heldout_which!r}")
+    if c.explicit is not None and (c.train_families is not None or c.train_max_offset is not None):
+        raise RenderConfigError("cameras.train_families / cameras.train_max_offset narrow the carve's sampler and "
+                                "do not apply to cameras.explicit lists; remove them or the explicit lists")
+    if c.train_families is not None and (isinstance(c.train_families, str) or not c.train_families):
+        raise RenderConfigError(f"cameras.train_families must be a non-empty list of family names (e.g. [azimuth, "
+                                f"azimuth+elevation]), got {c.train_families!r}")
+    if c.train_max_offset is not None:
+        try:
+            _import_protocol().sampler.check_max_offset(c.train_max_offset)
+        except ValueError as exc:
+            raise RenderConfigError(f"cameras.train_{exc}") from None
     if c.explicit is not None:
         for split in c.explicit:
             if split not in (schema.SPLIT_TRAIN, schema.SPLIT_HELDOUT):
@@ -287,7 +306,8 @@ def load_carve(carve: str):
 
 
 def sample_cameras(kind: str, n: int, seed: int, carve: Any = None, jitter: float = 0.5,
-                   heldout_which: str = "heldout") -> list[CameraParams]:
+                   heldout_which: str = "heldout", train_families: Sequence[str] | None = None,
+                   train_max_offset: Mapping[str, float] | None = None) -> list[CameraParams]:
     """``n`` perturbed cameras for ``kind`` "train" or "heldout" rows, from the protocol's samplers.
 
     ``carve``: a :class:`~scvc_lightning.protocol.CarveSpec` (default: the packaged paper carve).
@@ -295,7 +315,8 @@ def sample_cameras(kind: str, n: int, seed: int, carve: Any = None, jitter: floa
     protocol = _import_protocol()
     carve = protocol.CarveSpec.default() if carve is None else carve
     if kind == schema.SPLIT_TRAIN:
-        return protocol.sample_training_cameras(carve, n, seed, jitter=jitter)
+        return protocol.sample_training_cameras(carve, n, seed, jitter=jitter, families=train_families,
+                                                max_offset=train_max_offset)
     if kind == schema.SPLIT_HELDOUT:
         return protocol.sample_heldout_cameras(carve, n, seed, which=heldout_which)
     raise ValueError(f"camera kind must be 'train' or 'heldout', got {kind!r}")
@@ -323,7 +344,8 @@ def camera_source(config: RenderConfig) -> CameraSource:
     carve = load_carve(c.carve)
 
     def source(split: str, num: int, seed: int) -> list[CameraParams]:
-        return sample_cameras(split, num, seed, carve=carve, jitter=c.jitter, heldout_which=c.heldout_which)
+        return sample_cameras(split, num, seed, carve=carve, jitter=c.jitter, heldout_which=c.heldout_which,
+                              train_families=c.train_families, train_max_offset=c.train_max_offset)
 
     return source
 
