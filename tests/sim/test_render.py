@@ -122,6 +122,8 @@ def test_render_config_narrows_training_cameras_and_keeps_old_fingerprints(tmp_p
         load_config(None, tiny_config(tmp_path, train_families=["azimuth"]))
     with pytest.raises(RenderConfigError, match="cameras.train_families must be a non-empty list"):
         load_config(None, {"cameras": {"carve": "default", "train_families": []}})
+    with pytest.raises(RenderConfigError, match=r"cameras.train_families \['dolly'\] are not in the official marginal"):
+        load_config(None, {"cameras": {"carve": "default", "train_families": ["dolly"]}})
     with pytest.raises(RenderConfigError, match="cameras.train_max_offset: 'tilt' is not a camera field"):
         load_config(None, {"cameras": {"carve": "default", "train_max_offset": {"tilt": 5}}})
 
