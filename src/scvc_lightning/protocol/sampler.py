@@ -33,6 +33,7 @@ from typing import Any, Literal
 import numpy as np
 
 from scvc_lightning.cameras import NOMINAL, CameraParams
+from scvc_lightning.data.schema import CAMERA_FIELDS
 from scvc_lightning.protocol.carve import IN_DIST, OUTSIDE_TRAIN, CarveSpec
 from scvc_lightning.protocol.marginal import (FamilyMarginal, MarginalError, OfficialMarginal, describe_source,
                                               fit_marginal)
@@ -108,11 +109,10 @@ def check_max_offset(max_offset: Mapping[str, float] | None) -> dict[str, float]
     if not isinstance(max_offset, Mapping):
         raise ValueError(f"max_offset maps camera fields to the largest |value - nominal|, e.g. {{azimuth: 15}}; "
                          f"got {max_offset!r}")
-    fields = list(NOMINAL.__dataclass_fields__)
     out = {}
     for name, limit in max_offset.items():
-        if name not in fields:
-            raise ValueError(f"max_offset: {name!r} is not a camera field; use one of {fields}")
+        if name not in CAMERA_FIELDS:
+            raise ValueError(f"max_offset: {name!r} is not a camera field; use one of {list(CAMERA_FIELDS)}")
         if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not math.isfinite(limit) or limit < 0:
             raise ValueError(f"max_offset.{name} must be a number >= 0 (degrees or percent), got {limit!r}")
         out[name] = float(limit)

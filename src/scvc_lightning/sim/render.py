@@ -211,12 +211,9 @@ def _validate(config: RenderConfig) -> None:
         raise RenderConfigError("cameras.train_families / cameras.train_max_offset narrow the carve's sampler and "
                                 "do not apply to cameras.explicit lists; remove them or the explicit lists")
     if c.train_families is not None:
-        if isinstance(c.train_families, str) or not c.train_families:
-            raise RenderConfigError(f"cameras.train_families must be a non-empty list of family names (e.g. "
-                                    f"[azimuth, azimuth+elevation]), got {c.train_families!r}")
         protocol = _import_protocol()
         try:  # the render samples from the packaged official marginal
-            protocol.sampler.select_families(protocol.OfficialMarginal.default(), list(c.train_families))
+            protocol.sampler.select_families(protocol.OfficialMarginal.default(), c.train_families)
         except protocol.MarginalError as exc:
             raise RenderConfigError(f"cameras.train_{exc}") from None
     if c.train_max_offset is not None:
