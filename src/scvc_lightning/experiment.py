@@ -266,13 +266,9 @@ def check_fits_differ_in_lambda_and_seed(config: ExperimentConfig) -> None:
 
 def _eval_modules(settings: Mapping[str, Any]):
     """(config class, evaluation module) of an evaluation's settings: LIBERO-Plus for ``benchmark: liberoplus``."""
-    if settings.get("benchmark") == "liberoplus":
-        from scvc_lightning.evaluation import liberoplus
+    from scvc_lightning.evaluation import driver
 
-        return liberoplus.LiberoEvalConfig, liberoplus
-    from scvc_lightning.evaluation import bucketed
-
-    return bucketed.EvalConfig, bucketed
+    return driver.config_class(settings), driver
 
 
 def eval_config_dict(config: ExperimentConfig, suite: str) -> dict[str, Any]:
@@ -460,7 +456,7 @@ def _eval_inputs(job: Job, inputs: dict) -> tuple[Any, Any, str]:
 
 
 def _eval(job: Job, directory: Path, inputs: dict) -> dict[str, Any]:
-    from scvc_lightning.evaluation.bucketed import part_dir
+    from scvc_lightning.evaluation.driver import part_dir
 
     config, module, ckpt = _eval_inputs(job, inputs)
     index, num_parts = job.settings["part"]

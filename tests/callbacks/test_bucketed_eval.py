@@ -18,7 +18,8 @@ from scvc_lightning.data.datamodule import PairDataModule
 from scvc_lightning.data.samples import encode_sample
 from scvc_lightning.data.shards import update_index, write_shard_atomic
 from scvc_lightning.denoisers import ReferenceDenoiser
-from scvc_lightning.evaluation.rollout import EvalPlanError, episode_seed
+from scvc_lightning.evaluation.config import EvalPlanError
+from scvc_lightning.evaluation.rollout import episode_seed
 from scvc_lightning.latents import SpaceToDepthCodec
 from scvc_lightning.module import SCVCModule
 
@@ -61,7 +62,7 @@ def test_construction_plans_the_paired_cells_and_checks_them():
     assert [c.seed for c in callback.cells] == [episode_seed(0, "Lift", t) for t in (0, 1)] * 2
     with pytest.raises(EvalPlanError, match="does not exist"):
         BucketedEval(buckets=["c2_azimuth/extrap"], official_tasks="missing.json")
-    with pytest.raises(ValueError, match="max_steps needs a positive limit"):
+    with pytest.raises(ValueError, match=r"max_steps=\{'Lift': 10\} is invalid; add a step limit for \['Stack'\]"):
         BucketedEval(tasks=["Lift", "Stack"], max_steps={"Lift": 10})
 
 

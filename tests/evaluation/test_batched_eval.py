@@ -27,11 +27,12 @@ from test_policy import IMAGE_SIZE, build_tiny_checkpoint, observation
 
 from scvc_lightning.cameras import NOMINAL, CameraParams
 from scvc_lightning.cli import main
-from scvc_lightning.evaluation.bucketed import EvalConfig, EvalConfigError
+from scvc_lightning.evaluation.config import EvalConfig, EvalConfigError, EvalPlanError
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.policy import SCVCPolicy
 from scvc_lightning.evaluation.records import read_records
-from scvc_lightning.evaluation.rollout import EvalCell, EvalPlanError, batch_cells, episode_seed
+from scvc_lightning.evaluation.robosuite import EvalCell, batch_cells
+from scvc_lightning.evaluation.rollout import episode_seed
 
 
 
@@ -77,7 +78,8 @@ def test_plan_batch_rows_equal_one_at_a_time_plans(ckpt):
 def test_lock_step_episodes_equal_one_at_a_time_episodes(ckpt):
     """Four episodes with different step limits (so they leave the batch at different steps), one recording a
     video, then two with a seeded noise mask: per episode the same steps, plans, actions and frames."""
-    from scvc_lightning.evaluation.rollout import EpisodeSpec, env_for, run_episode, run_episodes
+    from scvc_lightning.evaluation.robosuite import env_for
+    from scvc_lightning.evaluation.rollout import EpisodeSpec, run_episode, run_episodes
 
     policy = SCVCPolicy.from_checkpoint(ckpt)
     cases = [(NOMINAL, 5, 18, False), (CameraParams(azimuth=63.0), 5, 40, True), (NOMINAL, 9, 33, False),

@@ -333,16 +333,18 @@ def test_seed_mismatches_are_counted(tmp_path):
 
 
 def test_compare_dirs_is_the_library_behind_the_command(runs, tmp_path):
-    """The experiment's compare stage and `scvc compare` share compare_dirs: same rows, same files."""
+    """`scvc compare` is compare_dirs (rows, nothing written) and report.tables.write_comparison (the files)."""
+    from scvc_lightning.report import tables
+
     before = sorted(tmp_path.rglob("*"))
-    rows, paths, mismatches = compare.compare_dirs(runs[0], runs[1], None, num_resamples=300, seed=3)
+    rows, settings, mismatches = compare.compare_dirs(runs[0], runs[1], num_resamples=300, seed=3)
     direct = compare.compare_runs(compare.load_run(runs[0]), compare.load_run(runs[1]), num_resamples=300, seed=3)
-    assert paths == {} and mismatches == 0 and sorted(tmp_path.rglob("*")) == before  # nothing written
+    assert mismatches == 0 and sorted(tmp_path.rglob("*")) == before  # nothing written
     assert [(r.bucket, r.bootstrap.delta, r.bootstrap.low, r.bootstrap.high) for r in rows] == \
         [(r.bucket, r.bootstrap.delta, r.bootstrap.low, r.bootstrap.high) for r in direct]
-    _, paths, _ = compare.compare_dirs(runs[0], runs[1], tmp_path / "out", num_resamples=300, seed=3)
+    paths = tables.write_comparison(rows, tmp_path / "out", settings)
     assert sorted(p.name for p in paths.values()) == sorted(
-        [compare.TABLE_MD, compare.TABLE_CSV, compare.FOREST_PNG, compare.COMPARISON_JSON])
-    saved = json.loads(paths[compare.COMPARISON_JSON].read_text())
+        [tables.TABLE_MD, tables.TABLE_CSV, tables.FOREST_PNG, tables.COMPARISON_JSON])
+    saved = json.loads(paths[tables.COMPARISON_JSON].read_text())
     assert saved["settings"]["seed"] == 3 and saved["settings"]["num_resamples"] == 300
     assert len(saved["rows"]) == len(rows)

@@ -21,12 +21,12 @@ from test_policy import IMAGE_SIZE, build_tiny_checkpoint
 
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.cli import main
-from scvc_lightning.evaluation.bucketed import EvalConfig, EvalConfigError
+from scvc_lightning.evaluation.config import EvalConfig, EvalConfigError, EvalPlanError
 from scvc_lightning.evaluation.masking import GRAY_LEVEL, MaskSpec, ObservationMask, fill_image
 from scvc_lightning.evaluation.policy import Observation
 from scvc_lightning.evaluation.records import read_records
-from scvc_lightning.evaluation.rollout import (EvalPlanError, bucket_cameras, episode_seed, plan_cells,
-                                               select_tuples, video_cells)
+from scvc_lightning.evaluation.robosuite import bucket_cameras, plan_cells
+from scvc_lightning.evaluation.rollout import episode_seed, select_tuples, video_cells
 from scvc_lightning.stats import wilson_interval
 
 REPO = Path(__file__).resolve().parents[2]
@@ -195,7 +195,8 @@ def test_short_eval_writes_records_summary_and_video(reference):
 @pytest.mark.sim
 def test_the_camera_is_really_moved(ckpt, tmp_path):
     from scvc_lightning.evaluation.policy import SCVCPolicy
-    from scvc_lightning.evaluation.rollout import env_for, observe, run_episode
+    from scvc_lightning.evaluation.robosuite import env_for
+    from scvc_lightning.evaluation.rollout import observe, run_episode
 
     policy = SCVCPolicy.from_checkpoint(ckpt)
     env = env_for("Lift", IMAGE_SIZE)

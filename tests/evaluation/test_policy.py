@@ -220,8 +220,8 @@ def test_wrist_layout_conditions_on_the_wrist_image():
 
 
 def test_a_checkpoint_with_another_chunk_length_executes_its_own_chunk(tmp_path):
-    from scvc_lightning.evaluation.bucketed import EvalConfig
-    from scvc_lightning.evaluation.rollout import Evaluator, WorkerSettings
+    from scvc_lightning.evaluation.config import EvalConfig, WorkerSettings
+    from scvc_lightning.evaluation.robosuite import RobosuiteEvaluator
 
     ckpt = build_tiny_checkpoint(tmp_path, chunk=8)
     policy = SCVCPolicy.from_checkpoint(ckpt)
@@ -234,5 +234,5 @@ def test_a_checkpoint_with_another_chunk_length_executes_its_own_chunk(tmp_path)
     with pytest.raises(ValueError, match=r"chunk_size=16 but the checkpoint was trained on chunks of K=8"):
         SCVCPolicy.from_checkpoint(ckpt, chunk_size=16)
     with pytest.raises(ValueError, match=r"chunk_size=16 but the checkpoint"):
-        Evaluator(WorkerSettings(ckpt=str(ckpt), chunk_size=16))
+        RobosuiteEvaluator(WorkerSettings(EvalConfig(chunk_size=16), ckpt=str(ckpt)))
     assert EvalConfig().chunk_size is None  # the eval default reads K from the checkpoint

@@ -85,7 +85,8 @@ def test_init_weights_and_the_lift_grid_take_it():
 @pytest.mark.sim
 @pytest.mark.slow
 def test_the_shipped_policy_still_solves_lift(tmp_path):
-    from scvc_lightning.evaluation.bucketed import EvalConfig, evaluate
+    from scvc_lightning.evaluation.config import EvalConfig
+    from scvc_lightning.evaluation.driver import evaluate
 
     config = EvalConfig.from_yaml(REPO / "configs" / "lift" / "eval_nominal.yaml")
     config.trials = NUM_EPISODES

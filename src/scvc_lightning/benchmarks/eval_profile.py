@@ -25,6 +25,7 @@ import torch
 
 from scvc_lightning.cameras import NOMINAL
 from scvc_lightning.evaluation import rollout
+from scvc_lightning.evaluation.robosuite import env_for
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.policy import SCVCPolicy
 from scvc_lightning.sim import env as sim_env
@@ -53,7 +54,7 @@ def timing(owner: Any, name: str, label: str):
 
 def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int, env_step: str = "lean") -> dict[str, float]:
     """Milliseconds per episode by component (and in total) for ``batch_size`` 1 (run_episode) or more, the envs
-    stepped with ``env_step`` (``rollout.ENV_STEPS``)."""
+    stepped with ``env_step`` (``evaluation.config.ENV_STEPS``)."""
     seeds = [rollout.episode_seed(0, "Lift", t) for t in range(episodes)]
     SPENT.clear()
     start = time.perf_counter()
@@ -61,16 +62,16 @@ def run(policy: SCVCPolicy, episodes: int, max_steps: int, batch_size: int, env_
             timing(sim_env.SimEnv, "step", "env step"), timing(sim_env.SimEnv, "lean_step", "env step"), \
             timing(rollout, "observe", "observe"):
         if batch_size == 1:
-            env = rollout.env_for("Lift", policy.image_size[0])
+            env = env_for("Lift", policy.image_size[0])
             for seed in seeds:
                 rollout.run_episode(env, policy, camera=NOMINAL, seed=seed, max_steps=max_steps,
                                     mask=ObservationMask(MaskSpec()), env_step=env_step)
         else:
-            renderer = rollout.env_for("Lift", policy.image_size[0])
+            renderer = env_for("Lift", policy.image_size[0])
             for first in range(0, episodes, batch_size):
                 chunk = seeds[first:first + batch_size]
                 rollout.run_episodes(policy, [
-                    rollout.EpisodeSpec(env=rollout.env_for("Lift", policy.image_size[0], lane=i), camera=NOMINAL,
+                    rollout.EpisodeSpec(env=env_for("Lift", policy.image_size[0], lane=i), camera=NOMINAL,
                                         seed=seed, max_steps=max_steps, mask=ObservationMask(MaskSpec()),
                                         renderer=renderer, env_step=env_step) for i, seed in enumerate(chunk)])
     total = time.perf_counter() - start

@@ -38,7 +38,8 @@ def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
 def _timed_eval(ckpt: Path, out: Path, *, episodes: int, max_steps: int, workers: int, batch_size: int) -> float:
     """Seconds for ``scvc eval`` of ``episodes`` Lift episodes under the nominal camera; one at a time with
     robosuite's own step (the evaluation before issue 14), in lock-step batches with the lean step (the default)."""
-    from scvc_lightning.evaluation.bucketed import EvalConfig, evaluate
+    from scvc_lightning.evaluation.config import EvalConfig
+    from scvc_lightning.evaluation.driver import evaluate
 
     config = EvalConfig(tasks=["Lift"], buckets=["nominal"], trials=episodes, max_steps={"Lift": max_steps},
                         workers=workers, batch_size=batch_size, env_step="robosuite" if batch_size == 1 else "lean")
@@ -93,7 +94,7 @@ def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: i
     """
     figure = "closed-loop evaluation episodes/min"
     try:
-        import scvc_lightning.evaluation.bucketed  # noqa: F401
+        import scvc_lightning.evaluation.driver  # noqa: F401
     except Exception as exc:
         return [not_measured(figure, f"scvc_lightning.evaluation unavailable ({type(exc).__name__}: {exc})")]
     max_steps = 40 if quick else 150

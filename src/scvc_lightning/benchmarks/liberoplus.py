@@ -28,7 +28,8 @@ def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list
     try:
         import numpy as np
 
-        from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, evaluate
+        from scvc_lightning.evaluation.driver import evaluate
+        from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig
         from scvc_lightning.sim.liberoplus import ensure_liberoplus, make_liberoplus_env
 
         ensure_liberoplus()

@@ -1,11 +1,11 @@
 """BucketedEval: closed-loop success per camera bucket every N training steps (paper Sec. V-C, during ``fit``).
 
-A small version of ``scvc eval`` inside training: the same cells (official LIBERO-Plus tuples per bucket plus the
-nominal camera), the same paired seeds (:func:`~scvc_lightning.evaluation.rollout.episode_seed`) and the same
-episode contract (:func:`~scvc_lightning.evaluation.rollout.run_episode`), so its numbers match a later
-``scvc eval`` of the same weights with the same settings. Under DDP rank r runs cells ``r::world_size`` and the
-results are gathered with ``torch.distributed.all_gather_object``, so every rank logs the same values:
-``eval/<bucket>/success`` per bucket and ``eval/success`` over every episode.
+A small version of ``scvc eval`` inside training, through the same driver table
+(:data:`scvc_lightning.evaluation.driver.BENCHMARKS`): the config is built by the benchmark's config class, the cells
+are the benchmark's plan and each episode runs through the benchmark's evaluator with the live module as policy,
+so its numbers match a later ``scvc eval`` of the same weights with the same settings. Under DDP rank r runs cells
+``r::world_size`` and the results are gathered with ``torch.distributed.all_gather_object``, so every rank logs the
+same values: ``eval/<bucket>/success`` per bucket and ``eval/success`` over every episode.
 
 Weights: ``"ema"`` evaluates the running average of Lightning's ``EMAWeightAveraging`` (or any
 ``WeightAveraging``) callback when the run has one, i.e. the weights the checkpoint's ``state_dict`` will hold;
@@ -23,9 +23,10 @@ from lightning.pytorch.callbacks import Callback
 from typing_extensions import override
 
 from scvc_lightning.callbacks.ema import averaged_weights
+from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.evaluation.config import WorkerSettings
+from scvc_lightning.evaluation.driver import DEFAULT_BENCHMARK, benchmark_of, load_eval_config
 from scvc_lightning.evaluation.policy import SCVCPolicy
-from scvc_lightning.evaluation.rollout import (NOMINAL_BUCKET, EvalCell, bucket_cameras, env_for, plan_cells,
-                                               run_episode)
 
 
 def rank_cells(cells: Sequence[EvalCell], rank: int, world_size: int) -> list[EvalCell]:
@@ -52,7 +53,8 @@ class BucketedEval(Callback):
 
     Args:
         every_n_steps: evaluate when ``trainer.global_step`` is a positive multiple of this.
-        tasks: robosuite tasks (``scvc_lightning.sim.env.TASKS``).
+        tasks: robosuite tasks (``scvc_lightning.sim.env.TASKS``); with another benchmark, what its config's
+            ``tasks`` means (None: that benchmark's default).
         buckets: ``nominal`` and/or carve-spec bucket names.
         official_tasks: LIBERO-Plus ``task_classification.json``; None = the packaged copy of the benchmark's.
         carve: carve spec YAML; None = the packaged default.
@@ -65,6 +67,10 @@ class BucketedEval(Callback):
         chunk_size: K of the action chunk; None (default) uses the module's trained K, another value is refused.
         seed: base seed of the initial states (``scvc eval``'s ``seed``).
         weights: ``"ema"`` or ``"current"`` (module docstring).
+        benchmark: the benchmark of :data:`scvc_lightning.evaluation.driver.BENCHMARKS` (``robosuite``, or
+            ``liberoplus`` with its extra installed).
+        options: further keys of that benchmark's eval config (e.g. ``{suites: [libero_goal], base_tasks: [...]}``
+            for LIBERO-Plus); episodes run one at a time in this process.
     """
 
     def __init__(
@@ -82,26 +88,29 @@ class BucketedEval(Callback):
         chunk_size: int | None = None,
         seed: int = 0,
         weights: Literal["ema", "current"] = "ema",
+        benchmark: str = DEFAULT_BENCHMARK,
+        options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         if every_n_steps < 1:
             raise ValueError(f"BucketedEval: every_n_steps must be >= 1, got {every_n_steps}")
         if weights not in ("ema", "current"):
             raise ValueError(f"BucketedEval: weights must be 'ema' or 'current', got {weights!r}")
-        self.every_n_steps = every_n_steps
-        self.tasks = list(tasks) if tasks is not None else ["Lift"]
-        self.buckets = list(buckets) if buckets is not None else [NOMINAL_BUCKET]
-        limits = max_steps if isinstance(max_steps, dict) else {t: int(max_steps) for t in self.tasks}
-        missing = [t for t in self.tasks if t not in limits]
-        if missing or any(v < 1 for v in limits.values()):
-            raise ValueError(f"BucketedEval: max_steps needs a positive limit for every task; got {max_steps!r} for "
-                             f"tasks {self.tasks}")
-        self.max_steps = dict(limits)
-        self.num_execute_steps, self.num_sample_steps = num_execute_steps, num_sample_steps
-        self.chunk_size, self.weights = chunk_size, weights
+        self.every_n_steps, self.weights = every_n_steps, weights
+        settings = {"benchmark": benchmark, "tasks": list(tasks) if tasks is not None else (
+            ["Lift"] if benchmark == DEFAULT_BENCHMARK else None),
+            "buckets": list(buckets) if buckets is not None else [NOMINAL_BUCKET], "official_tasks": official_tasks,
+            "carve": carve, "tuples_per_bucket": tuples_per_bucket, "trials": trials, "seed": seed,
+            "num_execute_steps": num_execute_steps, "num_sample_steps": num_sample_steps, "chunk_size": chunk_size,
+            "weights": weights, "workers": 1, "batch_size": 1, **(options or {})}
+        if isinstance(max_steps, dict):
+            settings["max_steps"] = dict(max_steps)
+        else:  # one limit for every task (robosuite) or suite (LIBERO-Plus)
+            probe = load_eval_config({k: v for k, v in settings.items() if k != "max_steps"}, "BucketedEval")
+            settings["max_steps"] = {key: int(max_steps) for key in probe.step_limit_keys()}
+        self.config = load_eval_config(settings, "BucketedEval")
         # planned now, so that a bad bucket or a missing task file fails at construction, not hours into fit
-        cameras = bucket_cameras(self.buckets, tuples_per_bucket, official_tasks, carve)
-        self.cells = plan_cells(self.tasks, cameras, trials, seed)
+        self.cells = benchmark_of(self.config).plan_cells(self.config)
         self.last_eval_step = -1
         self.last_results: dict[str, float] = {}
 
@@ -130,15 +139,16 @@ class BucketedEval(Callback):
         """Run this rank's cells, gather every rank's results, return the success rates (every rank the same)."""
         mine: list[tuple[str, bool]] = []
         with self.evaluation_weights(trainer, pl_module) as module:
-            policy = SCVCPolicy(module, num_execute_steps=self.num_execute_steps,
-                                num_sample_steps=self.num_sample_steps, chunk_size=self.chunk_size,
+            policy = SCVCPolicy(module, num_execute_steps=self.config.num_execute_steps,
+                                num_sample_steps=self.config.num_sample_steps, chunk_size=self.config.chunk_size,
                                 weights=self.weights)
-            env_size = policy.image_size[0]
-            for cell in rank_cells(self.cells, trainer.global_rank, trainer.world_size):
-                env = env_for(cell.env_task, env_size)
-                result = run_episode(env, policy, camera=cell.camera, seed=cell.seed,
-                                     max_steps=self.max_steps[cell.env_task])
-                mine.append((cell.bucket, result.success))
+            evaluator = benchmark_of(self.config).evaluator(WorkerSettings(self.config, ckpt=""), policy=policy)
+            try:
+                for cell in rank_cells(self.cells, trainer.global_rank, trainer.world_size):
+                    record, _ = evaluator.run(cell)
+                    mine.append((cell.bucket, record.success))
+            finally:
+                evaluator.close()
         if trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
             gathered: list[list[tuple[str, bool]] | None] = [None] * trainer.world_size
             torch.distributed.all_gather_object(gathered, mine)

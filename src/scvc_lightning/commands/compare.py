@@ -6,10 +6,10 @@ import argparse
 import sys
 import warnings
 
-from scvc_lightning.evaluation.compare import (COMPARISON_JSON, DEFAULT_RESAMPLES, FOREST_PNG, RESULTS_FILENAME,
-                                               TABLE_CSV, TABLE_MD, CellMismatchError, compare_dirs)
-from scvc_lightning.evaluation.records import RecordError, TruncatedRecordWarning
-from scvc_lightning.report.tables import markdown_table
+from scvc_lightning.evaluation.compare import DEFAULT_RESAMPLES, CellMismatchError, compare_dirs
+from scvc_lightning.evaluation.records import RESULTS_FILENAME, RecordError, TruncatedRecordWarning
+from scvc_lightning.report.tables import (COMPARISON_JSON, FOREST_PNG, TABLE_CSV, TABLE_MD, markdown_table,
+                                          write_comparison)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,9 +41,9 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TruncatedRecordWarning)
             try:
-                rows, paths, num_seed_mismatches = compare_dirs(args.control, args.method, args.out,
-                                                                num_resamples=args.resamples, seed=args.seed,
-                                                                confidence=args.confidence)
+                rows, settings, num_seed_mismatches = compare_dirs(args.control, args.method,
+                                                                   num_resamples=args.resamples, seed=args.seed,
+                                                                   confidence=args.confidence)
             finally:  # a truncated last record is worth knowing even when the pairing then fails
                 for warning in caught:
                     print(f"scvc compare: warning: {warning.message}", file=sys.stderr)
@@ -57,5 +57,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:
         print(f"(pass --out DIR to write {TABLE_MD}, {TABLE_CSV}, {FOREST_PNG}, {COMPARISON_JSON})", file=sys.stderr)
         return 0
+    paths = write_comparison(rows, args.out, settings)
     print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0

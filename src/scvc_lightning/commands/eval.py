@@ -1,24 +1,29 @@
-"""``scvc eval``: parse, print, exit code over :mod:`scvc_lightning.evaluation.bucketed` (robosuite tasks) and
-:mod:`scvc_lightning.evaluation.liberoplus` (a config with ``benchmark: liberoplus``)."""
+"""``scvc eval``: parse, print, exit code over the one evaluation driver (:mod:`scvc_lightning.evaluation.driver`);
+the config's ``benchmark`` picks robosuite tasks (``configs/eval.yaml``) or LIBERO-Plus
+(``configs/eval_liberoplus.yaml``)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
-from pathlib import Path
 
-import yaml
-
-from scvc_lightning.evaluation import bucketed, liberoplus
-from scvc_lightning.evaluation.bucketed import EvalConfig, EvalConfigError, evaluate
-from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig
+from scvc_lightning.errors import SCVCError
+from scvc_lightning.evaluation import driver
+from scvc_lightning.evaluation.config import ALL_BUCKETS, ENV_STEPS, EvalConfig, EvalConfigError, read_eval_yaml
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS
-from scvc_lightning.evaluation.policy import CheckpointError
-from scvc_lightning.evaluation.rollout import ENV_STEPS, EvalPlanError
+from scvc_lightning.evaluation.summary import summary_markdown
+
+# command-line flag -> config key; a flag whose key the benchmark's config lacks is refused by name
+OVERRIDES = {"workers": "workers", "batch_size": "batch_size", "official_tasks": "official_tasks", "tasks": "tasks",
+             "buckets": "buckets", "trials": "trials", "tuples_per_bucket": "tuples_per_bucket",
+             "num_sample_steps": "num_sample_steps", "num_execute_steps": "num_execute_steps", "seed": "seed",
+             "weights": "weights", "fill": "fill", "videos": "videos", "env_step": "env_step",
+             "suites": "suites", "base_tasks": "base_tasks"}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scvc eval", description=bucketed.__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="scvc eval", description=driver.__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="configs/eval.yaml", help="eval YAML (default: %(default)s)")
     parser.add_argument("--ckpt", required=True, help="checkpoint written by `scvc fit`")
@@ -28,10 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                        "LIBERO-Plus: tasks per worker in lock-step)")
     parser.add_argument("--official-tasks", help="LIBERO-Plus task_classification.json (overrides the config)")
     parser.add_argument("--tasks", nargs="+", help="override tasks")
-    parser.add_argument("--buckets", nargs="+", help="override buckets")
+    parser.add_argument("--buckets", nargs="+", help=f"override buckets ({ALL_BUCKETS!r}: nominal and every bucket)")
     parser.add_argument("--trials", type=int, help="override trials per cell")
     parser.add_argument("--tuples-per-bucket", type=int, help="override tuples_per_bucket")
-    parser.add_argument("--max-steps", type=int, help="one step limit for every task (overrides max_steps)")
+    parser.add_argument("--max-steps", type=int, help="one step limit for every entry of max_steps")
     parser.add_argument("--num-sample-steps", type=int, help="override num_sample_steps")
     parser.add_argument("--num-execute-steps", type=int,
                         help="override num_execute_steps (actions of each sampled chunk run before replanning)")
@@ -60,85 +65,43 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
-    data = EvalConfig.from_yaml(args.config).to_dict()
-    simple = {"workers": args.workers, "batch_size": args.batch_size, "official_tasks": args.official_tasks,
-              "tasks": args.tasks,
-              "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
-              "num_sample_steps": args.num_sample_steps, "num_execute_steps": args.num_execute_steps,
-              "seed": args.seed, "weights": args.weights, "fill": args.fill, "videos": args.videos,
-              "env_step": args.env_step, "allow_mismatch": True if args.allow_mismatch else None}
-    data.update({k: v for k, v in simple.items() if v is not None})
+    """The YAML of ``--config`` with the command line's overrides, validated by its benchmark's config class."""
+    data = read_eval_yaml(args.config)
+    cls = driver.config_class(data)
+    keys = {f.name for f in dataclasses.fields(cls)}
+    given = {key: getattr(args, flag) for flag, key in OVERRIDES.items() if getattr(args, flag) is not None}
+    if args.allow_mismatch:
+        given["allow_mismatch"] = True
     if args.mask is not None:
-        data["mask"] = None if args.mask == "none" else args.mask
-    if args.max_steps is not None:
-        data["max_steps"] = {task: args.max_steps for task in data["tasks"]}
-    return EvalConfig.from_dict(data, "command line")
-
-
-def liberoplus_config_from_args(args: argparse.Namespace) -> LiberoEvalConfig:
-    """The YAML of ``--config`` with the command line's overrides (the robosuite evaluator's flags)."""
-    data = yaml.safe_load(Path(args.config).read_text()) or {}
-    simple = {"workers": args.workers, "official_tasks": args.official_tasks, "tasks": args.tasks,
-              "buckets": args.buckets, "trials": args.trials, "tuples_per_bucket": args.tuples_per_bucket,
-              "num_sample_steps": args.num_sample_steps, "num_execute_steps": args.num_execute_steps,
-              "seed": args.seed, "weights": args.weights,
-              "fill": args.fill, "videos": args.videos, "suites": args.suites, "env_step": args.env_step,
-              "batch_size": args.batch_size, "allow_mismatch": True if args.allow_mismatch else None,
-              "base_tasks": args.base_tasks}
-    data.update({k: v for k, v in simple.items() if v is not None})
-    if data.get("buckets") == [liberoplus.ALL_BUCKETS]:
-        data["buckets"] = liberoplus.ALL_BUCKETS
-    if args.mask is not None:
-        data["mask"] = None if args.mask == "none" else args.mask
-    if args.max_steps is not None:
-        data["max_steps"] = {suite: args.max_steps for suite in data.get("suites", LiberoEvalConfig().suites)}
-    return LiberoEvalConfig.from_dict(data, "command line")
-
-
-def _main_liberoplus(args: argparse.Namespace) -> int:
-    """``scvc eval`` for a ``benchmark: liberoplus`` config."""
-    from scvc_lightning.sim.backend import RenderBackendError
-    from scvc_lightning.sim.liberoplus import LiberoPlusMissingError, NotACameraTaskError, UnknownTaskError
-
-    try:
-        config = liberoplus_config_from_args(args)
-        if args.merge:
-            if args.num_shards is None:
-                raise EvalConfigError("--merge needs --num-shards N, the size of the job array that ran the parts")
-            liberoplus.merge(config, args.ckpt, args.out, args.num_shards)
-        else:
-            if args.shard_index is not None and args.num_shards is None:
-                raise EvalConfigError("--shard-index needs --num-shards")
-            liberoplus.evaluate(config, args.ckpt, args.out, shard_index=args.shard_index,
-                                num_shards=args.num_shards, show_progress=not args.no_progress)
-    except (EvalConfigError, EvalPlanError, CheckpointError, RenderBackendError, FileNotFoundError,
-            LiberoPlusMissingError, UnknownTaskError, NotACameraTaskError) as exc:
-        print(f"scvc eval: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        given["mask"] = None if args.mask == "none" else args.mask
+    for key in given:
+        if key not in keys:
+            flag = "--" + key.replace("_", "-")
+            raise EvalConfigError(f"{flag} is not a setting of benchmark {cls.BENCHMARK!r} ({args.config}); its keys "
+                                  f"are {sorted(keys)}")
+    if given.get("buckets") == [ALL_BUCKETS]:
+        given["buckets"] = ALL_BUCKETS
+    merged = {**data, **given}
+    if args.max_steps is not None:  # one limit for each of the tasks (robosuite) or suites (LIBERO-Plus) evaluated
+        by = cls.STEP_LIMIT_KEY
+        entries = merged[by] if by in merged else cls.__dataclass_fields__[by].default_factory()
+        merged["max_steps"] = {entry: args.max_steps for entry in entries or []}
+    return cls.from_dict(merged, "command line")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if liberoplus.is_liberoplus_config(args.config):
-        return _main_liberoplus(args)
-    if args.suites or args.base_tasks:
-        print("scvc eval: --suites and --base-tasks are for LIBERO-Plus configs (benchmark: liberoplus, e.g. "
-              "configs/eval_liberoplus.yaml)", file=sys.stderr)
-        return 2
-    from scvc_lightning.sim.backend import RenderBackendError
-
     try:
+        config = config_from_args(args)
         if args.merge:
             if args.num_shards is None:
                 raise EvalConfigError("--merge needs --num-shards N, the size of the job array that ran the parts")
-            bucketed.merge(config_from_args(args), args.ckpt, args.out, args.num_shards)
-            return 0
-        if args.shard_index is not None and args.num_shards is None:
-            raise EvalConfigError("--shard-index needs --num-shards")
-        evaluate(config_from_args(args), args.ckpt, args.out, show_progress=not args.no_progress,
-                 shard_index=args.shard_index, num_shards=args.num_shards)
-    except (EvalConfigError, EvalPlanError, CheckpointError, RenderBackendError, FileNotFoundError) as exc:
+            data = driver.merge(config, args.ckpt, args.out, args.num_shards)
+        else:
+            data = driver.evaluate(config, args.ckpt, args.out, show_progress=not args.no_progress,
+                                   shard_index=args.shard_index, num_shards=args.num_shards)
+    except (SCVCError, FileNotFoundError) as exc:
         print(f"scvc eval: {exc}", file=sys.stderr)
         return 2
+    print(summary_markdown(data))
     return 0

@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from scvc_lightning.evaluation.bucketed import EvalConfigError
+    from scvc_lightning.evaluation.config import EvalConfigError
 
     try:
         config = load_experiment(args.config)

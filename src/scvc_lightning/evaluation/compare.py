@@ -11,36 +11,31 @@ Delta = method - control in percentage points with the percentile interval of th
 in-distribution preservation row. Each bucket's bootstrap stream is derived from ``--seed`` and the bucket name,
 so a bucket's interval does not change when other buckets are added or removed.
 
-Outputs under ``--out``: ``table.md``, ``table.csv``, ``forest.png`` and ``comparison.json`` (every number and
-the settings). The markdown table is always printed.
+The rows are data; :func:`scvc_lightning.report.tables.write_comparison` writes them under ``--out`` as
+``table.md``, ``table.csv``, ``forest.png`` and ``comparison.json`` (every number and the settings), and the command
+always prints the markdown table.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import zlib
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from scvc_lightning.evaluation.records import (
     NUM_EXAMPLES,
+    RESULTS_FILENAME,
     EpisodeRecord,
     read_records,
 )
-from scvc_lightning.report.tables import bucket_sort_key, csv_table, markdown_table
-from scvc_lightning.runs import write_atomic
+from scvc_lightning.protocol.bucket_order import bucket_sort_key
 from scvc_lightning.stats import BootstrapResult, paired_task_bootstrap
 
-RESULTS_FILENAME = "episodes.jsonl"
-TABLE_MD = "table.md"
-TABLE_CSV = "table.csv"
-FOREST_PNG = "forest.png"
-COMPARISON_JSON = "comparison.json"
 DEFAULT_RESAMPLES = 10_000  # as in the paper's Table II
 
 
@@ -169,35 +164,19 @@ def compare_runs(
     return rows
 
 
-def write_outputs(rows: Sequence[BucketComparison], out: str | os.PathLike, settings: dict) -> dict[str, Path]:
-    """Write table.md, table.csv, forest.png and comparison.json under ``out``; returns their paths."""
-    from scvc_lightning.report.forest import write_forest_plot
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {name: out / name for name in (TABLE_MD, TABLE_CSV, FOREST_PNG, COMPARISON_JSON)}
-    write_atomic(paths[TABLE_MD], markdown_table(rows, seed=settings.get("seed")))
-    write_atomic(paths[TABLE_CSV], csv_table(rows))
-    write_forest_plot(rows, paths[FOREST_PNG])
-    payload = {"settings": settings, "rows": [asdict(row) for row in rows]}
-    write_atomic(paths[COMPARISON_JSON], json.dumps(payload, indent=2) + "\n")
-    return paths
-
-
-def compare_dirs(control_dir: str | os.PathLike, method_dir: str | os.PathLike, out: str | os.PathLike | None, *,
+def compare_dirs(control_dir: str | os.PathLike, method_dir: str | os.PathLike, *,
                  num_resamples: int = DEFAULT_RESAMPLES, seed: int = 0, confidence: float = 0.95,
-                 ) -> tuple[list[BucketComparison], dict[str, Path], int]:
-    """The paired comparison of two ``scvc eval`` run directories, written under ``out`` when given.
+                 ) -> tuple[list[BucketComparison], dict, int]:
+    """The paired comparison of two ``scvc eval`` run directories.
 
-    Returns the rows, the written paths ({} without ``out``) and the number of cells whose episode seeds differ
-    between the runs (the comparison stays paired by task; their initial states may differ). Raises what
-    :func:`load_run` and :func:`compare_runs` raise on records that cannot be paired."""
+    Returns the rows, the settings a written comparison records (``report.tables.write_comparison`` writes the
+    files) and the number of cells whose episode seeds differ between the runs (the comparison stays paired by
+    task; their initial states may differ). Raises what :func:`load_run` and :func:`compare_runs` raise on records
+    that cannot be paired."""
     control, method = load_run(control_dir), load_run(method_dir)
     rows = compare_runs(control, method, num_resamples=num_resamples, seed=seed, confidence=confidence)
     num_seed_mismatches = count_seed_mismatches(control, method)
-    if out is None:
-        return rows, {}, num_seed_mismatches
     settings = {"control": str(results_path(control_dir)), "method": str(results_path(method_dir)),
                 "num_resamples": num_resamples, "seed": seed, "confidence": confidence,
                 "num_episodes": len(control), "num_seed_mismatches": num_seed_mismatches}
-    return rows, write_outputs(rows, out, settings), num_seed_mismatches
+    return rows, settings, num_seed_mismatches

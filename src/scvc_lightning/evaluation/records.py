@@ -33,6 +33,7 @@ import numpy as np
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.stats import wilson_interval
 
+RESULTS_FILENAME = "episodes.jsonl"  # the records file of an evaluation run directory
 RECORD_FIELDS = ("task_id", "env_task", "camera", "bucket", "trial", "seed", "success", "steps", "extras")
 NUM_CAMERA_PARAMS = 5
 ANGLE_INDICES = (0, 1, 3, 4)  # azimuth, elevation, endpoint yaw, endpoint pitch: written modulo 360 in task names

@@ -1,20 +1,23 @@
-"""Closed-loop rollouts under official camera conditions: the cells of an evaluation, one episode, one worker.
+"""The episode contract of closed-loop evaluation (paper Sec. V-C): one episode, lock-step batches, records.
 
-An evaluation *cell* is (simulator task, camera, trial); paper Sec. V-C. The cameras come from the official
-LIBERO-Plus parameter tuples of each requested bucket (``protocol.buckets.official_camera_tuples``), plus the
-nominal camera as bucket ``"nominal"`` (in-distribution competence). Trial ``k`` of task ``t`` starts from the
-seeded initial state ``episode_seed(base_seed, t, k)``: the seed does not depend on the camera or on the
-checkpoint, so every camera and both arms of a comparison see the same initial states (paired, and the pairing
-is checked by ``scvc compare``). With ``init_states="per_cell"`` the seed also depends on the camera,
-``episode_seed(base_seed, t, k, camera)``: each cell draws its own initial states, still the same in both arms
-and for every checkpoint, so the cells of a bucket are independent samples of the state distribution.
+This module knows no benchmark: a benchmark (:mod:`scvc_lightning.evaluation.robosuite`,
+:mod:`scvc_lightning.evaluation.liberoplus`) plans its cells and builds its envs, and runs each episode through
+:func:`run_episode` or, several at once, :func:`run_episodes`.
 
-Episode contract (:func:`run_episode`): reset the env with the seed, place ``agentview`` at the cell's camera,
-reset the policy and the mask with the seed; then per control step: when the policy's queue is empty, run
-``sim.forward()``, render the scene (and the wrist when the layout uses it), mask one stream if asked and plan a
-chunk; step the env with the next queued action. The episode ends at the first step after which the task's
-success predicate holds (success) or after ``max_steps`` steps (failure); ``steps`` counts env steps taken.
-Everything random is seeded from the episode seed, so an episode is a function of (checkpoint, cell).
+Seeds. Trial ``k`` of task ``t`` is seeded by ``episode_seed(base_seed, t, k)``: the seed does not depend on the
+camera or on the checkpoint, so every camera and both arms of a comparison see the same initial states (paired,
+and the pairing is checked by ``scvc compare``). With ``init_states="per_cell"`` the seed also depends on the
+camera, ``episode_seed(base_seed, t, k, camera)``: each cell draws its own initial states, still the same in both
+arms and for every checkpoint, so the cells of a bucket are independent samples of the state distribution.
+
+Episode contract (:func:`run_episode`): start the episode (by default: reset the env with the seed and place
+``agentview`` at the cell's camera; a benchmark may start it its own way, e.g. LIBERO's initial state and wait,
+and an episode already solved at its start takes no step), reset the policy and the mask with the seed; then per
+control step: when the policy's queue is empty, run ``sim.forward()``, render the scene (and the wrist when the
+layout uses it), mask one stream if asked and plan a chunk; step the env with the next queued action. The episode
+ends at the first step after which the task's success predicate holds (success) or after ``max_steps`` steps
+(failure); ``steps`` counts env steps taken. Everything random is seeded from the episode seed, so an episode is a
+function of (checkpoint, cell).
 
 Lock-step batches (:func:`run_episodes`, what a worker runs with ``batch_size > 1``): the episodes of a batch each
 follow the contract above in their own env, and at every control step the ones that need a plan are planned in
@@ -31,26 +34,16 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import torch
 
-from scvc_lightning.seeding import derive_seed
-from scvc_lightning.cameras import NOMINAL, NOMINAL_BUCKET, CameraParams
+from scvc_lightning.cameras import CameraParams
+from scvc_lightning.evaluation.config import ENV_STEPS, EvalPlanError, WorkerSettings
 from scvc_lightning.evaluation.masking import MaskSpec, ObservationMask
 from scvc_lightning.evaluation.policy import Observation, PolicyLane, SCVCPolicy
 from scvc_lightning.evaluation.records import EpisodeRecord, make_task_id
+from scvc_lightning.seeding import derive_seed
 
 _EVAL_STREAM = "scvc-eval-initial-state"  # keeps evaluation seeds apart from training-episode seeds
 VIDEO_SCALE = 4  # nearest-neighbour upscaling of the small renders in videos
-# How episodes step their envs: "lean" is SimEnv.lean_step (robosuite's OSC_POSE step without its per-substep
-# bookkeeping, the same MuJoCo state bit for bit, sim/lean_step.py); "robosuite" is robosuite's own env.step.
-ENV_STEPS = ("lean", "robosuite")
-
-
-class EvalPlanError(ValueError):
-    """An evaluation that cannot be planned as asked; the message names the setting and the fix."""
-
-
-INIT_STATES = ("shared", "per_cell")  # initial states shared by every camera of a task, or drawn per cell
 
 
 def episode_seed(base_seed: int, env_task: str, trial: int, camera: CameraParams | None = None) -> int:
@@ -61,25 +54,6 @@ def episode_seed(base_seed: int, env_task: str, trial: int, camera: CameraParams
     if camera is None:
         return derive_seed(base_seed, env_task, trial, _EVAL_STREAM)
     return derive_seed(base_seed, env_task, trial, _EVAL_STREAM, "camera", make_task_id(env_task, camera))
-
-
-@dataclass(frozen=True)
-class EvalCell:
-    """One episode to run: a (task, camera) cell and a trial."""
-
-    env_task: str
-    camera: CameraParams
-    bucket: str
-    trial: int
-    seed: int
-
-    @property
-    def task_id(self) -> str:
-        return make_task_id(self.env_task, self.camera)
-
-    @property
-    def key(self) -> tuple[str, int]:
-        return (self.task_id, self.trial)
 
 
 def select_tuples(cameras: Sequence[CameraParams], num: int | None) -> list[CameraParams]:
@@ -95,72 +69,7 @@ def select_tuples(cameras: Sequence[CameraParams], num: int | None) -> list[Came
     return [cameras[int((i + 0.5) * n / num)] for i in range(num)]
 
 
-def bucket_cameras(buckets: Sequence[str], tuples_per_bucket: int | None, official_tasks: str | Path | None,
-                   carve: str | Path | None = None) -> dict[str, list[CameraParams]]:
-    """The cameras of every requested bucket: official tuples (selected) or the nominal camera."""
-    if not buckets:
-        raise EvalPlanError("buckets is empty; list at least one, e.g. [nominal, c2_azimuth/extrap]")
-    if len(set(buckets)) != len(buckets):
-        raise EvalPlanError(f"buckets lists a bucket twice: {list(buckets)}")
-    out: dict[str, list[CameraParams]] = {}
-    official = [b for b in buckets if b != NOMINAL_BUCKET]
-    if official:
-        from scvc_lightning.protocol import CarveSpec, load_official_tasks, official_camera_tuples
-
-        from scvc_lightning.protocol.tasks import packaged_classification
-
-        # null: the packaged copy of the benchmark's task_classification.json (protocol/data/README.md)
-        path = Path(official_tasks) if official_tasks is not None else packaged_classification()
-        if not path.is_file():
-            raise EvalPlanError(f"official_tasks {str(path)!r} does not exist; point it at LIBERO-Plus's "
-                                "libero/libero/benchmark/task_classification.json (or a text file of task names)")
-        spec = CarveSpec.from_yaml(carve) if carve is not None else CarveSpec.default()
-        parsed = load_official_tasks(path)
-        if parsed.unparsed:
-            names = ", ".join(u.name for u in parsed.unparsed[:5])
-            raise EvalPlanError(f"{path}: {len(parsed.unparsed)} camera task name(s) do not parse (e.g. {names}); "
-                                "fix the file or remove those entries")
-        tuples = official_camera_tuples(parsed.tasks, spec, allow_unknown=True)
-        unknown = [b for b in official if b not in tuples]
-        if unknown:
-            raise EvalPlanError(f"unknown bucket(s) {unknown}; the carve spec defines {sorted(tuples)} "
-                                f"(plus {NOMINAL_BUCKET!r})")
-        for b in official:
-            if not tuples[b]:
-                raise EvalPlanError(f"bucket {b!r} has no official tasks in {path}; drop it from buckets")
-    for b in buckets:
-        out[b] = [NOMINAL] if b == NOMINAL_BUCKET else select_tuples(tuples[b], tuples_per_bucket)
-    return out
-
-
-def plan_cells(tasks: Sequence[str], cameras: dict[str, list[CameraParams]], num_trials: int,
-               base_seed: int, init_states: str = "shared") -> list[EvalCell]:
-    """Every cell, in a fixed order: task, then bucket (as listed), camera (sorted), trial.
-
-    ``init_states``: ``"shared"`` (every camera of a task starts trial k from the same state) or ``"per_cell"``
-    (each (task, camera) cell its own initial states; module docstring)."""
-    from scvc_lightning.sim.env import TASKS
-
-    if num_trials < 1:
-        raise EvalPlanError(f"trials must be >= 1, got {num_trials}")
-    if init_states not in INIT_STATES:
-        raise EvalPlanError(f"init_states must be one of {INIT_STATES}, got {init_states!r}")
-    unknown = [t for t in tasks if t not in TASKS]
-    if unknown or not tasks:
-        raise EvalPlanError(f"tasks must be a non-empty list of {sorted(TASKS)}, got {list(tasks)}")
-    per_cell = init_states == "per_cell"
-    cells = [EvalCell(task, camera, bucket, trial, episode_seed(base_seed, task, trial, camera if per_cell else None))
-             for task in tasks for bucket, cams in cameras.items() for camera in cams
-             for trial in range(num_trials)]
-    seen: dict[tuple[str, int], str] = {}
-    for cell in cells:  # one camera in two requested buckets would run, and be recorded, twice
-        if cell.key in seen and seen[cell.key] != cell.bucket:
-            raise EvalPlanError(f"camera {cell.task_id} falls in buckets {seen[cell.key]!r} and {cell.bucket!r}")
-        seen[cell.key] = cell.bucket
-    return cells
-
-
-def video_cells(cells: Sequence[EvalCell], num_videos: int) -> set[tuple[str, int]]:
+def video_cells(cells: Sequence[Any], num_videos: int) -> set[tuple[str, int]]:
     """The cells that get a video: the first ``num_videos`` taken trial-major (trial 0 of every camera first)."""
     order = sorted(range(len(cells)), key=lambda i: (cells[i].trial, i))
     return {cells[i].key for i in order[: max(0, num_videos)]}
@@ -195,7 +104,7 @@ class EpisodeResult:
     actions: list[np.ndarray] = field(default_factory=list)  # float64 (A,) per step: the actions taken
 
 
-def _video_frame(seen: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
+def video_frame(seen: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
     """The view the policy saw beside the future scene it predicted at its last plan (black before any)."""
     right = np.zeros_like(seen) if predicted is None else predicted
     frame = np.concatenate([seen, right], axis=1)  # (H, 2W, 3)
@@ -210,37 +119,41 @@ def env_stepper(env: Any, env_step: str) -> Callable[[np.ndarray], tuple[float, 
 
 
 def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int, max_steps: int,
-                mask: ObservationMask | None = None, record_video: bool = False,
-                env_step: str = "lean") -> EpisodeResult:
-    """One closed-loop episode under ``camera`` (contract in the module docstring)."""
+                mask: ObservationMask | None = None, record_video: bool = False, env_step: str = "lean",
+                start: Callable[[], bool] | None = None) -> EpisodeResult:
+    """One closed-loop episode under ``camera`` (contract in the module docstring). ``start``: None resets the env
+    with the seed and places agentview at ``camera``; a callable starts the episode its own way and returns
+    whether the task is already solved (then the episode takes no step)."""
     from scvc_lightning.sim.env import set_agentview
 
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     step = env_stepper(env, env_step)
-    env.reset(seed)
-    set_agentview(env, camera)
+    if start is None:
+        env.reset(seed)
+        set_agentview(env, camera)
+        success = False
+    else:
+        success = bool(start())
     policy.reset(seed)
     mask = mask or ObservationMask(MaskSpec())
     mask.reset(seed)
     frames: list[np.ndarray] = []
     actions: list[np.ndarray] = []
-    plans_before = policy.num_plans
-    success, steps = False, 0
-    while steps < max_steps:
+    plans_before, steps = policy.num_plans, 0
+    while steps < max_steps and not success:
         if policy.needs_observation or record_video:
             seen = mask(observe(env, policy.needs_wrist))
             if policy.needs_observation:
                 policy.plan(seen)
             if record_video:
-                frames.append(_video_frame(seen.scene, policy.last_plan.future_scene))
+                frames.append(video_frame(seen.scene, policy.last_plan.future_scene))
         actions.append(policy.next_action())
         _, success = step(actions[-1])
         steps += 1
-        if success:
-            break
     if record_video:
-        frames.append(_video_frame(mask(observe(env, policy.needs_wrist)).scene, policy.last_plan.future_scene))
+        predicted = policy.last_plan.future_scene if policy.last_plan is not None else None
+        frames.append(video_frame(mask(observe(env, policy.needs_wrist)).scene, predicted))
     return EpisodeResult(success=success, steps=steps, num_plans=policy.num_plans - plans_before, frames=frames,
                          actions=actions)
 
@@ -301,7 +214,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
         if r.spec.record_video:
             last = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer)).scene
             predicted = r.lane.last_plan.future_scene if r.lane.last_plan is not None else None
-            r.frames.append(_video_frame(last, predicted))
+            r.frames.append(video_frame(last, predicted))
         results[r.index] = EpisodeResult(success=r.success, steps=r.steps, num_plans=r.lane.num_plans,
                                          frames=r.frames, actions=r.actions)
         if on_done is not None:
@@ -337,7 +250,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
         still_running = []
         for r in running:
             if r.spec.record_video:
-                r.frames.append(_video_frame(seen[r.index].scene, r.lane.last_plan.future_scene))
+                r.frames.append(video_frame(seen[r.index].scene, r.lane.last_plan.future_scene))
             r.actions.append(r.lane.next_action())
             _, r.success = r.step(r.actions[-1])
             r.steps += 1
@@ -383,103 +296,12 @@ def write_video(stem: Path, frames: Sequence[np.ndarray], fps: int = 20) -> list
     return [gif, png]
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# A worker: one policy, one env per task
-
-
-@dataclass(frozen=True)
-class WorkerSettings:
-    """Everything a (spawned) worker needs to rebuild its policy and envs; plain data, picklable."""
-
-    ckpt: str
-    weights: str = "ema"
-    max_steps: dict[str, int] = field(default_factory=dict)
-    num_execute_steps: int | None = None
-    num_sample_steps: int | None = None
-    chunk_size: int | None = None  # None: the checkpoint's K
-    mask: MaskSpec = MaskSpec()
-    msaa: bool = False
-    reflections: bool = False
-    video_dir: str | None = None
-    num_threads: int = 1
-    env_step: str = "lean"
-
-
-_ENVS: dict[tuple, Any] = {}  # envs per (task, render settings, lane) and process: construction costs seconds
-
-
-def env_for(task: str, image_size: int, msaa: bool = False, reflections: bool = False, lane: int | None = None) -> Any:
-    """A cached env of ``task`` in this process: the rendering env (``lane=None``), or the env of lane ``lane`` of
-    lock-step batches, built without a render context (the rendering env draws it: :func:`observe`)."""
-    from scvc_lightning.sim.env import make_env
-
-    key = (task, image_size, msaa, reflections, lane)
-    if key not in _ENVS:
-        _ENVS[key] = make_env(task, image_size=image_size, render=lane is None, msaa=msaa, reflections=reflections)
-    return _ENVS[key]
-
-
-class Evaluator:
-    """Runs cells with one policy; builds (and caches) one env per task at the policy's image size."""
-
-    def __init__(self, settings: WorkerSettings, policy: SCVCPolicy | None = None) -> None:
-        self.settings = settings
-        self.policy = policy if policy is not None else SCVCPolicy.from_checkpoint(
-            settings.ckpt, weights=settings.weights, num_execute_steps=settings.num_execute_steps,
-            num_sample_steps=settings.num_sample_steps, chunk_size=settings.chunk_size)
-        if settings.mask.target == "wrist" and not self.policy.needs_wrist:
-            raise EvalPlanError("mask='wrist' but this checkpoint's layout never sees the wrist camera "
-                                f"(block spec frames: {[f.name for f in self.policy.module.block_spec.frames]}); "
-                                "the wrist audit needs a wrist-enabled (cosmos_wrist) checkpoint")
-        height, width = self.policy.image_size
-        if height != width:
-            raise EvalPlanError(f"the checkpoint's images are {height}x{width}; the simulator renders square images")
-        self.mask = ObservationMask(settings.mask)
-
-    def _max_steps(self, cell: EvalCell) -> int:
-        if cell.env_task not in self.settings.max_steps:
-            raise EvalPlanError(f"no step limit for task {cell.env_task!r}: add it to max_steps")
-        return self.settings.max_steps[cell.env_task]
-
-    def run(self, cell: EvalCell, record_video: bool = False) -> tuple[EpisodeRecord, list[str]]:
-        """Run one cell; returns its record and the paths of any video written."""
-        max_steps = self._max_steps(cell)
-        env = env_for(cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
-        result = run_episode(env, self.policy, camera=cell.camera, seed=cell.seed, max_steps=max_steps,
-                             mask=self.mask, record_video=record_video, env_step=self.settings.env_step)
-        return self._finish(cell, result, record_video)
-
-    def run_batch(self, cells: Sequence[EvalCell], record_video: Sequence[bool],
-                  on_done: Callable[[EpisodeRecord, list[str]], None] | None = None
-                  ) -> list[tuple[EpisodeRecord, list[str]]]:
-        """Run ``cells`` in lock-step (:func:`run_episodes`), one env per cell: lane ``i`` of a task keeps its env
-        across batches, and the task's rendering env draws them all. ``on_done(record, videos)`` is called as each
-        episode finishes; returns them in order."""
-        if len(record_video) != len(cells):
-            raise ValueError(f"run_batch: {len(cells)} cells but {len(record_video)} record_video flags")
-        lanes: dict[str, int] = {}
-        specs = []
-        for cell, video in zip(cells, record_video):
-            lane = lanes[cell.env_task] = lanes.get(cell.env_task, -1) + 1
-            look = (cell.env_task, self.policy.image_size[0], self.settings.msaa, self.settings.reflections)
-            specs.append(EpisodeSpec(env=env_for(*look, lane=lane), camera=cell.camera, seed=cell.seed,
-                                     max_steps=self._max_steps(cell), mask=ObservationMask(self.settings.mask),
-                                     record_video=video, renderer=env_for(*look), env_step=self.settings.env_step))
-        return run_to_records(self.policy, specs, lambda i, result: self._finish(cells[i], result, record_video[i]),
-                              on_done)
-
-    def _finish(self, cell: EvalCell, result: EpisodeResult, record_video: bool) -> tuple[EpisodeRecord, list[str]]:
-        """The episode's record, and its video written when asked."""
-        return finish_episode(cell, cell.env_task, result, self.settings.video_dir if record_video else None,
-                              {**self.settings.mask.extras(), "weights": self.policy.weights})
-
-
 def finish_episode(cell: Any, env_task: str, result: EpisodeResult, video_dir: str | Path | None,
                    extras: dict[str, Any]) -> tuple[EpisodeRecord, list[str]]:
     """An episode's record (``extras`` plus its number of plans) and, with a ``video_dir``, its GIF and strip.
 
-    ``cell`` is any evaluation cell with ``task_id``, ``camera``, ``bucket``, ``trial`` and ``seed`` (this module's
-    :class:`EvalCell`, the LIBERO-Plus cell); ``env_task`` is the simulator task it ran."""
+    ``cell`` is any evaluation cell (:class:`~scvc_lightning.evaluation.benchmark.Cell`); ``env_task`` is the
+    simulator task it ran."""
     videos: list[str] = []
     if video_dir is not None:
         stem = Path(video_dir) / f"{cell.task_id}_trial{cell.trial:03d}"
@@ -490,39 +312,21 @@ def finish_episode(cell: Any, env_task: str, result: EpisodeResult, video_dir: s
     return record, videos
 
 
-_WORKER: Evaluator | None = None
+def load_policy(settings: WorkerSettings) -> SCVCPolicy:
+    """The policy a worker evaluates: the checkpoint's weights with the config's sampling settings."""
+    config = settings.config
+    return SCVCPolicy.from_checkpoint(settings.ckpt, weights=config.weights,
+                                      num_execute_steps=config.num_execute_steps,
+                                      num_sample_steps=config.num_sample_steps, chunk_size=config.chunk_size)
 
 
-def init_worker(settings: WorkerSettings) -> None:
-    """Pool initializer: one policy per worker process, torch limited to ``num_threads`` threads."""
-    global _WORKER
-    torch.set_num_threads(settings.num_threads)
-    _WORKER = Evaluator(settings)
-
-
-def run_in_worker(task: tuple[EvalCell, bool]) -> tuple[dict, list[str]]:
-    cell, record_video = task
-    if _WORKER is None:
-        raise RuntimeError("run_in_worker called in a process without init_worker")
-    record, videos = _WORKER.run(cell, record_video)
-    return record.to_dict(), videos
-
-
-def run_batch_in_worker(task: tuple[list[EvalCell], list[bool]]) -> list[tuple[dict, list[str]]]:
-    cells, record_video = task
-    if _WORKER is None:
-        raise RuntimeError("run_batch_in_worker called in a process without init_worker")
-    return [(record.to_dict(), videos) for record, videos in _WORKER.run_batch(cells, record_video)]
-
-
-def batch_cells(cells: Sequence[EvalCell], batch_size: int) -> list[list[EvalCell]]:
-    """Consecutive cells in groups of at most ``batch_size`` that share a task (their envs are one task's lanes)."""
-    if batch_size < 1:
-        raise EvalPlanError(f"batch_size must be >= 1, got {batch_size}")
-    batches: list[list[EvalCell]] = []
-    for cell in cells:
-        if batches and len(batches[-1]) < batch_size and batches[-1][-1].env_task == cell.env_task:
-            batches[-1].append(cell)
-        else:
-            batches.append([cell])
-    return batches
+def check_policy(policy: SCVCPolicy, mask: MaskSpec) -> None:
+    """Refuse a policy the simulators cannot evaluate as asked: a wrist audit of a scene-only layout, or
+    non-square images."""
+    if mask.target == "wrist" and not policy.needs_wrist:
+        raise EvalPlanError("mask='wrist' but this checkpoint's layout never sees the wrist camera "
+                            f"(block spec frames: {[f.name for f in policy.module.block_spec.frames]}); "
+                            "the wrist audit needs a wrist-enabled (cosmos_wrist) checkpoint")
+    height, width = policy.image_size
+    if height != width:
+        raise EvalPlanError(f"the checkpoint's images are {height}x{width}; the simulator renders square images")

@@ -7,7 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from scvc_lightning.report.tables import NOMINAL_BUCKET, NOMINAL_LABEL, bucket_labels
+from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.protocol.bucket_order import NOMINAL_LABEL, bucket_labels
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

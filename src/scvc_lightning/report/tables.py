@@ -1,64 +1,34 @@
-"""Table II of the paper: per-bucket success of both arms and the paired task-bootstrap Delta, as markdown and CSV.
+"""Table II of the paper: per-bucket success of both arms and the paired task-bootstrap Delta, as markdown and CSV,
+and the files of a comparison (``table.md``, ``table.csv``, ``forest.png``, ``comparison.json``).
 
-Bucket names are the protocol's ``<axis>/<region>`` strings (e.g. ``c2_azimuth/interp``); this module owns only
-how they are labelled and ordered for display. Rows follow the paper: C2 azimuth, C1 dolly, C2 elevation,
-C3 endpoint, then the compound buckets and anything else, with the nominal-camera "in-distribution preservation"
-row last.
+Rows are labelled and ordered by :mod:`scvc_lightning.protocol.bucket_order`.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
+import os
 from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.protocol.bucket_order import (AXIS_LABELS, NOMINAL_LABEL, REGION_LABELS, bucket_labels,
+                                                  bucket_sort_key)
+from scvc_lightning.runs import write_atomic
 
 if TYPE_CHECKING:
     from scvc_lightning.evaluation.compare import BucketComparison
 
-NOMINAL_LABEL = "in-distribution preservation"
-
-# Display labels and paper order; buckets the protocol adds later still show up, after these, under their names.
-AXIS_LABELS = {
-    "c2_azimuth": "C2 azimuth",
-    "c1_dolly": "C1 dolly",
-    "c2_elevation": "C2 elevation",
-    "c3_endpoint": "C3 endpoint",
-    "compound": "compound",
-}
-REGION_LABELS = {
-    "in_dist": "in-dist",
-    "interp": "interp",
-    "extrap": "extrap",
-    "pm2": "±2",
-    "elev_az_hole": "elev + az hole",
-    "elev_az_beyond": "elev + az beyond",
-}
-
+TABLE_MD = "table.md"
+TABLE_CSV = "table.csv"
+FOREST_PNG = "forest.png"
+COMPARISON_JSON = "comparison.json"
 TABLE_COLUMNS = ("Axis", "Bucket", "N", "Control", "Method", "Delta (95% CI)")
 CSV_COLUMNS = ("Axis", "Bucket", "N", "Control", "Method", "Delta", "CI low", "CI high", "bucket_id", "episodes")
-
-
-def bucket_labels(bucket: str) -> tuple[str, str]:
-    """(Axis, Bucket) display labels of a protocol bucket name."""
-    if bucket == NOMINAL_BUCKET:
-        return NOMINAL_LABEL, NOMINAL_BUCKET
-    axis, _, region = bucket.partition("/")
-    return AXIS_LABELS.get(axis, axis), REGION_LABELS.get(region, region)
-
-
-def bucket_sort_key(bucket: str) -> tuple:
-    """Paper order: known axes first in Table II order, regions in-dist < interp < extrap < others; nominal last."""
-    if bucket == NOMINAL_BUCKET:
-        return (2, 0, "", 0, "")
-    axis, _, region = bucket.partition("/")
-    axes = list(AXIS_LABELS)
-    regions = list(REGION_LABELS)
-    axis_rank = axes.index(axis) if axis in axes else len(axes)
-    region_rank = regions.index(region) if region in regions else len(regions)
-    return (0 if axis in axes else 1, axis_rank, axis, region_rank, region)
 
 
 def _pct(value: float) -> str:
@@ -118,16 +88,36 @@ def csv_table(rows: Sequence[BucketComparison]) -> str:
     return buffer.getvalue()
 
 
+def write_comparison(rows: Sequence[BucketComparison], out: str | os.PathLike, settings: dict) -> dict[str, Path]:
+    """Write table.md, table.csv, forest.png and comparison.json under ``out``; returns their paths."""
+    from scvc_lightning.report.forest import write_forest_plot
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {name: out / name for name in (TABLE_MD, TABLE_CSV, FOREST_PNG, COMPARISON_JSON)}
+    write_atomic(paths[TABLE_MD], markdown_table(rows, seed=settings.get("seed")))
+    write_atomic(paths[TABLE_CSV], csv_table(rows))
+    write_forest_plot(rows, paths[FOREST_PNG])
+    payload = {"settings": settings, "rows": [asdict(row) for row in rows]}
+    write_atomic(paths[COMPARISON_JSON], json.dumps(payload, indent=2) + "\n")
+    return paths
+
+
 __all__ = [
     "AXIS_LABELS",
+    "COMPARISON_JSON",
     "CSV_COLUMNS",
+    "FOREST_PNG",
     "NOMINAL_BUCKET",
     "NOMINAL_LABEL",
     "REGION_LABELS",
     "TABLE_COLUMNS",
+    "TABLE_CSV",
+    "TABLE_MD",
     "bucket_labels",
     "bucket_sort_key",
     "csv_table",
     "format_delta",
     "markdown_table",
+    "write_comparison",
 ]

@@ -117,8 +117,9 @@ def test_pairs_fit_eval_merge_compare(demo_file, tmp_path):
 
 
 def test_merge_refuses_missing_parts_and_bad_names(tmp_path, liberoplus_paths):
-    from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, merge, plan_cells
-    from scvc_lightning.evaluation.bucketed import EvalConfigError
+    from scvc_lightning.evaluation.config import EvalConfigError
+    from scvc_lightning.evaluation.driver import merge
+    from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig, plan_cells
     from scvc_lightning.sim.liberoplus.tasks import UnknownTaskError
 
     ckpt = tmp_path / "x.ckpt"
