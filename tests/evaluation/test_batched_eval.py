@@ -1,29 +1,28 @@
 """Batched (lock-step) evaluation against the one-at-a-time path: plans, closed-loop episodes, `scvc eval` records.
 
-The reference is the unbatched path (``SCVCPolicy.plan`` and ``run_episode``, as before batching existed). What must
-hold per (task, camera, trial) cell: the same success, steps and number of plans, and the same actions up to the
-batched sampler's float rounding. Tolerance for actions: 1e-5 of the chunk's largest magnitude (at least 1e-5
-absolute). The denoiser's matrix products are blocked differently for other batch shapes, so each of the
-sampler's 15 denoiser calls rounds a little differently and the integration carries it along: measured on CPU
-(``PYTHONPATH=src`` and a fixed set of 12 observations, batches of 2, 5 and 12 rows against one at a time) the
-largest difference was 1.1e-6 of the chunk's scale on the untrained tiny model (actions up to 67) and 8e-7 on the
-config-size model (actions up to 2), about 8 to 16 float32 ulps; the tolerance leaves a factor of ten. That holds
-for every plan made from the same observation, i.e. the first chunk of an episode. Closed loop, the difference
-moves the simulated state by a similar relative amount, which can flip a few pixels of a later render (measured:
-at most 4 of the 4,096 pixels of a 64x64 frame in these episodes), so later chunks are planned from marginally
-different images; for them the check is 1e-3 of the chunk's scale, and success, steps and plans must be equal.
+The reference is the unbatched path (``SCVCPolicy.plan`` and ``run_episode``, as before batching existed). A plan
+made in a batch equals the plan made alone from the same observation within 1e-5 of the chunk's largest magnitude
+(at least 1e-5 absolute): the denoiser's matrix products are blocked differently for other batch shapes, so each of
+the sampler's denoiser calls rounds a little differently (measured on CPU with a fixed set of 12 observations,
+batches of 2, 5 and 12 rows against one at a time: at most 1.1e-6 of the chunk's scale on the untrained tiny model
+and 8e-7 on the config-size model, about 8 to 16 float32 ulps). Closed-loop episodes are compared by
+``equivalence.py`` on policies that succeed in some episodes and fail in others (the shipped references), step by
+step, and every such check is shown to fail on a run whose lanes swap their plans.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from test_eval import CONFIG, TASK_JSON, eval_args, record_set
-from test_policy import IMAGE_SIZE, build_tiny_checkpoint, observation
+from equivalence import (assert_actions_close, assert_same_episodes, assert_same_runs, lanes_swapped, outcomes,
+                         records)
+from test_eval import CONFIG
+from test_policy import build_tiny_checkpoint, observation
 
 from scvc_lightning.cameras import NOMINAL, CameraParams
 from scvc_lightning.cli import main
@@ -36,9 +35,8 @@ from scvc_lightning.evaluation.rollout import episode_seed
 
 
 
-def assert_actions_close(actual: np.ndarray, expected: np.ndarray, relative: float = 1e-5) -> None:
-    atol = relative * max(1.0, float(np.abs(expected).max()))
-    np.testing.assert_allclose(actual, expected, rtol=0, atol=atol)
+REPO = Path(__file__).resolve().parents[2]
+SHIPPED_LIFT = REPO / "checkpoints" / "lift_reference.ckpt"
 
 
 @pytest.fixture(scope="module")
@@ -75,37 +73,41 @@ def test_plan_batch_rows_equal_one_at_a_time_plans(ckpt):
 
 
 @pytest.mark.sim
-def test_lock_step_episodes_equal_one_at_a_time_episodes(ckpt):
-    """Four episodes with different step limits (so they leave the batch at different steps), one recording a
-    video, then two with a seeded noise mask: per episode the same steps, plans, actions and frames."""
+def test_lock_step_episodes_equal_one_at_a_time_episodes(monkeypatch):
+    """The shipped Lift reference, six episodes that succeed and fail at different steps (so they leave the batch at
+    different steps), two with videos, then two with a seeded noise mask: per episode the same outcome, steps and
+    plans, per-step actions and renders (equivalence.py); the same check fails on a run with swapped lanes."""
     from scvc_lightning.evaluation.robosuite import env_for
     from scvc_lightning.evaluation.rollout import EpisodeSpec, run_episode, run_episodes
 
-    policy = SCVCPolicy.from_checkpoint(ckpt)
-    cases = [(NOMINAL, 5, 18, False), (CameraParams(azimuth=63.0), 5, 40, True), (NOMINAL, 9, 33, False),
-             (CameraParams(azimuth=-25.0, elevation=10.0), 12, 17, False)]
+    policy = SCVCPolicy.from_checkpoint(SHIPPED_LIFT, num_execute_steps=8)
+    size = policy.image_size[0]
+    cases = [(NOMINAL, episode_seed(0, "Lift", 0), 60, True), (NOMINAL, episode_seed(0, "Lift", 2), 45, True),
+             (CameraParams(azimuth=25.0), episode_seed(0, "Lift", 1), 60, False),
+             (CameraParams(azimuth=25.0), episode_seed(0, "Lift", 3), 50, False),
+             (NOMINAL, episode_seed(0, "Lift", 3), 60, False), (CameraParams(azimuth=25.0), 0, 40, False)]
+
+    def lock_step(mask_spec, chosen, on_done=None):
+        specs = [EpisodeSpec(env=env_for("Lift", size, lane=i), camera=camera, seed=seed, max_steps=limit,
+                             mask=ObservationMask(mask_spec), record_video=video, renderer=env_for("Lift", size))
+                 for i, (camera, seed, limit, video) in enumerate(chosen)]
+        assert not any(s.env.render_enabled for s in specs)  # the lanes borrow the rendering env's context
+        return run_episodes(policy, specs, on_done=on_done), specs
+
     for mask_spec, chosen in ((MaskSpec(), cases), (MaskSpec("scene", "noise"), cases[:2])):
-        reference = [run_episode(env_for("Lift", IMAGE_SIZE), policy, camera=camera, seed=seed, max_steps=limit,
+        reference = [run_episode(env_for("Lift", size), policy, camera=camera, seed=seed, max_steps=limit,
                                  mask=ObservationMask(mask_spec), record_video=video, env_step="robosuite")
                      for camera, seed, limit, video in chosen]
         finished: list[int] = []
-        specs = [EpisodeSpec(env=env_for("Lift", IMAGE_SIZE, lane=i), camera=camera, seed=seed, max_steps=limit,
-                             mask=ObservationMask(mask_spec), record_video=video, renderer=env_for("Lift", IMAGE_SIZE))
-                 for i, (camera, seed, limit, video) in enumerate(chosen)]
-        assert not any(s.env.render_enabled for s in specs)  # the lanes borrow the rendering env's context
-        batched = run_episodes(policy, specs, on_done=lambda i, _: finished.append(i))
-        # episodes left the batch as they ended: shortest step limit first
-        assert finished == sorted(range(len(chosen)), key=lambda i: chosen[i][2])
-        for (camera, seed, limit, video), a, b in zip(chosen, reference, batched):
-            assert (b.success, b.steps, b.num_plans) == (a.success, a.steps, a.num_plans) == (False, limit,
-                                                                                              -(-limit // 16))
-            chunk = policy.num_execute_steps
-            assert_actions_close(np.stack(b.actions[:chunk]), np.stack(a.actions[:chunk]))  # the first chunk
-            assert_actions_close(np.stack(b.actions), np.stack(a.actions), relative=1e-3)
-            assert len(b.frames) == len(a.frames) == (limit + 1 if video else 0)
-            for t, (fa, fb) in enumerate(zip(a.frames, b.frames)):
-                seen_a, seen_b = fa[::4, : fa.shape[1] // 2 : 4], fb[::4, : fb.shape[1] // 2 : 4]  # (H, W, 3) renders
-                assert np.array_equal(seen_a, seen_b) if t == 0 else (seen_a != seen_b).any(-1).mean() <= 0.01
+        batched, specs = lock_step(mask_spec, chosen, on_done=lambda i, _: finished.append(i))
+        assert_same_episodes(reference, batched, policy.num_execute_steps)
+        assert finished == sorted(range(len(chosen)), key=lambda i: reference[i].steps)  # they left as they ended
+        if mask_spec.target is None:
+            assert 0 < sum(r.success for r in reference) < len(reference)  # some succeed, some fail
+            with lanes_swapped(monkeypatch):
+                faulty, _ = lock_step(mask_spec, chosen)
+            with pytest.raises(AssertionError):
+                assert_same_episodes(reference, faulty, policy.num_execute_steps)
     with pytest.raises(ValueError, match="one env per episode"):
         run_episodes(policy, [specs[0], specs[0]])
 
@@ -128,40 +130,56 @@ def test_batches_group_consecutive_cells_of_one_task():
     assert "batch_size" in EvalConfig.NON_RESULT_KEYS  # a rerun with another batch size resumes the same run
 
 
+def shipped_args(out: Path, *extra: str) -> list[str]:
+    """`scvc eval` of the shipped Lift reference: six episodes (nominal and one interpolation camera, three trials,
+    60 steps) that succeed and fail, each with its video."""
+    return ["eval", "--config", str(REPO / "configs" / "lift" / "eval_nominal.yaml"), "--ckpt", str(SHIPPED_LIFT),
+            "--out", str(out), "--buckets", "nominal", "c2_azimuth/interp", "--tuples-per-bucket", "1", "--trials",
+            "3", "--max-steps", "60", "--videos", "6", "--no-progress", *extra]
+
+
+@pytest.fixture(scope="module")
+def one_at_a_time(tmp_path_factory) -> Path:
+    """The path before batching: one episode at a time, robosuite's own env.step."""
+    one = tmp_path_factory.mktemp("one") / "run"
+    assert main(shipped_args(one, "--batch-size", "1", "--env-step", "robosuite")) == 0
+    assert 0 < sum(success for success, _ in outcomes(one)) < 6  # some succeed, some fail
+    return one
+
+
 @pytest.mark.sim
-def test_eval_records_do_not_depend_on_the_batch_size(ckpt, tmp_path):
-    one = tmp_path / "one"  # the path before batching: one at a time, robosuite's own env.step
-    assert main(eval_args(ckpt, one, "--batch-size", "1", "--videos", "1", "--env-step", "robosuite")) == 0
+def test_eval_records_do_not_depend_on_the_batch_size(one_at_a_time, tmp_path, monkeypatch):
     lean = tmp_path / "lean"  # one at a time with the lean step: the same MuJoCo states, so the same records
-    assert main(eval_args(ckpt, lean, "--batch-size", "1")) == 0
-    assert (lean / "episodes.jsonl").read_bytes() == (one / "episodes.jsonl").read_bytes()
-    three = tmp_path / "three"  # four cells: a batch of three, then one
-    assert main(eval_args(ckpt, three, "--batch-size", "3", "--videos", "1")) == 0
-    assert (three / "episodes.jsonl").read_bytes() == (one / "episodes.jsonl").read_bytes()  # same order, too
-    video = "Lift_view_0_0_100_0_0_trial000.png"
-    assert sorted(p.name for p in (three / "videos").iterdir()) == sorted(p.name for p in (one / "videos").iterdir())
-    assert (three / "videos" / video).is_file()
+    assert main(shipped_args(lean, "--batch-size", "1")) == 0
+    assert (lean / "episodes.jsonl").read_bytes() == (one_at_a_time / "episodes.jsonl").read_bytes()
+    assert_same_runs(one_at_a_time, lean, exact=True)
+    four = tmp_path / "four"  # six cells of one task: a batch of four, then two
+    assert main(shipped_args(four, "--batch-size", "4")) == 0
+    assert_same_runs(one_at_a_time, four)  # the same records (appended as each episode ends) and renders
+    with lanes_swapped(monkeypatch):  # the same check on lanes that plan each other's chunks
+        assert main(shipped_args(tmp_path / "swapped", "--batch-size", "4")) == 0
+    with pytest.raises(AssertionError):
+        assert_same_runs(one_at_a_time, tmp_path / "swapped")
     # resuming a run with another batch size completes it without repeating a cell
     partial = tmp_path / "partial"
-    assert main(eval_args(ckpt, partial, "--batch-size", "2")) == 0
+    assert main(shipped_args(partial, "--batch-size", "2", "--videos", "0")) == 0
     lines = (partial / "episodes.jsonl").read_text().splitlines()
     (partial / "episodes.jsonl").write_text("\n".join(lines[:1]) + "\n")
-    assert main(eval_args(ckpt, partial, "--batch-size", "4")) == 0
-    assert record_set(partial) == record_set(one)
-    summary = json.loads((three / "summary.json").read_text())
-    assert summary["settings"]["batch_size"] == 3 and summary["num_episodes"] == 4
+    assert main(shipped_args(partial, "--batch-size", "4", "--videos", "0")) == 0
+    assert records(partial) == records(one_at_a_time)
+    summary = json.loads((four / "summary.json").read_text())
+    assert summary["settings"]["batch_size"] == 4 and summary["num_episodes"] == 6
 
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_batched_workers_give_the_same_records(ckpt, tmp_path):
-    one = tmp_path / "one"
-    assert main(eval_args(ckpt, one, "--batch-size", "1")) == 0
+def test_batched_workers_give_the_same_records(one_at_a_time, tmp_path):
+    """Two spawned workers, lock-step batches of two: the check of assert_same_runs, which the batch-size test
+    shows failing on swapped lanes."""
     pooled = tmp_path / "pooled"
-    assert main(eval_args(ckpt, pooled, "--batch-size", "2", "--workers", "2")) == 0
-    assert record_set(pooled) == record_set(one)
-    assert len(read_records(pooled / "episodes.jsonl")) == 4
-    assert TASK_JSON.is_file()
+    assert main(shipped_args(pooled, "--batch-size", "2", "--workers", "2")) == 0
+    assert_same_runs(one_at_a_time, pooled)
+    assert len(read_records(pooled / "episodes.jsonl")) == 6
 
 
 # ---- LIBERO-Plus -----------------------------------------------------------------------------------------------------
@@ -187,13 +205,19 @@ def test_liberoplus_lane_batches_keep_one_task_per_lane():
         lane_batches(cells, 0)
 
 
-@pytest.mark.sim
-def test_liberoplus_lock_step_records_equal_one_at_a_time_records(ckpt, tmp_path, monkeypatch):
-    """Three official tasks (two suites, so two scenes) x two trials: lock-step lanes of two tasks with the lean
-    step give the records of one-at-a-time episodes with robosuite's step, and the same videos; so do two
-    spawned workers."""
-    import os
+LIBERO_CKPT = REPO / "checkpoints" / "libero_reference.ckpt"
+# the shipped LIBERO reference solves the first (at step 142 of trial 0) and fails the second (libero_docs: its
+# spatial tasks stay near 20%); 150 steps for both suites keep the episodes short
+LIBERO_SHIPPED_TASKS = ["pick_up_the_milk_and_place_it_in_the_basket",
+                        "pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate"]
 
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_liberoplus_lock_step_records_equal_one_at_a_time_records(tmp_path, monkeypatch):
+    """The shipped LIBERO reference on two base tasks of two suites (two scenes), one succeeding and one failing:
+    lock-step lanes with the lean step give the records and renders of one-at-a-time episodes with robosuite's
+    step (equivalence.py), and so do two spawned workers; the same check fails on lanes that swap their plans."""
     from scvc_lightning.sim.liberoplus.installation import LiberoPlusMissingError, ensure_liberoplus
 
     try:
@@ -202,24 +226,26 @@ def test_liberoplus_lock_step_records_equal_one_at_a_time_records(ckpt, tmp_path
         if os.environ.get("CI"):
             pytest.fail(f"CI must install the liberoplus extra: {exc}")
         pytest.skip(f"the liberoplus extra is not installed here: {exc}")
-    config = Path(__file__).resolve().parents[2] / "configs" / "eval_liberoplus.yaml"
-    args = ["eval", "--config", str(config), "--ckpt", str(ckpt), "--tasks", *LIBERO_TASKS, "--trials", "2",
-            "--max-steps", "12", "--videos", "2", "--no-progress"]
+    config = REPO / "configs" / "eval_liberoplus.yaml"
+    args = ["eval", "--config", str(config), "--ckpt", str(LIBERO_CKPT), "--tasks", *LIBERO_SHIPPED_TASKS,
+            "--trials", "1", "--max-steps", "150", "--num-execute-steps", "8", "--videos", "2", "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "one"), "--env-step", "robosuite"]) == 0
+    assert outcomes(tmp_path / "one") == [(False, 150), (True, 142)]  # sorted by task: bowl, milk
     import scvc_lightning.sim.liberoplus.env as libero_env
 
     built = []
     make = libero_env.make_liberoplus_env
     monkeypatch.setattr(libero_env, "make_liberoplus_env", lambda name, **kw: built.append(name) or make(name, **kw))
     assert main([*args, "--out", str(tmp_path / "lanes"), "--batch-size", "2"]) == 0
-    assert sorted(built) == sorted(LIBERO_TASKS)  # one env per task, kept by its lane for both trials
+    assert sorted(built) == sorted(LIBERO_SHIPPED_TASKS)  # one env per task, kept by its lane
     monkeypatch.undo()
-    one, lanes = record_set(tmp_path / "one"), record_set(tmp_path / "lanes")
-    assert len(one) == 6 and lanes == one
-    # two spawned workers, one group of lanes each (tasks 1-2 and task 3)
-    assert main([*args, "--out", str(tmp_path / "workers"), "--batch-size", "2", "--workers", "2"]) == 0
-    assert record_set(tmp_path / "workers") == one
-    videos = {p: sorted(x.name for x in (tmp_path / p / "videos").iterdir()) for p in ("one", "lanes")}
-    assert videos["one"] == videos["lanes"] and len(videos["one"]) == 4  # a GIF and a strip per video
+    assert_same_runs(tmp_path / "one", tmp_path / "lanes")
+    with lanes_swapped(monkeypatch):
+        assert main([*args, "--out", str(tmp_path / "swapped"), "--batch-size", "2"]) == 0
+    with pytest.raises(AssertionError):
+        assert_same_runs(tmp_path / "one", tmp_path / "swapped")
+    # two spawned workers, one task each, one at a time
+    assert main([*args, "--out", str(tmp_path / "workers"), "--workers", "2"]) == 0
+    assert_same_runs(tmp_path / "one", tmp_path / "workers")
     summary = json.loads((tmp_path / "lanes" / "summary.json").read_text())
-    assert summary["settings"]["batch_size"] == 2 and summary["num_episodes"] == 6
+    assert summary["settings"]["batch_size"] == 2 and summary["num_episodes"] == 2

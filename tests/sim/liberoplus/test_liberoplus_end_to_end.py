@@ -88,7 +88,7 @@ def test_pairs_fit_eval_merge_compare(demo_file, tmp_path):
                   "optimizer": {"class_path": "torch.optim.AdamW", "init_args": {"lr": 0.01}}},
         "data": {"shards": str(tmp_path / "shards"), "batch_size": 4, "num_workers": 0, "shuffle_buffer": 0,
                  "include_wrist": True}}))
-    assert main(["fit", "--config", str(fit)]) is None or True
+    assert main(["fit", "--config", str(fit)]) == 0
     ckpt = tmp_path / "ckpt" / "last.ckpt"
     assert ckpt.is_file()
 
