@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from scvc_lightning.data import schema
-from scvc_lightning.data.datamodule import PairDataModule, PairLoader
+from scvc_lightning.data.datamodule import PairDataModule
+from scvc_lightning.data.loader import PairLoader
 from scvc_lightning.data.samples import encode_sample
 from scvc_lightning.data.shards import update_index, write_shard_atomic
 

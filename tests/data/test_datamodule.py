@@ -11,8 +11,9 @@ import pytest
 import torch
 
 from scvc_lightning.data import schema
-from scvc_lightning.data.datamodule import (CorruptSampleError, PairDataModule, SkippedSample, SkippedSamplesWarning,
-                                            collate_pairs)
+from scvc_lightning.data.collate import collate_pairs
+from scvc_lightning.data.datamodule import PairDataModule
+from scvc_lightning.data.faults import CorruptSampleError, SkippedSample, SkippedSamplesWarning
 from scvc_lightning.data.samples import decode_sample
 from scvc_lightning.data.shards import ShardError, load_index, merge_stats
 from shard_factory import (ACTION_DIM, CHUNK, IMAGE_SIZE, NUM_PROPRIO, make_sample, refresh_index_entry,
@@ -330,7 +331,8 @@ def test_persistent_workers_stop_cleanly_when_a_reference_cycle_is_collected(mak
     dm = PairDataModule(str(make_shards.shard_dir), batch_size=2, num_workers=2, shuffle_buffer=0)
     loader = dm.train_dataloader()
     assert len(_keys(list(loader))) == 12 and len(_keys(list(loader))) == 12  # two epochs, the same two workers
-    workers = list(loader._iterator._workers)
+    workers = list(loader.worker_processes)
+    assert len(workers) == 2  # the persistent workers, still alive after the two epochs
     loader.itself = loader  # the reference cycle
     del loader
     start = time.monotonic()

@@ -28,6 +28,7 @@ import numpy as np
 from scvc_lightning.benchmarks.common import GOAL_DATA_OVER_CONSUMPTION, GOAL_DATA_OVER_RAW, Row
 from scvc_lightning.data import schema
 from scvc_lightning.data.datamodule import PairDataModule
+from scvc_lightning.data.loader import PairLoader
 from scvc_lightning.data.samples import encode_sample
 from scvc_lightning.data.shards import load_index, update_index, write_shard_atomic
 
@@ -81,11 +82,11 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def cpu_per_sample(run, loader=None) -> float | None:
+def cpu_per_sample(run, loader: PairLoader | None = None) -> float | None:
     """CPU microseconds per sample of one ``run()``: this process, the loader's persistent workers and any
     worker processes that ended in it; a figure the load of a shared machine inflates far less than the
     wall-clock rate."""
-    workers = getattr(getattr(loader, "_iterator", None), "_workers", None) or []
+    workers = loader.worker_processes if loader is not None else []
     try:
         before = [_process_cpu(w.pid) for w in workers]
     except OSError:

@@ -24,7 +24,7 @@ import torch
 import torch.multiprocessing  # noqa: F401  (registers torch's shared-memory reductions, as a DataLoader worker has)
 
 from scvc_lightning.data import schema
-from scvc_lightning.data.datamodule import as_tensors, collate_arrays
+from scvc_lightning.data.collate import as_tensors, collate_arrays
 from scvc_lightning.data.samples import decode_npy, decode_png, decode_png_reference, decode_sample, member_checksum
 from scvc_lightning.data.shards import iter_raw_samples, load_index, reference_tar_members, tar_members
 
