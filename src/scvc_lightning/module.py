@@ -391,8 +391,11 @@ class SCVCModule(L.LightningModule):
             vector_lengths=lengths,
         )
 
-    def _generators(self, stream: int, index: int) -> tuple[torch.Generator, torch.Generator]:
-        """Noise and permutation generators seeded by (seed, stream, index, rank): a resumed run redraws the same."""
+    def noise_generators(self, stream: int, index: int) -> tuple[torch.Generator, torch.Generator]:
+        """Noise and permutation generators seeded by (seed, stream, index, rank): a resumed run redraws the same.
+
+        ``stream``: 0 training, 1 validation, 2 test, 3 predict, 4 held-out action sampling; ``index``: the step or
+        batch index. Public so that a benchmark can draw a training step's noise exactly as ``training_step`` does."""
         rank = self.global_rank if self._trainer is not None else 0
         seed = derive_seed(self.noise_seed, stream, int(index), rank)
         return torch.Generator(device=self.device).manual_seed(seed), torch.Generator().manual_seed(seed)
@@ -495,7 +498,7 @@ class SCVCModule(L.LightningModule):
         stream = {"train": 0, "val": 1, "test": 2}[stage]
         if stage == "train":
             batch = self.augmented(batch, index)
-        generator, perm_generator = self._generators(stream, index)
+        generator, perm_generator = self.noise_generators(stream, index)
         out = self.pair_forward(batch, generator=generator, total_steps=self._total_steps(),
                                 perm_generator=perm_generator)
         terms = out["terms"]
@@ -563,7 +566,7 @@ class SCVCModule(L.LightningModule):
         return out
 
     def _update_action_metrics(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        generator, _ = self._generators(4, batch_idx)  # fixed per held-out batch: every validation the same noise
+        generator, _ = self.noise_generators(4, batch_idx)  # fixed per held-out batch: every validation the same noise
         for name, values in self.sampled_action_errors(batch, generator).items():
             if values.numel():
                 self.action_metrics[name].update(values)
@@ -636,7 +639,7 @@ class SCVCModule(L.LightningModule):
         return out
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
-        generator, _ = self._generators(3, batch_idx)
+        generator, _ = self.noise_generators(3, batch_idx)
         latents = self.predict_latents(batch, view=0, generator=generator)
         out = self.decode_outputs(batch, latents)
         out[schema.KEY] = batch.get(schema.KEY)

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from scvc_lightning.benchmarks.common import Row, _ms
+from scvc_lightning.benchmarks.common import Row, ms
 from scvc_lightning.stats import paired_task_bootstrap
 
 
@@ -39,7 +39,7 @@ def bench_bootstrap(repeats: int) -> list[Row]:
         start = time.perf_counter()
         paired_task_bootstrap(control, method, num_resamples=10_000, seed=0)
         times.append(time.perf_counter() - start)
-    return [Row(figure, _ms(min(times)), note=f"best of {repeats}, median {_ms(statistics.median(times))}",
+    return [Row(figure, ms(min(times)), note=f"best of {repeats}, median {ms(statistics.median(times))}",
                 goal="well under 1 s")]
 
 

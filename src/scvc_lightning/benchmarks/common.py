@@ -84,14 +84,16 @@ def paired_ratio(numerator: list[float], denominator: list[float]) -> float:
     return statistics.median(a / b for a, b in zip(numerator, denominator))
 
 
-def _ms(seconds: float) -> str:
+def ms(seconds: float) -> str:
+    """A duration as the table writes it: milliseconds, one decimal."""
     return f"{seconds * 1e3:.1f} ms"
 
 
-def _mib(num_bytes: float) -> str:
+def mib(num_bytes: float) -> str:
+    """A memory figure as the table writes it: whole MiB."""
     return f"{num_bytes / 2 ** 20:.0f} MiB"
 
 
-
-def _to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """The batch with every tensor on ``device`` (other entries as they are)."""
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}

@@ -44,8 +44,8 @@ def _branch_pass(module, batch: dict[str, Any], batched: bool) -> Callable[[], N
 
 
 def bench_cosmos(device: torch.device, batch_size: int, num_rounds: int) -> list:
-    from scvc_lightning.benchmarks.common import (GOAL_STEP_RATIO, Row, _mib, _ms, _to, interleaved_times,
-                                                  not_measured, paired_ratio)
+    from scvc_lightning.benchmarks.common import (GOAL_STEP_RATIO, Row, interleaved_times, mib, ms,
+                                                  not_measured, paired_ratio, to_device)
     from scvc_lightning.benchmarks.step import make_train_step, synthetic_batch
 
     figure = "tiny Cosmos-Predict2 denoiser"
@@ -55,7 +55,7 @@ def bench_cosmos(device: torch.device, batch_size: int, num_rounds: int) -> list
         diffusers_backend.transformer_class()
     except ImportError as exc:
         return [not_measured(f"{figure}: training step", f"{exc}"[:200])]
-    batch = _to(synthetic_batch(batch_size), device)
+    batch = to_device(synthetic_batch(batch_size), device)
     method = build_cosmos_module(2.0, device)
     fns = {"method": make_train_step(*method, batch),
            "control": make_train_step(*build_cosmos_module(0.0, device), batch),
@@ -78,15 +78,15 @@ def bench_cosmos(device: torch.device, batch_size: int, num_rounds: int) -> list
     size = f"batch {batch_size} pairs of 64x64 (192x8x8 latent frames), {params / 1e3:.0f} k-parameter transformer"
     return [
         Row(f"{figure}: training step, method (lambda 2) / control (lambda 0)",
-            f"{_ms(statistics.median(times['method']))} / step", f"{_ms(statistics.median(controls))} / step",
+            f"{ms(statistics.median(times['method']))} / step", f"{ms(statistics.median(controls))} / step",
             f"{ratio:.3f}", f"<= {GOAL_STEP_RATIO}",
             f"configs/cosmos/tiny.yaml, {size}, fwd+bwd+AdamW, {num_rounds} interleaved rounds; A/A {noise:.3f}"
             + verdict),
-        Row(f"{figure}: peak memory of a training step (method)", _mib(step_peak), note=how_mem),
+        Row(f"{figure}: peak memory of a training step (method)", mib(step_peak), note=how_mem),
         Row(f"{figure}: two branches, one batched fwd+bwd / two sequential",
-            _ms(statistics.median(branch_times["batched"])), _ms(statistics.median(branch_times["sequential"])),
+            ms(statistics.median(branch_times["batched"])), ms(statistics.median(branch_times["sequential"])),
             f"{paired_ratio(branch_times['batched'], branch_times['sequential']):.3f}", "< 1",
             f"2 x {batch_size} rows, {max(6, num_rounds // 2)} interleaved rounds"),
-        Row(f"{figure}: two branches, peak memory batched / sequential", _mib(mem["batched"]), _mib(mem["sequential"]),
+        Row(f"{figure}: two branches, peak memory batched / sequential", mib(mem["batched"]), mib(mem["sequential"]),
             f"{mem['batched'] / mem['sequential']:.2f}" if mem["sequential"] > 0 else "", "", how_mem),
     ]

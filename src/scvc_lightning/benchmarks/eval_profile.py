@@ -137,9 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = args.ckpt
         if ckpt is None:
-            from scvc_lightning.benchmarks.evaluation import _eval_checkpoint
+            from scvc_lightning.benchmarks.evaluation import eval_checkpoint
 
-            ckpt = _eval_checkpoint(Path(tmp), args.shards)
+            ckpt = eval_checkpoint(Path(tmp), args.shards)
         policy = SCVCPolicy.from_checkpoint(ckpt)
     arms = {"one at a time, robosuite's env.step": (1, "robosuite"), "one at a time, lean step": (1, "lean"),
             f"lock-step batch {args.batch_size}, lean step": (args.batch_size, "lean")}

@@ -16,7 +16,7 @@ from scvc_lightning.benchmarks.common import (EVAL_BATCH_SIZE, GOAL_EVAL_SPEEDUP
                                              not_measured, paired_ratio)
 
 
-def _eval_checkpoint(root: Path, shards: Path | None) -> Path:
+def eval_checkpoint(root: Path, shards: Path | None) -> Path:
     """A 1-step ``scvc fit`` of configs/method.yaml sizes (the policy's cost does not depend on training)."""
     from scvc_lightning.fitting import launch_fit
 
@@ -101,7 +101,7 @@ def bench_eval(num_workers: int, quick: bool, shards: Path | None, batch_size: i
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         try:
-            ckpt = _eval_checkpoint(root, shards)
+            ckpt = eval_checkpoint(root, shards)
         except Exception as exc:
             return [not_measured(figure, f"no checkpoint ({type(exc).__name__}: {exc})"[:200])]
         runs = iter(range(10 ** 6))

@@ -22,7 +22,7 @@ TASKS = ["put_the_bowl_on_top_of_the_cabinet_view_0_0_100_10_6_initstate_0",
 
 def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list:
     from scvc_lightning.benchmarks.common import Row, not_measured
-    from scvc_lightning.benchmarks.evaluation import _eval_checkpoint
+    from scvc_lightning.benchmarks.evaluation import eval_checkpoint
 
     figure = "LIBERO-Plus evaluation episodes/min"
     try:
@@ -55,7 +55,7 @@ def bench_liberoplus(num_workers: int, quick: bool, shards: Path | None) -> list
     max_steps = 20 if quick else 60
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            ckpt = _eval_checkpoint(Path(tmp), shards)
+            ckpt = eval_checkpoint(Path(tmp), shards)
         except Exception as exc:
             return rows + [not_measured(figure, f"no checkpoint ({type(exc).__name__}: {exc})"[:200])]
         trials = 2 if quick else 4

@@ -11,8 +11,8 @@ from typing import Any, Callable
 
 import torch
 
-from scvc_lightning.benchmarks.common import (GOAL_BRANCH_RATIO, GOAL_STEP_RATIO, Row, _mib, _ms, _to,
-                                              interleaved_times, not_measured, paired_ratio)
+from scvc_lightning.benchmarks.common import (GOAL_BRANCH_RATIO, GOAL_STEP_RATIO, Row, interleaved_times, mib, ms,
+                                              not_measured, paired_ratio, to_device)
 
 
 def default_stats(num_proprio: int = 8, action_dim: int = 7) -> dict[str, dict[str, list[float]]]:
@@ -81,7 +81,7 @@ def make_train_step(module, optimizer, batch: dict[str, Any], autocast_dtype: to
     device = module.device
 
     def step() -> float:
-        generator, perm_generator = module._generators(0, counter["step"])
+        generator, perm_generator = module.noise_generators(0, counter["step"])
         counter["step"] += 1
         with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
             out = module.pair_forward(batch, generator=generator, perm_generator=perm_generator)
@@ -97,7 +97,7 @@ def make_train_step(module, optimizer, batch: dict[str, Any], autocast_dtype: to
 def bench_train_step(device: torch.device, batch_size: int, num_rounds: int,
                      denoiser: dict[str, int] | None = None) -> tuple[list[Row], float]:
     """Method over control step time; returns the rows and the method's seconds per step."""
-    batch = _to(synthetic_batch(batch_size), device)
+    batch = to_device(synthetic_batch(batch_size), device)
     fns = {"method": make_train_step(*build_module(2.0, device, denoiser), batch),
            "control": make_train_step(*build_module(0.0, device, denoiser), batch),
            # a second, identical control arm: its ratio to the first is the noise floor of this measurement
@@ -112,8 +112,8 @@ def bench_train_step(device: torch.device, batch_size: int, num_rounds: int,
     verdict = "" if ratio <= GOAL_STEP_RATIO else (
         "; above the goal, within the A/A noise" if ratio - 1 <= abs(noise - 1) else "; GOAL MISSED")
     size = "" if not denoiser else ", larger denoiser"
-    row = Row(f"training step, method (lambda 2) / control (lambda 0){size}", f"{_ms(t_method)} / step",
-              f"{_ms(t_control)} / step", f"{ratio:.3f}", f"<= {GOAL_STEP_RATIO}",
+    row = Row(f"training step, method (lambda 2) / control (lambda 0){size}", f"{ms(t_method)} / step",
+              f"{ms(t_control)} / step", f"{ratio:.3f}", f"<= {GOAL_STEP_RATIO}",
               f"batch {batch_size} pairs of 64x64, {_size_label(denoiser)}, fwd+bwd+AdamW, {num_rounds} "
               f"interleaved rounds, median of per-round ratios to the mean of two control instances; A/A (one control "
               f"instance / the other): {noise:.3f}"
@@ -128,7 +128,7 @@ def bench_train_step(device: torch.device, batch_size: int, num_rounds: int,
 def _branch_inputs(device: torch.device, batch_size: int, denoiser: dict[str, int] | None = None):
     """(denoiser, x_sigma (2B, T, C, H, W), sigma (2B,), clean (2B, ...), cond) of a method batch."""
     module, _ = build_module(2.0, device, denoiser)
-    return (module, *branch_inputs_of(module, _to(synthetic_batch(batch_size), device)))
+    return (module, *branch_inputs_of(module, to_device(synthetic_batch(batch_size), device)))
 
 
 def branch_inputs_of(module, batch: dict[str, Any]):
@@ -222,15 +222,15 @@ def bench_branches(device: torch.device, batch_size: int, num_rounds: int, denoi
     ratio = paired_ratio(times["batched"], times["sequential"])
     size = "" if not denoiser else ", larger denoiser"
     verdict = "" if ratio <= GOAL_BRANCH_RATIO else "; GOAL MISSED"
-    rows = [Row(f"two branches: one batched fwd+bwd / two sequential{size}", _ms(statistics.median(times["batched"])),
-                _ms(statistics.median(times["sequential"])), f"{ratio:.3f}", f"<= {GOAL_BRANCH_RATIO}",
+    rows = [Row(f"two branches: one batched fwd+bwd / two sequential{size}", ms(statistics.median(times["batched"])),
+                ms(statistics.median(times["sequential"])), f"{ratio:.3f}", f"<= {GOAL_BRANCH_RATIO}",
                 f"2 x {batch_size} rows, {_size_label(denoiser)}, {num_rounds} interleaved rounds" + verdict)]
     if not with_memory:
         return rows
     mem_b, mem_s = peak_memory(device, batch_size, True, denoiser), peak_memory(device, batch_size, False, denoiser)
     how = ("torch.cuda.max_memory_allocated above the inputs" if device.type == "cuda"
            else "torch.profiler memory events (CPU allocator high-water mark above the inputs)")
-    return rows + [Row(f"two branches: peak memory, batched / sequential{size}", _mib(mem_b), _mib(mem_s),
+    return rows + [Row(f"two branches: peak memory, batched / sequential{size}", mib(mem_b), mib(mem_s),
                        f"{mem_b / mem_s:.2f}" if mem_s > 0 else "", "", how)]
 
 
@@ -241,7 +241,7 @@ def bench_branches(device: torch.device, batch_size: int, num_rounds: int, denoi
 def bench_bf16(device: torch.device, batch_size: int, num_rounds: int) -> list[Row]:
     if device.type != "cuda":
         return [not_measured("bf16-mixed training step / float32", "no CUDA device")]
-    batch = _to(synthetic_batch(batch_size), device)
+    batch = to_device(synthetic_batch(batch_size), device)
     peaks = {}
     fns = {}
     for name, dtype in (("bf16", torch.bfloat16), ("fp32", None)):
@@ -257,8 +257,8 @@ def bench_bf16(device: torch.device, batch_size: int, num_rounds: int) -> list[R
     times = interleaved_times(fns, num_rounds, num_warmup=2, device=device)
     ratio = paired_ratio(times["bf16"], times["fp32"])
     return [
-        Row("bf16-mixed training step / float32 (method)", _ms(statistics.median(times["bf16"])),
-            _ms(statistics.median(times["fp32"])), f"{ratio:.3f}", "", f"batch {batch_size}, torch.autocast"),
-        Row("bf16-mixed peak step memory / float32", _mib(peaks["bf16"]), _mib(peaks["fp32"]),
+        Row("bf16-mixed training step / float32 (method)", ms(statistics.median(times["bf16"])),
+            ms(statistics.median(times["fp32"])), f"{ratio:.3f}", "", f"batch {batch_size}, torch.autocast"),
+        Row("bf16-mixed peak step memory / float32", mib(peaks["bf16"]), mib(peaks["fp32"]),
             f"{peaks['bf16'] / peaks['fp32']:.2f}", "", "torch.cuda.max_memory_allocated above the step's start"),
     ]

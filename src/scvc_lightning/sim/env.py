@@ -80,7 +80,7 @@ class SimEnv:
 
     def reset(self, seed: int) -> None:
         """Reset to the seeded initial state of this task (object placement and robot joint noise)."""
-        with _seeded_global_numpy(seed):
+        with seeded_global_numpy(seed):
             self.raw.reset()
         self.sim.forward()
 
@@ -131,8 +131,19 @@ def _close_live_envs() -> None:
             env.close()
 
 
+def track_live_env(env: SimEnv) -> None:
+    """Close ``env`` at interpreter exit, before robosuite terminates the EGL display (call it once the env's
+    render context exists, so that the exit hook is registered after robosuite's own and runs before it)."""
+    global _EXIT_HOOK_REGISTERED
+    _LIVE_ENVS.add(env)
+    if not _EXIT_HOOK_REGISTERED:
+        atexit.register(_close_live_envs)
+        _EXIT_HOOK_REGISTERED = True
+
+
 @contextlib.contextmanager
-def _seeded_global_numpy(seed: int) -> Iterator[None]:
+def seeded_global_numpy(seed: int) -> Iterator[None]:
+    """Run the block with the global numpy RNG seeded by ``seed``, then restore its previous state."""
     # robosuite 1.4 draws placements and joint noise from the global numpy RNG; seed it, then give it back.
     saved = np.random.get_state()
     np.random.seed(int(seed) % 2**32)
@@ -163,7 +174,7 @@ def make_env(
     from robosuite.controllers import load_controller_config
 
     controller = load_controller_config(default_controller="OSC_POSE")
-    with _seeded_global_numpy(seed):
+    with seeded_global_numpy(seed):
         raw = suite.make(
             task,
             robots="Panda",
@@ -187,12 +198,8 @@ def make_env(
     env = SimEnv(task=task, raw=raw, settings=settings, render_enabled=render,
                  canonical_agentview=canonical, agentview_id=cam_id)
     if render:
-        global _EXIT_HOOK_REGISTERED
         _apply_render_settings(env)
-        _LIVE_ENVS.add(env)
-        if not _EXIT_HOOK_REGISTERED:
-            atexit.register(_close_live_envs)
-            _EXIT_HOOK_REGISTERED = True
+        track_live_env(env)
     env.reset(seed)
     return env
 

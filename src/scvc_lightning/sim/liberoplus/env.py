@@ -29,7 +29,6 @@ where the benchmark's camera task of the same parameters has it (tests/sim/liber
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import os
 from dataclasses import dataclass, field
@@ -37,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from scvc_lightning.sim.env import AGENTVIEW, RenderSettings, SimEnv, _close_live_envs, _LIVE_ENVS, _seeded_global_numpy
+from scvc_lightning.sim.env import AGENTVIEW, RenderSettings, SimEnv, seeded_global_numpy, track_live_env
 from scvc_lightning.sim.liberoplus.installation import ensure_liberoplus
 from scvc_lightning.sim.liberoplus.tasks import BenchmarkTask, resolve_task
 
@@ -101,7 +100,7 @@ class LiberoEnv(SimEnv):
 
     def reset(self, seed: int) -> None:
         """A seeded reset of the benchmark env (its own object placement sampler), then a forward pass."""
-        with _seeded_global_numpy(seed):
+        with seeded_global_numpy(seed):
             self.benchmark_env.reset()
         self.sim.forward()
 
@@ -164,7 +163,7 @@ def make_liberoplus_env(name: str, image_size: int = 128, msaa: bool | None = Fa
     from liberoplus.liberoplus.envs import OffScreenRenderEnv  # noqa: E402  (after ensure_liberoplus)
 
     bddl = paths.bddl_files / task.suite / f"{task.name}.bddl"  # the wrapper maps a camera name to its base BDDL
-    with open(os.devnull, "w") as quiet, _seeded_global_numpy(seed), contextlib.redirect_stdout(quiet):
+    with open(os.devnull, "w") as quiet, seeded_global_numpy(seed), contextlib.redirect_stdout(quiet):
         benchmark_env = OffScreenRenderEnv(bddl_file_name=str(bddl), use_camera_obs=False, camera_heights=image_size,
                                            camera_widths=image_size, hard_reset=False, ignore_done=True,
                                            horizon=100_000)
@@ -185,8 +184,7 @@ def make_liberoplus_env(name: str, image_size: int = 128, msaa: bool | None = Fa
         raise LiberoPlusEnvError(f"{init_path}: states have {env.init_states.shape[1]} values, the env's state has "
                                  f"{expected} (1 + nq + nv); the init file does not belong to this scene")
     _apply_render_settings(env, msaa, reflections)
-    _LIVE_ENVS.add(env)
-    _register_exit_hook()
+    track_live_env(env)
     env.reset(seed)
     return env
 
@@ -204,13 +202,3 @@ def _apply_render_settings(env: LiberoEnv, msaa: bool | None, reflections: bool 
     context._set_mujoco_context_and_buffers()
     if reflections is not None:
         context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1 if reflections else 0
-
-
-_HOOKED = False
-
-
-def _register_exit_hook() -> None:
-    global _HOOKED
-    if not _HOOKED:
-        atexit.register(_close_live_envs)
-        _HOOKED = True
