@@ -38,18 +38,18 @@ def test_expert_succeeds_on_seeded_episodes(blind_envs, task, num_episodes):
 
 def test_position_actions_move_the_gripper_along_base_frame_axes(blind_envs):
     """OSC_POSE deltas are base-frame displacements (method-notes: ~1 cm per unit per step, ~86 x identity)."""
-    from scvc_lightning.sim.experts import _eef_pos, base_rotation
+    from scvc_lightning.sim.servo import base_rotation, eef_pose
 
     env = blind_envs["Lift"]
     np.testing.assert_allclose(base_rotation(env), np.eye(3), atol=1e-9)
     for axis in range(3):
         env.reset(1)
-        start = _eef_pos(env)
+        start, _ = eef_pose(env)
         action = np.zeros(7)
         action[axis] = 0.5
         for _ in range(10):
             env.step(action)
-        moved = _eef_pos(env) - start
+        moved = eef_pose(env)[0] - start
         assert moved[axis] > 0.03  # ~0.5 cm per step once the controller is moving
         assert np.linalg.norm(np.delete(moved, axis)) < 0.25 * moved[axis]
 
@@ -65,19 +65,6 @@ def test_grasp_yaw_offset_is_smallest_aligning_turn():
         off = grasp_yaw_offset(obj, 0.4)
         assert -quarter / 2 <= off <= quarter / 2
         assert math.isclose(math.remainder(obj - 0.4 - off, quarter), 0.0, abs_tol=1e-9)
-
-
-def test_rotation_log_inverts_axis_angle():
-    from scvc_lightning.cameras import quat_to_matrix
-    from scvc_lightning.sim.experts import rotation_log
-
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        vec = rng.normal(size=3)
-        vec *= rng.uniform(0.0, 3.0) / np.linalg.norm(vec)
-        angle = np.linalg.norm(vec)
-        quat = np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * vec / angle])
-        np.testing.assert_allclose(rotation_log(quat_to_matrix(quat)), vec, atol=1e-9)
 
 
 def test_noisy_expert_is_reproducible_and_noisy(blind_envs):
@@ -106,3 +93,10 @@ def test_noisy_expert_is_reproducible_and_noisy(blind_envs):
     assert np.all(np.abs(first) <= 1.0)
     with pytest.raises(ValueError, match="noise_std"):
         NoisyExpert(make_expert("Lift"), noise_std=-1.0)
+
+
+def test_make_expert_names_the_libero_expert_for_other_tasks():
+    from scvc_lightning.sim.experts import make_expert
+
+    with pytest.raises(ValueError, match="LiberoPickPlaceExpert"):
+        make_expert("pick_up_the_alphabet_soup_and_place_it_in_the_basket")

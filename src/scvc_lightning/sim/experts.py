@@ -1,14 +1,15 @@
 """Scripted experts for Lift, Stack and PickPlaceCan: privileged-state waypoint followers emitting OSC_POSE deltas.
 
 Each expert walks through phases (above the object, descend, close, lift, carry, release) and tracks the phase's
-target position with a saturated proportional law. Actions are 7-d: (dx, dy, dz) and an axis-angle (dax, day, daz)
-in the robot base frame (robosuite scales [-1, 1] to 5 cm / 0.5 rad of goal offset; measured response ~1 cm per
-unit per 50 ms step, method-notes), then the gripper (-1 open, +1 close). The orientation is servoed to the
-initial gripper orientation turned about z to the nearest face of a cube, so the fingers close flat on it.
-:class:`NoisyExpert` adds seeded Gaussian action noise for "rollout-mode" episodes.
+target position with the saturated proportional law of :mod:`scvc_lightning.sim.servo` (7-d actions in the robot
+base frame, then the gripper). The orientation is servoed to the initial gripper orientation turned about z to the
+nearest face of a cube, so the fingers close flat on it. :class:`NoisyExpert` adds seeded Gaussian action noise for
+"rollout-mode" episodes (it wraps any :class:`Expert`, the LIBERO one of :mod:`scvc_lightning.sim.liberoplus.experts`
+too).
 
-The Panda base is unrotated in these scenes, so base-frame and world-frame directions coincide (checked in
-:func:`base_rotation`); positions differ by the base offset only, which a delta action does not see.
+The Panda base is unrotated in these scenes, so base-frame and world-frame directions coincide (checked against
+:func:`~scvc_lightning.sim.servo.base_rotation`); positions differ by the base offset only, which a delta action
+does not see.
 """
 
 from __future__ import annotations
@@ -20,10 +21,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from scvc_lightning.sim.env import SimEnv
-
-OPEN, CLOSE = -1.0, 1.0
-POSITION_GAIN = 15.0  # action units per metre of error: saturates beyond ~6.7 cm, closes ~17% of the gap per step
-ROTATION_SCALE = 0.5  # radians of goal offset per unit rotation action (robosuite OSC_POSE output_max)
+from scvc_lightning.sim.servo import CLOSE, OPEN, base_rotation, eef_pose, rot_z, rotation_log, servo_action
 
 
 class Expert(Protocol):
@@ -34,21 +32,6 @@ class Expert(Protocol):
     def act(self, env: SimEnv) -> np.ndarray: ...  # float64 (7,)
 
 
-def base_rotation(env: SimEnv) -> np.ndarray:
-    """World rotation (3, 3) of the robot base; the experts require it to be the identity."""
-    data = env.sim.data
-    return np.array(data.get_body_xmat(env.raw.robots[0].robot_model.root_body), dtype=np.float64).reshape(3, 3)
-
-
-def _eef_pos(env: SimEnv) -> np.ndarray:
-    return np.array(env.sim.data.site_xpos[env.raw.robots[0].eef_site_id], dtype=np.float64)
-
-
-def _eef_rot(env: SimEnv) -> np.ndarray:
-    # the OSC controller tracks the grip site's frame, so servo that frame too
-    return np.array(env.sim.data.site_xmat[env.raw.robots[0].eef_site_id], dtype=np.float64).reshape(3, 3)
-
-
 def _body_pos(env: SimEnv, body_id: int) -> np.ndarray:
     return np.array(env.sim.data.body_xpos[body_id], dtype=np.float64)
 
@@ -56,21 +39,6 @@ def _body_pos(env: SimEnv, body_id: int) -> np.ndarray:
 def _body_yaw(env: SimEnv, body_id: int) -> float:
     w, x, y, z = env.sim.data.body_xquat[body_id]
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotation_log(r: np.ndarray) -> np.ndarray:
-    """Axis-angle vector (3,) of a rotation matrix (angle in [0, pi)); used for small servo errors."""
-    cos_angle = min(max((np.trace(r) - 1.0) / 2.0, -1.0), 1.0)
-    angle = math.acos(cos_angle)
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * axis  # first order: log(R) ~ (R - R^T)/2
-    return axis * (angle / (2.0 * math.sin(angle)))
 
 
 def grasp_yaw_offset(object_yaw: float, gripper_yaw: float, symmetry: float = math.pi / 2) -> float:
@@ -116,30 +84,25 @@ class WaypointExpert:
         self._phase = 0
         self._steps_in_phase = 0
         self._grasp_start = _body_pos(env, self.grasp_body(env))
-        rot = _eef_rot(env)
+        rot = eef_pose(env)[1]
         if self.yaw_symmetry is None:
             self._target_rot = rot
         else:
             gripper_yaw = math.atan2(rot[1, 0], rot[0, 0])
             offset = grasp_yaw_offset(_body_yaw(env, self.grasp_body(env)), gripper_yaw, self.yaw_symmetry)
-            self._target_rot = _rot_z(offset) @ rot
+            self._target_rot = rot_z(offset) @ rot
 
     def act(self, env: SimEnv) -> np.ndarray:
         phase = self.phases[self._phase]
-        error = self.target(env, phase.name) - _eef_pos(env)
+        error = self.target(env, phase.name) - eef_pose(env)[0]
         reached = np.linalg.norm(error) < phase.tolerance and self._steps_in_phase >= phase.min_steps
         if (reached or self._steps_in_phase >= phase.max_steps) and self._phase + 1 < len(self.phases):
             self._phase += 1
             self._steps_in_phase = 0
             phase = self.phases[self._phase]
-            error = self.target(env, phase.name) - _eef_pos(env)
+            error = self.target(env, phase.name) - eef_pose(env)[0]
         self._steps_in_phase += 1
-        rotation_error = rotation_log(self._target_rot @ _eef_rot(env).T)
-        action = np.empty(7)
-        action[:3] = np.clip(POSITION_GAIN * error, -1.0, 1.0)
-        action[3:6] = np.clip(rotation_error / ROTATION_SCALE, -1.0, 1.0)
-        action[6] = phase.gripper
-        return action
+        return servo_action(error, rotation_log(self._target_rot @ eef_pose(env)[1].T), phase.gripper)
 
 
 class LiftExpert(WaypointExpert):
@@ -256,15 +219,12 @@ EXPERTS: dict[str, type[WaypointExpert]] = {
 
 
 def make_expert(task: str) -> Expert:
-    """The scripted expert of a robosuite task, or of a LIBERO pick-and-place base task (liberoplus extra)."""
+    """The scripted expert of a robosuite task (a LIBERO base task's is
+    :class:`~scvc_lightning.sim.liberoplus.experts.LiberoPickPlaceExpert`, which ``scvc render`` picks itself)."""
     if task in EXPERTS:
         return EXPERTS[task]()
-    if "_" in task:  # a LIBERO base task name
-        from scvc_lightning.sim.liberoplus.experts import LiberoPickPlaceExpert
-
-        return LiberoPickPlaceExpert()
-    raise ValueError(f"no scripted expert for task {task!r}; available: {sorted(EXPERTS)} and the LIBERO "
-                     "pick-and-place base tasks (scvc_lightning.sim.liberoplus.experts)")
+    raise ValueError(f"no scripted expert for task {task!r}; available: {sorted(EXPERTS)}. A LIBERO pick-and-place "
+                     "base task takes scvc_lightning.sim.liberoplus.experts.LiberoPickPlaceExpert (liberoplus extra)")
 
 
 class NoisyExpert:

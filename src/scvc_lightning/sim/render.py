@@ -446,6 +446,18 @@ def _env_for(config: RenderConfig, task: str):
     return _ENVS[key]
 
 
+def _expert_for(config: RenderConfig, task: str):
+    """The scripted expert of ``task``: the LIBERO pick-and-place expert on LIBERO scenes (``libero_demos``, whose
+    env :func:`_env_for` builds the same way), the robosuite task's otherwise."""
+    if config.libero_demos:
+        from scvc_lightning.sim.liberoplus.experts import LiberoPickPlaceExpert
+
+        return LiberoPickPlaceExpert()
+    from scvc_lightning.sim.experts import make_expert
+
+    return make_expert(task)
+
+
 def episode_path(config: RenderConfig, task: str, kind: str, index: int) -> Path:
     from scvc_lightning.sim.episodes import episode_filename
 
@@ -455,7 +467,7 @@ def episode_path(config: RenderConfig, task: str, kind: str, index: int) -> Path
 def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
     """Load the episode file, recording (and atomically saving) it first if it is not there yet."""
     from scvc_lightning.sim.episodes import episode_seed, load_episode, record_episode, save_episode
-    from scvc_lightning.sim.experts import NoisyExpert, make_expert
+    from scvc_lightning.sim.experts import NoisyExpert
 
     path = episode_path(config, task, kind, index)
     if path.is_file():
@@ -470,7 +482,7 @@ def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
         return episode
     rollout = kind == schema.KIND_ROLLOUT
     noise = config.episodes.rollout_noise_std if rollout else config.episodes.demo_noise_std
-    expert = make_expert(task)
+    expert = _expert_for(config, task)
     if noise > 0:
         expert = NoisyExpert(expert, noise_std=noise, seed=derived_seed(config.seed, task, kind, index, "noise"),
                              labels="executed" if rollout else "intended")

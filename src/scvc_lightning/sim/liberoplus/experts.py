@@ -4,8 +4,8 @@ The goal comes from the task's BDDL as the benchmark parses it (``env.parsed_pro
 ``(In <object> <region>)`` or ``(On <object> <target>)``. Positions and sizes come from the simulator: an object's
 world bounding box is the union of its collision geoms' boxes (``model.geom_aabb`` through each geom's pose), a
 region's is its site. The expert walks through phases (above the grasp point, descend, close, lift, carry, lower,
-release, retreat), each tracking a target with the saturated proportional law of the robosuite experts
-(:mod:`scvc_lightning.sim.experts`), and emits the benchmark's own action convention: 7-d OSC_POSE deltas in the
+release, retreat), each tracking a target with the saturated proportional law the robosuite experts use too
+(:mod:`scvc_lightning.sim.servo`), and emits the benchmark's own action convention: 7-d OSC_POSE deltas in the
 robot base frame (world errors are rotated into it), gripper -1 open / +1 close, 20 Hz.
 
 Grasps, chosen from the geometry:
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from scvc_lightning.sim.experts import OPEN, CLOSE, POSITION_GAIN, ROTATION_SCALE, rotation_log
+from scvc_lightning.sim.servo import CLOSE, OPEN, base_rotation, eef_pose, rot_z, rotation_log, servo_action
 
 APPROACH = 0.10  # m above the grasp point
 CARRY_CLEARANCE = 0.06  # m between the object's bottom and the target's top while carrying
@@ -123,18 +123,6 @@ def target_box(env: Any, predicate: str, target: str) -> Box:
     return object_box(env, target)
 
 
-def _eef(env: Any) -> tuple[np.ndarray, np.ndarray]:
-    robot = env.raw.robots[0]
-    data = env.sim.data
-    return (np.array(data.site_xpos[robot.eef_site_id], dtype=np.float64),
-            np.array(data.site_xmat[robot.eef_site_id], dtype=np.float64).reshape(3, 3))
-
-
-def _base_rotation(env: Any) -> np.ndarray:
-    robot = env.raw.robots[0]
-    return np.array(env.sim.data.get_body_xmat(robot.robot_model.root_body), dtype=np.float64).reshape(3, 3)
-
-
 def finger_opening(env: Any) -> float:
     """Distance between the two finger joints' positions (m): 0 when shut."""
     qpos = env.sim.data.qpos[env.raw.robots[0]._ref_gripper_joint_pos_indexes]
@@ -148,7 +136,7 @@ def closing_axis(env: Any) -> np.ndarray:
     left = [i for i, n in enumerate(names) if n and n.endswith("leftfinger")]
     right = [i for i, n in enumerate(names) if n and n.endswith("rightfinger")]
     if not left or not right:
-        _, rot = _eef(env)
+        _, rot = eef_pose(env)
         return rot[:, 1]
     axis = np.array(data.xpos[left[0]] - data.xpos[right[0]], dtype=np.float64)
     return axis / max(np.linalg.norm(axis), 1e-9)
@@ -156,11 +144,6 @@ def closing_axis(env: Any) -> np.ndarray:
 
 def _yaw_of(v: np.ndarray) -> float:
     return math.atan2(float(v[1]), float(v[0]))
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _wrap(angle: float, period: float) -> float:
@@ -184,7 +167,7 @@ class LiberoPickPlaceExpert:
     def reset(self, env: Any) -> None:
         self.predicate, self.obj, self.target = goal(env)
         self.phase, self.steps_in_phase, self.retries = "above", 0, 0
-        self._base_rot = _base_rotation(env)
+        self._base_rot = base_rotation(env)
         self._plan_grasp(env)
 
     def _others(self, env: Any) -> list[Box]:
@@ -193,7 +176,7 @@ class LiberoPickPlaceExpert:
 
     def _plan_grasp(self, env: Any) -> None:
         box = object_box(env, self.obj)
-        _, rot = _eef(env)
+        _, rot = eef_pose(env)
         axis = closing_axis(env)
         is_bowl = "bowl" in self.obj
         if is_bowl:
@@ -218,14 +201,14 @@ class LiberoPickPlaceExpert:
             closing_yaw = 0.0 if box.half[0] <= box.half[1] else math.pi / 2  # across the narrower side
         current = _yaw_of(axis)
         turn = _wrap(closing_yaw - current, math.pi)  # the fingers are symmetric: half turns are free
-        self._target_rot = _rot_z(turn) @ rot
+        self._target_rot = rot_z(turn) @ rot
         self._object_half_height = float(box.half[2])
         self._grasp_offset_z = float(box.centre[2] - self._grasp_z)  # object centre above the grasp point
 
     def _place_targets(self, env: Any) -> tuple[np.ndarray, float, float]:
         tbox = target_box(env, self.predicate, self.target)
         obj = object_box(env, self.obj)
-        eef, _ = _eef(env)
+        eef, _ = eef_pose(env)
         below = float(eef[2] - obj.bottom)  # gripper height above the held object's bottom
         carry_z = tbox.top + CARRY_CLEARANCE + below
         lower_z = tbox.top + RELEASE_DROP + below
@@ -236,12 +219,10 @@ class LiberoPickPlaceExpert:
 
     # ---- acting -----------------------------------------------------------------------------------------------------
     def _goto(self, env: Any, target: np.ndarray, gripper: float) -> tuple[np.ndarray, float]:
-        eef, rot = _eef(env)
+        eef, rot = eef_pose(env)
         error = target - eef
-        action = np.empty(7)
-        action[:3] = np.clip(POSITION_GAIN * (self._base_rot.T @ error), -1.0, 1.0)
-        action[3:6] = np.clip(self._base_rot.T @ rotation_log(self._target_rot @ rot.T) / ROTATION_SCALE, -1.0, 1.0)
-        action[6] = gripper
+        action = servo_action(self._base_rot.T @ error, self._base_rot.T @ rotation_log(self._target_rot @ rot.T),
+                              gripper)  # world errors rotated into the base frame
         return action, float(np.linalg.norm(error))
 
     def _next(self, phase: str) -> None:
@@ -249,7 +230,7 @@ class LiberoPickPlaceExpert:
 
     def act(self, env: Any) -> np.ndarray:
         self.steps_in_phase += 1
-        eef, _ = _eef(env)
+        eef, _ = eef_pose(env)
         grasp = np.array([*self._grasp_xy, self._grasp_z])
         if self.phase == "above":
             action, err = self._goto(env, grasp + np.array([0, 0, APPROACH]), OPEN)
