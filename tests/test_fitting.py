@@ -58,9 +58,9 @@ def test_a_missing_or_repeated_callback_and_a_missing_overlay_path_are_refused(t
 @pytest.mark.slow
 def test_an_in_process_fit_returns_its_checkpoint(tmp_path):
     """The bench rows' one-step fit: no shipped config, defaults plus an overlay; the checkpoint it names exists."""
-    from scvc_lightning.benchmarks.evaluation import _eval_checkpoint
+    from scvc_lightning.benchmarks.evaluation import eval_checkpoint
 
-    ckpt = _eval_checkpoint(tmp_path, REPO / "shards")
+    ckpt = eval_checkpoint(tmp_path, REPO / "shards")
     assert ckpt == tmp_path / "ckpt" / "bench.ckpt" and ckpt.is_file()
     run = launch_fit([tmp_path / "fit.yaml"], args=["--trainer.callbacks.init_args.filename", "again"], quiet=True)
     assert run.checkpoint == tmp_path / "ckpt" / "again.ckpt" and run.checkpoint.is_file()
