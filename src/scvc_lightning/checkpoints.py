@@ -24,12 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from scvc_lightning.errors import SCVCError
+
 TRAINED_ON_KEY = "trained_on"  # inside the checkpoint's "scvc" entry
 INFERENCE_KEY = "scvc_inference"  # top level of an inference checkpoint: {"weights", "provenance"}
 ROBOSUITE, LIBERO = "robosuite", "libero"
 
 
-class CheckpointFitError(ValueError):
+class CheckpointFitError(SCVCError, ValueError):
     """A checkpoint that does not fit the tasks it is evaluated on; the message names the mismatch and the fix."""
 
 

@@ -27,6 +27,7 @@ from torch import nn
 
 from scvc_lightning import edm
 from scvc_lightning.blocks import BlockSpec, FrameRole
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.preconditioning import EDMPreconditioning, Preconditioning
 
 FRAMES_OPTIONS = ("invariant", "invariant_and_covariant")
@@ -34,7 +35,7 @@ NOISE_OPTIONS = ("shared", "independent")
 PAIRING_OPTIONS = ("matched", "derangement")
 
 
-class InvariantTargetMismatch(RuntimeError):
+class InvariantTargetMismatch(SCVCError, RuntimeError):
     """The two branches of a pair carry different targets on an invariant frame: the pair is not same-state."""
 
 

@@ -22,11 +22,13 @@ from typing import Any, Mapping
 
 import torch
 
+from scvc_lightning.errors import SCVCError
+
 INSTALL_COMMAND = 'pip install "scvc-lightning[cosmos]"'
 EDITABLE_INSTALL_COMMAND = 'pip install -e ".[cosmos]"'
 
 
-class CosmosExtraMissing(ImportError):
+class CosmosExtraMissing(SCVCError, ImportError):
     """diffusers (the ``cosmos`` extra) is not installed; the message names the install command."""
 
 

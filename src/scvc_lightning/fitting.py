@@ -27,8 +27,10 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
+from scvc_lightning.errors import SCVCError
 
-class FitConfigError(ValueError):
+
+class FitConfigError(SCVCError, ValueError):
     """A fit that cannot be launched as asked; the message names the config, the callback and the fix."""
 
 

@@ -28,6 +28,7 @@ from scvc_lightning.data import schema
 from scvc_lightning.denoisers.base import Conditioning
 from scvc_lightning.denoisers.reference import ReferenceDenoiser
 from scvc_lightning.edm import HybridSchedule, NoiseSchedule, expand_like
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.latents import LatentAssembler, SpaceToDepthCodec, VectorNormalizer
 from scvc_lightning.preconditioning import EDMPreconditioning
 from scvc_lightning.sampling import DEFAULT_SIGMA_CONDITIONING, denoise, sample
@@ -38,7 +39,7 @@ CHECKPOINT_KEY = "scvc"
 ACTION_METRICS = ("nominal", "nominal_mean", "perturbed", "perturbed_mean")
 
 
-class NonFiniteError(FloatingPointError):
+class NonFiniteError(SCVCError, FloatingPointError):
     """A NaN or inf in a batch or in the loss; the message names the step and the sample keys."""
 
 

@@ -17,9 +17,10 @@ from typing import Any, Mapping
 import numpy as np
 
 from scvc_lightning.data import schema
+from scvc_lightning.errors import SCVCError
 
 
-class SampleError(ValueError):
+class SampleError(SCVCError, ValueError):
     """A sample that violates the pair schema; the message names the sample key and the member."""
 
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from scvc_lightning.data import schema
 from scvc_lightning.data.samples import SampleError, decode_sample
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.runs import sha256_file, write_atomic
 
 INDEX_NAME = "index.json"
@@ -40,7 +41,7 @@ REGENERATE_HINT = "regenerate the shards with `scvc render --config configs/rend
 _STAT_FIELDS = ("min", "max", "sum", "sumsq", "count")
 
 
-class ShardError(RuntimeError):
+class ShardError(SCVCError, RuntimeError):
     """A shard or the index violates the on-disk contract; the message names the path and the fix."""
 
 

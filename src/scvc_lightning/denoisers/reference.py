@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from scvc_lightning.denoisers.base import Conditioning
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.latents import extract, inject
 from scvc_lightning.preconditioning import EDMPreconditioning, Preconditioning
 
@@ -58,7 +59,7 @@ def copy_counts(length: int, frame_numel: int, device: torch.device) -> torch.Te
     return torch.bincount(torch.arange(frame_numel, device=device) % length, minlength=length)
 
 
-class UnknownInstructionError(ValueError):
+class UnknownInstructionError(SCVCError, ValueError):
     """An instruction the denoiser's per-instruction embedding was not trained with; names it and the known ones."""
 
 

@@ -21,11 +21,12 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from scvc_lightning.cameras import CameraParams
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.protocol.carve import CarveSpec
 from scvc_lightning.protocol.tasks import CameraTask
 
 
-class BucketError(ValueError):
+class BucketError(SCVCError, ValueError):
     """Tasks that could not be bucketed where every task must be; the message lists them."""
 
 

@@ -35,6 +35,7 @@ import yaml
 
 from scvc_lightning.cameras import NOMINAL, CameraParams, wrap_degrees
 from scvc_lightning.data.schema import CAMERA_FIELDS
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.protocol.regions import Region, RegionError, parse_region
 
 IN_DIST = "in_dist"  # the region name of trained values: the distribution-matched ceiling
@@ -46,7 +47,7 @@ _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _BUCKET_RE = re.compile(r"^[A-Za-z0-9_]+(/[A-Za-z0-9_]+)*$")
 
 
-class CarveError(ValueError):
+class CarveError(SCVCError, ValueError):
     """An invalid carve spec; the message names the YAML field, its value and what to write instead."""
 
 

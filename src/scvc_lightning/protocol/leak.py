@@ -20,6 +20,7 @@ from typing import Any
 
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.data.schema import META_JSON, SPLIT_HELDOUT, SPLIT_TRAIN
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.protocol.carve import CarveSpec
 
 KEY_FIELDS = ("key", "id", "row_id", "pair_id")  # the first present names a row in reports
@@ -28,7 +29,7 @@ SPLITS = (SPLIT_TRAIN, SPLIT_HELDOUT)
 INDEX_JSON = "index.json"
 
 
-class ManifestError(ValueError):
+class ManifestError(SCVCError, ValueError):
     """A manifest or shard directory the guard cannot certify (malformed row, unknown split, missing file)."""
 
 
@@ -68,7 +69,7 @@ class LeakReport:
         return list(dict.fromkeys(v.key for v in self.violations))
 
 
-class LeakError(AssertionError):
+class LeakError(SCVCError, AssertionError):
     """Held-out camera values in training rows; ``violations`` lists each with its row key, field and region."""
 
     def __init__(self, violations: list[Violation]):

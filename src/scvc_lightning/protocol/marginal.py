@@ -24,6 +24,7 @@ from typing import Any
 import yaml
 
 from scvc_lightning.cameras import CameraParams
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.protocol.carve import CarveSpec
 from scvc_lightning.protocol.tasks import CameraTask
 
@@ -31,7 +32,7 @@ DEFAULT_MARGINAL_RESOURCE = "official_marginal.yaml"
 FIT_COMMAND = "scvc protocol fit-marginal --tasks <task_classification.json> --out official_marginal.yaml"
 
 
-class MarginalError(ValueError):
+class MarginalError(SCVCError, ValueError):
     """An invalid marginal file or fit; the message names the field and value."""
 
 

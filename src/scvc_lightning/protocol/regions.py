@@ -13,12 +13,14 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from scvc_lightning.errors import SCVCError
+
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _INTERVAL_RE = re.compile(rf"^\s*([\[(])\s*({_NUMBER})\s*,\s*({_NUMBER})\s*([\])])\s*$")
 _POINTS_RE = re.compile(rf"^\s*\{{\s*({_NUMBER}(?:\s*,\s*{_NUMBER})*)\s*\}}\s*$")
 
 
-class RegionError(ValueError):
+class RegionError(SCVCError, ValueError):
     """A region string that does not parse or is empty; the message names the field and the value."""
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from scvc_lightning.cameras import CameraParams, wrap_degrees
+from scvc_lightning.errors import SCVCError
 
 PACKAGED_CLASSIFICATION = "data/liberoplus_task_classification.json.gz"  # the benchmark's JSON, see data/README.md
 CAMERA_CATEGORY = "Camera Viewpoints"  # the camera track's category in task_classification.json
@@ -25,11 +26,11 @@ _TASK_RE = re.compile(r"^(?P<base>.+?)_view_(?P<params>[^_]+(?:_[^_]+){4})_inits
 _INT_RE = re.compile(r"^-?\d+$")
 
 
-class TaskListError(ValueError):
+class TaskListError(SCVCError, ValueError):
     """A task list file that cannot be read at all (missing, malformed JSON, wrong structure)."""
 
 
-class TaskNameError(ValueError):
+class TaskNameError(SCVCError, ValueError):
     """A task name that is not ``<base>_view_<H>_<V>_<S>_<ER>_<EV>_initstate_<K>``."""
 
 

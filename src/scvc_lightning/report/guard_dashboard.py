@@ -32,6 +32,7 @@ from typing import Any, Sequence
 import numpy as np
 
 # the metric names CovariantGuard logs, spelled once in scvc_lightning.metric_keys
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.metric_keys import (ACTION_MAE_KEY, ACTION_VS_MEAN_KEY, GUARD_KEY, INVARIANT_PREFIX,  # noqa: F401
                                         REFERENCE_KEY, SIGMA_PREFIX)
 
@@ -41,7 +42,7 @@ CALLBACK_HINT = ("add `scvc_lightning.callbacks.CovariantGuard` to trainer.callb
                  "and train on shards with a held-out split, so that it logs guard/covariant_ratio")
 
 
-class GuardLogError(ValueError):
+class GuardLogError(SCVCError, ValueError):
     """No guard metric where one was expected; the message names the files searched and the callback to add."""
 
 

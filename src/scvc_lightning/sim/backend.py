@@ -16,6 +16,8 @@ import platform
 import sys
 from types import ModuleType
 
+from scvc_lightning.errors import SCVCError
+
 _DEFAULT_LINUX_GL = "egl"
 _PROBED = False
 
@@ -34,7 +36,7 @@ class _DropMacroAdvice(logging.Filter):
 _MACRO_FILTER = _DropMacroAdvice()
 
 
-class RenderBackendError(RuntimeError):
+class RenderBackendError(SCVCError, RuntimeError):
     """MuJoCo offscreen rendering is unavailable; the message names ``MUJOCO_GL`` and the packages that fix it."""
 
 

@@ -31,12 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.sim.episodes import DISCOUNT, Episode, monte_carlo_returns, rescale_value
 
 _DEMO = re.compile(r"^demo_(\d+)$")
 
 
-class DemoFileError(ValueError):
+class DemoFileError(SCVCError, ValueError):
     """A demonstration file that is not in LIBERO's layout; the message names the file, the problem and the fix."""
 
 

@@ -40,8 +40,10 @@ from typing import Any
 
 import numpy as np
 
+from scvc_lightning.errors import SCVCError
 
-class LeanStepUnsupported(ValueError):
+
+class LeanStepUnsupported(SCVCError, ValueError):
     """The env's robot, controller or integrator is outside what :class:`LeanStepper` reproduces bit for bit."""
 
 

@@ -39,12 +39,13 @@ import numpy as np
 from scvc_lightning.seeding import derive_seed
 from scvc_lightning.cameras import CameraParams
 from scvc_lightning.data import schema
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.runs import canonical, check_settings, first_difference, write_atomic
 
 CameraSource = Callable[[str, int, int], list[CameraParams]]  # (split, num, seed) -> perturbed cameras
 
 
-class RenderConfigError(ValueError):
+class RenderConfigError(SCVCError, ValueError):
     """A render config that cannot be used; the message names the key, the value and the fix."""
 
 

@@ -41,13 +41,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.runs import write_atomic
 from scvc_lightning.seeding import derive_seed
 
 MAX_ATTEMPTS = 5  # placements tried per demo before the task is reported as not scriptable there
 
 
-class DemoWriteError(RuntimeError):
+class DemoWriteError(SCVCError, RuntimeError):
     """A demo the expert could not record; names the task, the demo and what happened."""
 
 

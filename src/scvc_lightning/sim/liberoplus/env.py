@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.sim.env import AGENTVIEW, RenderSettings, SimEnv, _close_live_envs, _LIVE_ENVS, _seeded_global_numpy
 from scvc_lightning.sim.liberoplus.installation import ensure_liberoplus
 from scvc_lightning.sim.liberoplus.tasks import BenchmarkTask, resolve_task
@@ -61,7 +62,7 @@ CANONICAL_AGENTVIEW: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
 }
 
 
-class LiberoPlusEnvError(RuntimeError):
+class LiberoPlusEnvError(SCVCError, RuntimeError):
     """A LIBERO-Plus task that cannot be used as asked; the message names the problem and the fix."""
 
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.sim.experts import OPEN, CLOSE, POSITION_GAIN, ROTATION_SCALE, rotation_log
 
 APPROACH = 0.10  # m above the grasp point
@@ -37,7 +38,7 @@ RELEASE_DROP = 0.015  # m: lower until the object's bottom is this far above the
 EMPTY_GRASP = 0.004  # m of finger opening below which the hand holds nothing
 
 
-class ExpertError(RuntimeError):
+class ExpertError(SCVCError, RuntimeError):
     """A task the expert cannot script (another goal predicate, a missing object); names the task and the goal."""
 
 

@@ -28,6 +28,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.runs import write_atomic
 
 INSTALL_FIX = ('pip install -e ".[liberoplus]"   (from a checkout; or pip install "scvc-lightning[liberoplus]")')
@@ -40,7 +41,7 @@ CONFIG_DIR_ENV = "SCVC_LIBERO_CONFIG_DIR"  # overrides where scvc keeps the benc
 _READY: "LiberoPlusPaths | None" = None
 
 
-class LiberoPlusMissingError(RuntimeError):
+class LiberoPlusMissingError(SCVCError, RuntimeError):
     """The LIBERO-Plus extra (or a piece of it) is not installed or not usable; the message names the fix."""
 
 

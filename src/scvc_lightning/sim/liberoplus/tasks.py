@@ -15,6 +15,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from scvc_lightning.cameras import NOMINAL, CameraParams
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.protocol.tasks import (CAMERA_CATEGORY, load_official_tasks, packaged_classification,
                                            read_task_list_text)
 
@@ -23,11 +24,11 @@ NOMINAL_CATEGORY = "nominal"  # a base task: the camera track's tasks without th
 NUM_CLOSEST = 5
 
 
-class UnknownTaskError(ValueError):
+class UnknownTaskError(SCVCError, ValueError):
     """A name that is no task of the benchmark; the message lists the closest official names."""
 
 
-class NotACameraTaskError(ValueError):
+class NotACameraTaskError(SCVCError, ValueError):
     """An official task of another perturbation category; the message names its category."""
 
 
