@@ -8,12 +8,21 @@ that ``configs/method.yaml`` builds from ``${model.lambda_cv}`` follows an arm o
 module of :mod:`scvc_lightning.commands` with ``build_parser()`` and ``main(argv: list[str] | None) -> int``, over
 the library module that owns its concept; this file only dispatches, and imports each lazily so that
 ``scvc protocol buckets`` never imports robosuite or Lightning.
+
+An error of the package (:class:`~scvc_lightning.errors.SCVCError`) that reaches this file from any subcommand,
+LightningCLI's included, ends the command with one line ``scvc <verb>: <message>`` on stderr and exit code 2; the
+traceback is printed above it only with ``SCVC_DEBUG=1`` or ``scvc --debug <verb> ...``
+(:func:`scvc_lightning.commands.fail`).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from scvc_lightning.commands import DEBUG_ENV, fail
+from scvc_lightning.errors import SCVCError
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
@@ -34,11 +43,12 @@ TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _usage() -> str:
-    lines = ["usage: scvc <subcommand> [options]", "", "training (LightningCLI):"]
+    lines = ["usage: scvc [--debug] <subcommand> [options]", "", "training (LightningCLI):"]
     lines += [f"  {name:<11}Lightning's {name} on SCVCModule + PairDataModule" for name in LIGHTNING_SUBCOMMANDS]
     lines += ["", "tools:"]
     lines += [f"  {name:<11}{help_}" for name, (_, help_) in TOOL_SUBCOMMANDS.items()]
-    lines += ["", "Run `scvc <subcommand> --help` for its options."]
+    lines += ["", "Run `scvc <subcommand> --help` for its options. --debug (or SCVC_DEBUG=1) shows the traceback of an",
+              "error the package reports in one line."]
     return "\n".join(lines)
 
 
@@ -63,21 +73,29 @@ def _close_process_group() -> None:
 def main(argv: list[str] | None = None) -> int:
     from_command_line = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--debug"]:  # before the subcommand, so that it can clash with no subcommand's options
+        os.environ[DEBUG_ENV] = "1"
+        argv, from_command_line = argv[1:], False
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
     name = argv[0]
-    if name in LIGHTNING_SUBCOMMANDS:
-        try:
-            lightning_cli(None if from_command_line else argv)
-        finally:
-            _close_process_group()
-        return 0
-    if name not in TOOL_SUBCOMMANDS:
+    if name not in LIGHTNING_SUBCOMMANDS and name not in TOOL_SUBCOMMANDS:
         print(f"scvc: unknown subcommand {name!r}.\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(TOOL_SUBCOMMANDS[name][0])
-    return int(module.main(argv[1:]) or 0)
+    try:
+        if name in LIGHTNING_SUBCOMMANDS:
+            try:
+                cli = lightning_cli(None if from_command_line else argv)
+            finally:
+                _close_process_group()
+            for line in cli.summary:
+                print(line)
+            return 0
+        module = importlib.import_module(TOOL_SUBCOMMANDS[name][0])
+        return int(module.main(argv[1:]) or 0)
+    except SCVCError as err:
+        return fail(f"scvc {name}", err)
 
 
 if __name__ == "__main__":

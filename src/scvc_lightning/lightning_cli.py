@@ -1,6 +1,6 @@
 """``scvc fit|validate|test|predict``: Lightning's ``LightningCLI`` over :class:`SCVCModule` and :class:`PairDataModule`.
 
-Three things a plain ``LightningCLI`` gets wrong for this package's configs, and what :class:`SCVCLightningCLI`
+Four things a plain ``LightningCLI`` gets wrong for this package's configs, and what :class:`SCVCLightningCLI`
 does about them:
 
 - **The run name.** ``configs/method.yaml`` names its loggers ``${model.frames}-...-lambda${model.lambda_cv}``, so the
@@ -12,8 +12,12 @@ does about them:
 - **One run, one folder.** A CSV and a TensorBoard logger each pick their next free ``version_N`` on their own, so
   the second lands one version after the first. Loggers of both kinds left at ``version: null`` get one shared
   version: the first that is free under every one of them.
-- **Where it went.** After ``fit`` the run directory and the last checkpoint are printed; ``validate`` and ``test``
-  print their run directory.
+- **Unpickling.** ``Trainer.fit``/``validate``/``test``/``predict`` read ``--ckpt_path`` with ``weights_only=None``,
+  which torch before 2.6 takes as ``False``: a checkpoint could run the code it carries. The CLI sets
+  ``weights_only`` to ``True`` unless ``--weights_only false`` says otherwise, so under every torch the package
+  accepts such a checkpoint is refused.
+- **Where it went.** After ``fit`` the run directory and the last checkpoint are named in
+  :attr:`SCVCLightningCLI.summary` (``validate`` and ``test``: their run directory), the lines ``scvc`` prints last.
 
 It also adds :class:`~scvc_lightning.callbacks.progress.StepProgressBar` when no config names a progress bar, and
 silences, with the reasons below, the third-party messages that a plain run prints and a user can do nothing about.
@@ -110,10 +114,20 @@ def shared_version(loggers: list[Any]) -> int | None:
 
 
 class SCVCLightningCLI(LightningCLI):
-    """LightningCLI with one version folder per run, a step bar, and a closing line naming the outputs."""
+    """LightningCLI with one version folder per run, a step bar, and closing lines naming the outputs.
+
+    ``summary``: the lines naming the run directory and the last checkpoint, filled on global rank 0 after ``fit``,
+    ``validate`` or ``test`` (empty on other ranks); ``scvc`` prints them.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.summary: list[str] = []
+        super().__init__(*args, **kwargs)
 
     def before_instantiate_classes(self) -> None:
         config = self.config[self.subcommand] if self.subcommand else self.config
+        if self.subcommand and "weights_only" in config and config["weights_only"] is None:
+            config["weights_only"] = True
         loggers = config.get("trainer", {}).get("logger")
         # ranks other than 0 write no logs; their version would only be a guess at rank 0's
         if isinstance(loggers, list) and rank_zero_only.rank == 0:
@@ -134,16 +148,17 @@ class SCVCLightningCLI(LightningCLI):
         return super()._instantiate_trainer(config, callbacks)
 
     def _say_where(self, what: str) -> None:
-        log_dir = self.trainer.log_dir  # a collective under DDP: every rank asks, rank 0 prints
+        log_dir = self.trainer.log_dir  # a collective under DDP: every rank asks, rank 0 records
         if self.trainer.is_global_zero and log_dir is not None:
-            print(f"{what} run directory: {log_dir}")
+            self.summary.append(f"{what} run directory: {log_dir}")
 
     def after_fit(self) -> None:
         self._say_where("fit")
         callback = self.trainer.checkpoint_callback
         if self.trainer.is_global_zero and callback is not None:
             last = callback.last_model_path or callback.best_model_path
-            print(f"last checkpoint: {last}" if last else "no checkpoint was written (ModelCheckpoint saved none)")
+            self.summary.append(f"last checkpoint: {last}" if last
+                                else "no checkpoint was written (ModelCheckpoint saved none)")
 
     def after_validate(self) -> None:
         self._say_where("validate")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 
 import numpy as np
@@ -43,7 +42,10 @@ def bench_bootstrap(repeats: int) -> list[Row]:
                 goal="well under 1 s")]
 
 
-def main(argv: list[str] | None = None) -> int:
+def report(argv: list[str] | None = None) -> str:
+    """Parse ``argv`` (``python -m scvc_lightning.benchmarks.bootstrap --help``), measure, and return the report this
+    script prints."""
+    out: list[str] = []
     parser = argparse.ArgumentParser(prog="python -m scvc_lightning.benchmarks.bootstrap",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=1_599, help="tasks per arm (default: the official 1,599)")
@@ -60,12 +62,12 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         result = paired_task_bootstrap(control, method, num_resamples=args.resamples, seed=0)
         times.append(time.perf_counter() - start)
-    print(f"paired task bootstrap: {args.resamples:,} resamples x {args.tasks:,} tasks")
-    print(f"  best {min(times) * 1e3:.1f} ms, median {statistics.median(times) * 1e3:.1f} ms "
-          f"over {args.repeats} runs")
-    print(f"  delta {result.delta:+.2f} points, 95% CI ({result.low:+.2f}, {result.high:+.2f})")
-    return 0
+    out.append(f"paired task bootstrap: {args.resamples:,} resamples x {args.tasks:,} tasks")
+    out.append(f"  best {min(times) * 1e3:.1f} ms, median {statistics.median(times) * 1e3:.1f} ms "
+               f"over {args.repeats} runs")
+    out.append(f"  delta {result.delta:+.2f} points, 95% CI ({result.low:+.2f}, {result.high:+.2f})")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    print(report())

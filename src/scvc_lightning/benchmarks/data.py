@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import resource
-import sys
 import tarfile
 import tempfile
 import time
@@ -146,7 +145,10 @@ def bench_data(shards: Path | None, batch_size: int, num_workers: int, repeats: 
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
+def report(argv: list[str] | None = None) -> str:
+    """Parse ``argv`` (``python -m scvc_lightning.benchmarks.data --help``), measure, and return the report this
+    script prints."""
+    out: list[str] = []
     parser = argparse.ArgumentParser(prog="python -m scvc_lightning.benchmarks.data",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--shards", type=Path, default=None, help="existing shard dir (default: synthetic shards)")
@@ -173,17 +175,18 @@ def main(argv: list[str] | None = None) -> int:
         dm_rate, dm_count = best_rate(lambda: datamodule_epoch(loader), args.repeats)
         raw_cpu = cpu_per_sample(lambda: raw_tar_epoch(shard_dir))
         dm_cpu = cpu_per_sample(lambda: datamodule_epoch(loader), loader)
-    print(f"shards: {raw_count} samples, {num_bytes / 2 ** 20:.1f} MiB, {num_bytes / raw_count / 1024:.1f} KiB/sample")
-    print(f"raw tar reading:  {raw_rate:9.0f} samples/s")
-    print(f"PairDataModule:   {dm_rate:9.0f} samples/s  ({dm_count} samples/epoch, batch {args.batch_size}, "
-          f"{args.num_workers} workers)")
-    print(f"ratio (PairDataModule / raw): {dm_rate / raw_rate:.3f}")
+    out.append(f"shards: {raw_count} samples, {num_bytes / 2 ** 20:.1f} MiB, "
+               f"{num_bytes / raw_count / 1024:.1f} KiB/sample")
+    out.append(f"raw tar reading:  {raw_rate:9.0f} samples/s")
+    out.append(f"PairDataModule:   {dm_rate:9.0f} samples/s  ({dm_count} samples/epoch, batch {args.batch_size}, "
+               f"{args.num_workers} workers)")
+    out.append(f"ratio (PairDataModule / raw): {dm_rate / raw_rate:.3f}")
     if raw_cpu is not None and dm_cpu is not None:
-        print(f"CPU per sample: raw {raw_cpu:.0f} us (one process), PairDataModule {dm_cpu:.0f} us (main process and "
-              f"workers); on {args.num_workers or 1} idle core(s) for the workers that bounds the ratio at "
-              f"{max(1, args.num_workers) * raw_cpu / dm_cpu:.2f}  (load {os.getloadavg()[0]:.2f})")
-    return 0
+        out.append(f"CPU per sample: raw {raw_cpu:.0f} us (one process), PairDataModule {dm_cpu:.0f} us (main "
+                   f"process and workers); on {args.num_workers or 1} idle core(s) for the workers that bounds the "
+                   f"ratio at {max(1, args.num_workers) * raw_cpu / dm_cpu:.2f}  (load {os.getloadavg()[0]:.2f})")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    print(report())

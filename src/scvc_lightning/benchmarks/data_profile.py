@@ -13,7 +13,6 @@ import argparse
 import io
 import json
 import os
-import sys
 import time
 from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
@@ -101,7 +100,10 @@ def profile(shard_dir: Path, repeats: int, batch_size: int = 16) -> list[tuple[s
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
+def report(argv: list[str] | None = None) -> str:
+    """Parse ``argv`` (``python -m scvc_lightning.benchmarks.data_profile --help``), measure, and return the report this
+    script prints."""
+    out: list[str] = []
     parser = argparse.ArgumentParser(prog="data_profile", description=__doc__.splitlines()[0])
     parser.add_argument("--shards", type=Path, default=Path("shards"))
     parser.add_argument("--repeats", type=int, default=3)
@@ -109,13 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     rows = profile(args.shards, args.repeats)
     load = os.getloadavg()
-    print(f"us per sample, one process, best of {args.repeats}, {args.shards} (load {load[0]:.2f} / {load[1]:.2f})")
-    print("| stage | before issue 14 | now |\n|---|---:|---:|")
+    out.append(f"us per sample, one process, best of {args.repeats}, {args.shards} "
+               f"(load {load[0]:.2f} / {load[1]:.2f})")
+    out.append("| stage | before issue 14 | now |\n|---|---:|---:|")
     for name, ref, fast in rows:
-        print(f"| {name} | {ref:.0f} | {fast:.0f} |")
-    print(f"| total | {sum(r for _, r, _ in rows):.0f} | {sum(f for _, _, f in rows):.0f} |")
-    return 0
+        out.append(f"| {name} | {ref:.0f} | {fast:.0f} |")
+    out.append(f"| total | {sum(r for _, r, _ in rows):.0f} | {sum(f for _, _, f in rows):.0f} |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    print(report())

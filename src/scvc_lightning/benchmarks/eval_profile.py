@@ -14,7 +14,6 @@ import argparse
 import contextlib
 import os
 import statistics
-import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -123,7 +122,10 @@ def construction(num: int = 3) -> dict[str, tuple[float, float]]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def report(argv: list[str] | None = None) -> str:
+    """Parse ``argv`` (``python -m scvc_lightning.benchmarks.eval_profile --help``), measure, and return the report this
+    script prints."""
+    out: list[str] = []
     parser = argparse.ArgumentParser(prog="eval_profile", description=__doc__.splitlines()[0])
     parser.add_argument("--ckpt", type=Path, default=None)
     parser.add_argument("--shards", type=Path, default=Path("shards"))
@@ -152,23 +154,25 @@ def main(argv: list[str] | None = None) -> int:
     results = {name: {k: statistics.median(m.get(k, 0.0) for m in runs) for k in runs[0]}
                for name, runs in measured.items()}
     load = os.getloadavg()
-    print(f"ms per episode: {args.episodes} Lift episodes of {args.max_steps} steps, config-size model, 1 torch "
-          f"thread, median of {args.rounds} rounds, arms in alternating order (load {load[0]:.2f} / {load[1]:.2f})")
-    print("| component | " + " | ".join(arms) + " |\n|---|" + "---:|" * len(arms))
+    out.append(f"ms per episode: {args.episodes} Lift episodes of {args.max_steps} steps, config-size model, 1 torch "
+               f"thread, median of {args.rounds} rounds, arms in alternating order "
+               f"(load {load[0]:.2f} / {load[1]:.2f})")
+    out.append("| component | " + " | ".join(arms) + " |\n|---|" + "---:|" * len(arms))
     for key in ("plan", "env step", "observe", "other", "total"):
-        print(f"| {key} | " + " | ".join(f"{results[name].get(key, 0.0):.0f}" for name in arms) + " |")
+        out.append(f"| {key} | " + " | ".join(f"{results[name].get(key, 0.0):.0f}" for name in arms) + " |")
     first = results[next(iter(arms))]["total"]
-    print("speed-up over the first column: " + ", ".join(f"{first / results[name]['total']:.2f}" for name in arms))
-    print("\n| env construction (Lift, 64 px) | CPU s per env | MiB per env |\n|---|---:|---:|")
+    out.append("speed-up over the first column: "
+               + ", ".join(f"{first / results[name]['total']:.2f}" for name in arms))
+    out.append("\n| env construction (Lift, 64 px) | CPU s per env | MiB per env |\n|---|---:|---:|")
     for name, (cpu, mib) in construction().items():
-        print(f"| {name} | {cpu:.2f} | {mib:.0f} |")
+        out.append(f"| {name} | {cpu:.2f} | {mib:.0f} |")
     built = liberoplus_construction()
     if built:
-        print("\n| LIBERO-Plus env (128 px, rendered once) | CPU s | MiB |\n|---|---:|---:|")
+        out.append("\n| LIBERO-Plus env (128 px, rendered once) | CPU s | MiB |\n|---|---:|---:|")
         for name, cpu, mib in built:
-            print(f"| {name} | {cpu:.2f} | {mib:.0f} |")
-    return 0
+            out.append(f"| {name} | {cpu:.2f} | {mib:.0f} |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    print(report())

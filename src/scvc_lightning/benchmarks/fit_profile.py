@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -208,7 +207,10 @@ def format_profile(profile: FitProfile) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def report(argv: list[str] | None = None) -> str:
+    """Parse ``argv`` (``python -m scvc_lightning.benchmarks.fit_profile --help``), measure, and return the report this
+    script prints."""
+    out: list[str] = []
     parser = argparse.ArgumentParser(prog="python -m scvc_lightning.benchmarks.fit_profile",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", action="append", type=Path, default=None,
@@ -238,14 +240,14 @@ def main(argv: list[str] | None = None) -> int:
             "max_batches": args.guard_max_batches}}, ", ".join(map(str, configs)))
         overlay.setdefault("trainer", {})["callbacks"] = cbs
     profile = profile_fit(configs, args.shards, args.steps, args.val_every, overlay)
-    print(format_profile(profile))
+    out.append(format_profile(profile))
     if args.json:
         args.json.write_text(json.dumps(profile.to_dict(), indent=1) + "\n")
-    return 0
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    print(report())
 
 
 def bench_fit(shards: Path | None, quick: bool, configs: Sequence[str | Path] = ("configs/method.yaml",)) -> list:

@@ -113,7 +113,10 @@ def bench_render(num_processes: int, quick: bool) -> list[Row]:
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
+def report(argv: list[str] | None = None) -> str:
+    """Parse ``argv`` (``python -m scvc_lightning.benchmarks.render --help``), measure, and return the report this
+    script prints."""
+    out: list[str] = []
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--pairs", type=int, default=60, help="pairs rendered per process")
@@ -126,13 +129,13 @@ def main(argv: list[str] | None = None) -> int:
     ensure_gl_default()  # what the spawned workers inherit
     counts = sorted({1, max(1, args.processes)})
     lines = [(str(n), *measure(n, args.image_size, args.frames, args.pairs)) for n in counts]
-    print(f"Lift agentview, {args.image_size}x{args.image_size}, MSAA off, reflections off, "
-          f"{os.cpu_count()} CPUs, MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
-    print(f"{'processes':>9} {'raw frames/s':>13} {'bound pairs/s':>14} {'pairs/s':>9} {'fraction':>9}")
+    out.append(f"Lift agentview, {args.image_size}x{args.image_size}, MSAA off, reflections off, "
+               f"{os.cpu_count()} CPUs, MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+    out.append(f"{'processes':>9} {'raw frames/s':>13} {'bound pairs/s':>14} {'pairs/s':>9} {'fraction':>9}")
     for procs, raw, pairs in lines:
-        print(f"{procs:>9} {raw:>13.1f} {raw / 4:>14.1f} {pairs:>9.1f} {pairs / (raw / 4):>9.2f}")
-    return 0
+        out.append(f"{procs:>9} {raw:>13.1f} {raw / 4:>14.1f} {pairs:>9.1f} {pairs / (raw / 4):>9.2f}")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    print(report())

@@ -6,6 +6,8 @@ import argparse
 import sys
 import warnings
 
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.evaluation.compare import (COMPARISON_JSON, DEFAULT_RESAMPLES, FOREST_PNG, RESULTS_FILENAME,
                                                TABLE_CSV, TABLE_MD, CellMismatchError, compare_dirs)
 from scvc_lightning.evaluation.records import RecordError, TruncatedRecordWarning
@@ -47,9 +49,8 @@ def main(argv: list[str] | None = None) -> int:
             finally:  # a truncated last record is worth knowing even when the pairing then fails
                 for warning in caught:
                     print(f"scvc compare: warning: {warning.message}", file=sys.stderr)
-    except (FileNotFoundError, RecordError, CellMismatchError) as err:
-        print(f"scvc compare: error: {err}", file=sys.stderr)
-        return 2
+    except (SCVCError, RecordError, CellMismatchError, FileNotFoundError) as err:  # unreadable or unpaired runs
+        return fail("scvc compare: error", err)
     if num_seed_mismatches:
         print(f"scvc compare: warning: {num_seed_mismatches} cells ran with different episode seeds in the two "
               "runs; the comparison stays paired by task, but initial states may differ", file=sys.stderr)

@@ -16,6 +16,8 @@ from typing import Any
 
 import yaml
 
+from scvc_lightning.commands import fail
+
 KEYS = {"out", "work", "seed", "noise_std", "max_steps", "num_demos", "tasks", "measure_states"}
 
 
@@ -69,8 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = load(args.config)
     except (OSError, ValueError) as exc:
-        print(f"scvc demos: {exc}", file=sys.stderr)
-        return 2
+        return fail("scvc demos", exc)
     if args.num_demos is not None:
         config["num_demos"] = args.num_demos
     tasks = args.tasks or list(config["tasks"])

@@ -19,7 +19,9 @@ import json
 import sys
 from pathlib import Path
 
-from scvc_lightning.checkpoints import CheckpointFitError, evaluation_record, export_inference_checkpoint
+from scvc_lightning.checkpoints import evaluation_record, export_inference_checkpoint
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.runs import git_commit, sha256_file, write_json_atomic
 
 
@@ -53,9 +55,8 @@ def main(argv: list[str] | None = None) -> int:
         record = export_inference_checkpoint(source, out, weights=args.weights, training=training)
         sha = sha256_file(out)
         evaluations = [evaluation_record(Path(d), sha) for d in args.eval]
-    except (CheckpointFitError, FileNotFoundError, ValueError) as exc:
-        print(f"scvc export: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, FileNotFoundError, ValueError) as exc:
+        return fail("scvc export", exc)
     commit = git_commit(Path.cwd())
     provenance = {"file": out.name, "sha256": sha, "size_bytes": out.stat().st_size, **record,
                   "exported_at_commit": None if commit is None else str(commit), "evaluations": evaluations}

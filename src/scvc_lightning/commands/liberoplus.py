@@ -7,7 +7,6 @@ that installed the package) and for checking an install.
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,14 +17,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     build_parser().parse_args(argv)
+    from scvc_lightning.commands import fail
     from scvc_lightning.sim.liberoplus.installation import LiberoPlusMissingError, ensure_liberoplus
     from scvc_lightning.sim.liberoplus.tasks import catalogue
 
     try:
         paths = ensure_liberoplus()
     except LiberoPlusMissingError as exc:
-        print(f"scvc liberoplus: {exc}", file=sys.stderr)
-        return 2
+        return fail("scvc liberoplus", exc)
     cat = catalogue()
     print(f"benchmark:  {paths.benchmark_root}\nassets:     {paths.package_assets} -> {paths.assets}\n"
           f"config:     {paths.config_dir / 'config.yaml'}\n"

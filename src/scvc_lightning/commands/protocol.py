@@ -19,15 +19,17 @@ import json
 import sys
 from pathlib import Path
 
+from scvc_lightning.commands import EXIT_BAD_INPUT, fail
 from scvc_lightning.data.schema import CAMERA_FIELDS
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.protocol.buckets import assign_buckets
-from scvc_lightning.protocol.carve import CarveError, CarveSpec
-from scvc_lightning.protocol.leak import ManifestError, read_rows, scan_rows
+from scvc_lightning.protocol.carve import CarveSpec
+from scvc_lightning.protocol.leak import read_rows, scan_rows
 from scvc_lightning.protocol.marginal import MarginalError, describe_source, fit_marginal
 from scvc_lightning.protocol.sampler import coverage_report, sample_heldout_cameras, sample_training_cameras
-from scvc_lightning.protocol.tasks import TaskListError, load_official_tasks, packaged_classification
+from scvc_lightning.protocol.tasks import load_official_tasks, packaged_classification
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED = 0, 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,14 +95,12 @@ def main(argv: list[str] | None = None) -> int:
         carve = CarveSpec.from_yaml(args.carve) if args.carve is not None else CarveSpec.default()
         return {"buckets": _buckets, "check": _check, "fit-marginal": _fit_marginal, "sample": _sample}[
             args.command](args, carve)
-    except (CarveError, TaskListError, ManifestError, MarginalError) as err:
-        print(f"scvc protocol {args.command}: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    except SCVCError as err:  # an invalid carve, task list, manifest or marginal
+        return fail(f"scvc protocol {args.command}", err, EXIT_BAD_INPUT)
     except ValueError as err:  # a bad sampler argument (max_offset, jitter): named by the sampler
         if args.command != "sample":
             raise
-        print(f"scvc protocol {args.command}: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return fail(f"scvc protocol {args.command}", err, EXIT_BAD_INPUT)
 
 
 def _task_file(args: argparse.Namespace) -> Path:

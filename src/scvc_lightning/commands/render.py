@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.sim import render
-from scvc_lightning.sim.backend import RenderBackendError
-from scvc_lightning.sim.render import RenderConfigError, load_config, render_dataset
+from scvc_lightning.sim.render import load_config, render_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,8 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.latents:
             summary["latents"] = {"config": args.latents, "codec": spec,
                                   **add_latents(config.output_dir, codec, init=spec["init_args"])}
-    except (RenderConfigError, RenderBackendError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"scvc render: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, FileNotFoundError, ValueError, ImportError) as exc:
+        return fail("scvc render", exc)
     print(json.dumps(summary, indent=1, sort_keys=True))
     return 0

@@ -12,7 +12,9 @@ import json
 import sys
 from typing import Sequence
 
+from scvc_lightning.commands import fail
 from scvc_lightning.data.schema import CAMERA_FIELDS
+from scvc_lightning.errors import SCVCError
 
 FRAME_CHOICES = ("invariant", "covariant", "all")
 
@@ -104,9 +106,8 @@ def _premise(args: argparse.Namespace) -> int:
     try:
         rows = measure(args.control, args.shards, methods=methods, split=args.split, num_pairs=args.num_pairs,
                        sigmas=args.sigmas, seed=args.seed, by=args.by, bins=args.bins)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"scvc verify premise: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, FileNotFoundError, ValueError) as exc:
+        return fail("scvc verify premise", exc)
     print(json.dumps(as_json(rows), indent=1) if args.json else table(rows))
     return 0
 
@@ -200,8 +201,7 @@ def _noise_pairing(args: argparse.Namespace) -> int:
             results = noise_pairing_for_module(module, batch, args.sigmas, num_draws=args.num_draws, seed=args.seed,
                                                frames=args.frames)
         except ValueError as exc:
-            print(f"scvc verify noise-pairing: {exc}", file=sys.stderr)
-            return 1
+            return fail("scvc verify noise-pairing", exc, 1)
         num_pairs = int(batch[schema.IS_PAIR].bool().sum())
         source = f"checkpoint {args.ckpt}, {num_pairs} {args.split} pairs"
     passed = all(r.agrees(args.num_se) for r in results)
@@ -238,8 +238,7 @@ def _action_frame(args: argparse.Namespace) -> int:
             results = run_probe(args.probe, num_episodes=args.episodes, num_steps=args.steps, seed=args.seed,
                                 base_yaws_deg=args.base_yaw, amplitude=args.amplitude)
         except ValueError as exc:
-            print(f"scvc verify action-frame: {exc}", file=sys.stderr)
-            return 2
+            return fail("scvc verify action-frame", exc)
         passed = all(r.base_fit.passed(thresholds) for r in results)
         if args.json:
             print(json.dumps({"source": f"probe {args.probe}", "passed": passed, "probes": [
@@ -254,9 +253,8 @@ def _action_frame(args: argparse.Namespace) -> int:
     try:
         actions, displacements, kind = load_rows(args.paths, args.split, lag=args.lag, notes=notes)
         result = assess(actions, displacements, thresholds)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"scvc verify action-frame: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, ValueError, FileNotFoundError) as exc:
+        return fail("scvc verify action-frame", exc)
     if args.json:
         print(json.dumps({"source": kind, "notes": notes, "lag": args.lag, **result.to_json(thresholds)}, indent=2))
     else:
@@ -271,5 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     handlers = {"shrinkage": _shrinkage, "noise-pairing": _noise_pairing, "action-frame": _action_frame,
                 "premise": _premise}
-    return handlers[args.check](args)
+    try:
+        return handlers[args.check](args)
+    except SCVCError as err:  # e.g. a checkpoint or shard directory a check cannot read
+        return fail(f"scvc verify {args.check}", err)
 

@@ -20,10 +20,11 @@ from pathlib import Path
 from typing import Sequence
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.evaluation.records import SuccessRate, read_records, summarise
 
 
-class CurveError(ValueError):
+class CurveError(SCVCError, ValueError):
     """An evaluation directory that cannot give a point; the message names the directory and the fix."""
 
 
@@ -36,11 +37,19 @@ class CurvePoint:
 
 
 def checkpoint_step(ckpt: Path) -> int:
-    """The ``global_step`` a Lightning checkpoint was saved at (the file is read on CPU; weights are not used)."""
+    """The ``global_step`` a Lightning checkpoint was saved at (memory-mapped on CPU with ``weights_only=True``, so
+    a file that carries anything but tensors and plain containers is refused, never run; weights are not used)."""
+    import pickle
+
     import torch
 
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True)
-    if "global_step" not in checkpoint:
+    try:
+        checkpoint = torch.load(ckpt, map_location="cpu", weights_only=True, mmap=True)
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CurveError(f"{ckpt}: not a checkpoint torch reads with weights_only=True ({first}); give a checkpoint "
+                         "written by `scvc fit`") from None
+    if not isinstance(checkpoint, dict) or "global_step" not in checkpoint:
         raise CurveError(f"{ckpt}: no global_step in the checkpoint; give a checkpoint written by `scvc fit`")
     return int(checkpoint["global_step"])
 

@@ -16,6 +16,9 @@ import importlib
 import sys
 from typing import Sequence
 
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
+
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "guard": ("scvc_lightning.commands.report.guard", "guard ratio against step for several runs (PNG or HTML)"),
     "ghosting": ("scvc_lightning.commands.report.ghosting", "decoded future scenes of two checkpoints, both views"),
@@ -41,5 +44,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"scvc report: unknown subcommand {argv[0]!r}.\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
-    return int(module.main(argv[1:]) or 0)
+    try:
+        return int(module.main(argv[1:]) or 0)
+    except SCVCError as err:  # one the report's own command leaves to its dispatcher
+        return fail(f"scvc report {argv[0]}", err)
 

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.report import curve
-from scvc_lightning.report.curve import CurveError, curve_point, curve_table, draw_curve
+from scvc_lightning.report.curve import curve_point, curve_table, draw_curve
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,9 +32,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--target {args.target}: give a proportion in (0, 1], e.g. 0.8")
     try:
         points = sorted((curve_point(d, args.bucket) for d in args.eval_dirs), key=lambda p: (p.step, p.eval_dir))
-    except (CurveError, FileNotFoundError) as exc:
-        print(f"scvc report curve: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, FileNotFoundError) as exc:  # a directory without a point (CurveError), unreadable records
+        return fail("scvc report curve", exc)
     draw_curve(points, args.out, args.bucket, args.target, args.title)
     args.out.with_suffix(".json").write_text(json.dumps([asdict(p) for p in points], indent=2) + "\n")
     print(curve_table(points, args.bucket))

@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.report import ghosting
 from scvc_lightning.report.ghosting import ghosting_predictions, heldout_pairs, write_ghosting_figure
 
@@ -55,9 +57,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         batch = heldout_pairs(args.pairs, args.num_pairs, args.select, args.split)
         preds = ghosting_predictions(modules, batch, args.label, args.mode, args.sigma, args.seed, args.num_steps)
         out = write_ghosting_figure(preds, args.out, args.scale)
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        print(f"scvc report ghosting: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, ValueError, FileNotFoundError, KeyError) as exc:  # SCVCError: shards (ShardError), ...
+        return fail("scvc report ghosting", exc)
     print(f"pairs: {preds.keys}\nA = {args.ckpt[0]} ({preds.labels[0]})\nB = {args.ckpt[1]} ({preds.labels[1]})\n"
           f"{preds.description}\nwrote {out}")
     return 0

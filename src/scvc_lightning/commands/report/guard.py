@@ -7,8 +7,10 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.report import guard_dashboard as guard
-from scvc_lightning.report.guard_dashboard import GUARD_KEY, GuardLogError, last_values_table, load_guard_runs, plot_guard
+from scvc_lightning.report.guard_dashboard import GUARD_KEY, last_values_table, load_guard_runs, plot_guard
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,9 +33,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         runs = load_guard_runs(args.run_dirs, skipped=skipped)
         out = plot_guard(runs, args.out, per_sigma=args.per_sigma, title=args.title)
-    except (GuardLogError, FileNotFoundError) as exc:
-        print(f"scvc report guard: {exc}", file=sys.stderr)
-        return 2
+    except (SCVCError, FileNotFoundError) as exc:
+        return fail("scvc report guard", exc)
     for log_dir in skipped:
         print(f"note: {log_dir} has no {GUARD_KEY} (not plotted)", file=sys.stderr)
     print(f"{'run':<58} {'source':<13}{'last step':>10}{'last guard':>12}{'1/(1+4l)':>10}")

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from scvc_lightning.commands import fail
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.report import wrong_coordinate
 from scvc_lightning.report.wrong_coordinate import ARMS, arm_configs, run_arm, verdict
 
@@ -58,11 +60,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 entries.append(run_arm(arm, arm_configs(configs, arm), shards, out_root, args.max_steps,
                                        args.val_check_interval, args.guard_max_batches))
-            except (RuntimeError, ValueError) as exc:
-                print(f"scvc report wrong-coordinate: {exc}", file=sys.stderr)
-                return 2
+            except (SCVCError, RuntimeError, ValueError) as exc:  # RuntimeError: a failed fit, naming its log
+                return fail("scvc report wrong-coordinate", exc)
             summary_path.write_text(json.dumps({"arms": entries}, indent=2))
-    from scvc_lightning.report.guard_dashboard import GuardLogError, load_guard_runs, plot_guard
+    from scvc_lightning.report.guard_dashboard import load_guard_runs, plot_guard
 
     figure = Path(args.figure) if args.figure else out_root / "guard.png"
     labelled = []
@@ -77,9 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             first[entry["arm"]], last[entry["arm"]] = float(run.values[0]), float(run.values[-1])
             entry.update(first_guard=first[entry["arm"]], last_guard=last[entry["arm"]],
                          last_step=int(run.steps[-1]), reference=run.reference)
-    except GuardLogError as exc:
-        print(f"scvc report wrong-coordinate: {exc}", file=sys.stderr)
-        return 2
+    except SCVCError as exc:  # a guard log that cannot be read (GuardLogError)
+        return fail("scvc report wrong-coordinate", exc)
     plot_guard(labelled, figure, per_sigma=True, title="held-out guard: method, control, wrong coordinate")
     summary_path.write_text(json.dumps({"arms": entries}, indent=2))
     print(f"{'arm':<18}{'steps':>7}{'wall s':>9}{'first':>9}{'last':>9}{'1/(1+4l)':>10}")
