@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 
+from scvc_lightning.commands import fail
 from scvc_lightning.errors import SCVCError
 from scvc_lightning.evaluation import driver
 from scvc_lightning.evaluation.config import ALL_BUCKETS, ENV_STEPS, EvalConfig, EvalConfigError, read_eval_yaml
@@ -101,7 +101,6 @@ def main(argv: list[str] | None = None) -> int:
             data = driver.evaluate(config, args.ckpt, args.out, show_progress=not args.no_progress,
                                    shard_index=args.shard_index, num_shards=args.num_shards)
     except (SCVCError, FileNotFoundError) as exc:
-        print(f"scvc eval: {exc}", file=sys.stderr)
-        return 2
+        return fail("scvc eval", exc)
     print(summary_markdown(data))
     return 0

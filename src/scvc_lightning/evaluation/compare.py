@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.evaluation.records import (
     NUM_EXAMPLES,
     RESULTS_FILENAME,
@@ -39,7 +40,7 @@ from scvc_lightning.stats import BootstrapResult, paired_task_bootstrap
 DEFAULT_RESAMPLES = 10_000  # as in the paper's Table II
 
 
-class CellMismatchError(ValueError):
+class CellMismatchError(SCVCError, ValueError):
     """The two runs did not evaluate the same (task_id, trial) cells, or bucket a task differently."""
 
 

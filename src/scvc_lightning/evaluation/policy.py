@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from scvc_lightning.checkpoints import INFERENCE_KEY
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.data import schema
 from scvc_lightning.sim.pairs import CHUNK
 
@@ -42,7 +43,7 @@ WEIGHT_CHOICES: tuple[str, ...] = ("ema", "current")
 CURRENT_STATE_KEY = "current_model_state"  # where Lightning's EMAWeightAveraging keeps the raw weights
 
 
-class CheckpointError(ValueError):
+class CheckpointError(SCVCError, ValueError):
     """A checkpoint that cannot be loaded as a policy; the message names the file and the likely cause."""
 
 

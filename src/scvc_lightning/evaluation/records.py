@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from scvc_lightning.cameras import CameraParams
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.stats import wilson_interval
 
 RESULTS_FILENAME = "episodes.jsonl"  # the records file of an evaluation run directory
@@ -40,7 +41,7 @@ ANGLE_INDICES = (0, 1, 3, 4)  # azimuth, elevation, endpoint yaw, endpoint pitch
 NUM_EXAMPLES = 5  # offending rows quoted in an error message
 
 
-class RecordError(ValueError):
+class RecordError(SCVCError, ValueError):
     """An episode record or records file that cannot be trusted as written."""
 
 
