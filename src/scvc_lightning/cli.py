@@ -30,6 +30,8 @@ TOOL_SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demos": ("scvc_lightning.commands.demos", "scripted LIBERO demonstrations in LIBERO's HDF5 format"),
     "bench": ("scvc_lightning.commands.bench", "performance benchmarks"),
     "experiment": ("scvc_lightning.commands.experiment", "the held-out viewpoint experiment end to end"),
+    "convert": ("scvc_lightning.commands.convert", "the released Cosmos Policy checkpoint as a diffusers directory"),
+    "embed": ("scvc_lightning.commands.embed", "instruction text embeddings (T5 or the release's) into a cache"),
 }
 
 
