@@ -8,8 +8,8 @@ import warnings
 
 from scvc_lightning.commands import fail
 from scvc_lightning.errors import SCVCError
-from scvc_lightning.evaluation.compare import DEFAULT_RESAMPLES, CellMismatchError, compare_dirs
-from scvc_lightning.evaluation.records import RESULTS_FILENAME, RecordError, TruncatedRecordWarning
+from scvc_lightning.evaluation.compare import DEFAULT_RESAMPLES, compare_dirs
+from scvc_lightning.evaluation.records import RESULTS_FILENAME, TruncatedRecordWarning
 from scvc_lightning.report.tables import (COMPARISON_JSON, FOREST_PNG, TABLE_CSV, TABLE_MD, markdown_table,
                                           write_comparison)
 
