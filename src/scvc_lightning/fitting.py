@@ -128,7 +128,7 @@ def launch_fit(configs: Sequence[str | Path], *, overlay: Mapping[str, Any] | No
         return FitRun(argv, cmd, None)
     if cwd is not None:
         raise FitConfigError("cwd applies to a child-process fit only (pass log as well)")
-    from scvc_lightning.cli import lightning_cli
+    from scvc_lightning.lightning_cli import lightning_cli
 
     with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
         cli = lightning_cli(argv)

@@ -33,7 +33,7 @@ _REBUILT_BY_TORCH = {("torch._utils", "_rebuild_tensor_v2"), ("collections", "Or
 _REPLACED: dict[tuple[str, str], Callable[..., Any]] = {("torch.storage", "_load_from_bytes"): _storage_from_bytes}
 
 
-class _TensorDictUnpickler(pickle.Unpickler):
+class _TensorDictUnpickler(pickle.Unpickler):  # unpickle-ok: find_class admits tensor rebuilds and dicts only
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _REPLACED:
             return _REPLACED[(module, name)]
