@@ -1,8 +1,34 @@
-"""Synthetic pair batches and statistics for unit tests (imported as `scvc_testing`; conftest names collide)."""
+"""Synthetic pair batches and statistics for unit tests, and the one rule for tests of an optional extra
+(imported as `scvc_testing`; conftest names collide)."""
 
 from __future__ import annotations
 
+import importlib
+import os
+from types import ModuleType
+from typing import NoReturn
+
+import pytest
 import torch
+
+CI_ENV = "CI"  # set (non-empty) by .ci/run, and by most CI services: every extra is installed there
+
+
+def missing_extra(extra: str, detail: str) -> NoReturn:
+    """Skip the calling test (or module) for a missing ``extra``, naming it and its install command; under ``CI``
+    fail instead, since CI installs every extra (``.ci/run``) and a skip there would hide a broken install."""
+    message = f'needs the {extra} extra, pip install -e ".[{extra}]" ({detail})'
+    if os.environ.get(CI_ENV):
+        pytest.fail(f"{CI_ENV} is set and CI installs every extra, but this test {message}", pytrace=False)
+    pytest.skip(message, allow_module_level=True)
+
+
+def require_extra(module: str, extra: str) -> ModuleType:
+    """``import module`` (a module of ``extra``), or :func:`missing_extra` when it cannot be imported."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        missing_extra(extra, f"import {module}: {exc}")
 
 
 def make_batch(batch_size: int = 6, num_rollout: int = 2, image_size: int = 16, seed: int = 0, wrist: bool = False):

@@ -11,16 +11,16 @@ import pytest
 import torch
 import yaml
 
-pytest.importorskip("diffusers")
+from scvc_testing import make_batch, make_stats, write_synthetic_shards
 
-from scvc_testing import make_batch, make_stats, write_synthetic_shards  # noqa: E402
+from scvc_lightning.cli import lightning_cli
+from scvc_lightning.data import schema
+from scvc_lightning.data.datamodule import PairDataModule
+from scvc_lightning.data.latent_shards import add_latents, codec_fingerprint, stored_latents
+from scvc_lightning.data.shards import load_index, verify_shards
+from scvc_lightning.wan import WanVAECodec
 
-from scvc_lightning.cli import lightning_cli  # noqa: E402
-from scvc_lightning.data import schema  # noqa: E402
-from scvc_lightning.data.datamodule import PairDataModule  # noqa: E402
-from scvc_lightning.data.latent_shards import add_latents, codec_fingerprint, stored_latents  # noqa: E402
-from scvc_lightning.data.shards import load_index, verify_shards  # noqa: E402
-from scvc_lightning.wan import WanVAECodec  # noqa: E402
+pytestmark = pytest.mark.usefixtures("cosmos_extra")
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"

@@ -1,8 +1,12 @@
-"""The README's promises: CI runs its test command verbatim, and the drop-in example runs."""
+"""The README's promises: CI runs its test command verbatim, with every extra's tests, and the drop-in example runs."""
 
 import re
 import runpy
+import sys
 from pathlib import Path
+
+import pytest
+from scvc_testing import CI_ENV, require_extra
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -13,6 +17,23 @@ def test_ci_runs_exactly_the_readme_test_command():
     test_cmd = next(b.strip() for b in blocks if "pytest" in b)
     ci_lines = [l for l in (REPO / ".ci" / "run").read_text().splitlines() if l and not l.startswith(("#", "set ", "cd ", "export "))]
     assert ci_lines == [test_cmd]
+
+
+def test_ci_sets_ci_so_a_missing_extra_fails_its_tests():
+    exports = re.findall(r"^export (\w+)=(\S+)", (REPO / ".ci" / "run").read_text(), flags=re.M)
+    assert (CI_ENV, "1") in exports
+
+
+@pytest.mark.parametrize("ci", ["", "1"], ids=["here", "in-ci"])
+def test_a_missing_extra_skips_naming_its_install_command_and_fails_under_ci(ci, monkeypatch):
+    monkeypatch.setitem(sys.modules, "diffusers", None)  # import diffusers now raises ImportError
+    monkeypatch.setenv(CI_ENV, ci)
+    with pytest.raises(pytest.fail.Exception if ci else pytest.skip.Exception) as outcome:
+        require_extra("diffusers", "cosmos")
+    message = str(outcome.value)
+    assert "needs the cosmos extra" in message and 'pip install -e ".[cosmos]"' in message
+    assert ("CI installs every extra" in message) == bool(ci)
+    assert require_extra("json", "dev").dumps([1]) == "[1]"  # an importable module is returned, whatever CI says
 
 
 def test_drop_in_example_trains(capsys):

@@ -203,7 +203,9 @@ def test_bootstrap_full_benchmark_size_is_memory_safe():
         tracemalloc.stop()
     # Unchunked, the index array alone would be 10,000 x 1,599 x 8 B = 128 MB (and its gathered values as much).
     assert peak < 64e6, f"peak {peak / 1e6:.0f} MB"
-    assert result.low <= result.delta <= result.high
+    # and still the bootstrap: the spread of a resampled mean of N differences is their plug-in sd / sqrt(N)
+    d = method - control
+    assert result.standard_error == pytest.approx(d.std() / np.sqrt(num_tasks), rel=0.03)
 
 
 def test_bootstrap_is_deterministic_for_a_seed():
@@ -255,25 +257,52 @@ def _true_delta(seed_sd, trial_sd, cell_sd, effect):
                           for _ in range(100)]))
 
 
+WIDTH_BAND = (0.8, 1.6)  # mean half-width / (z x the estimator's true standard deviation)
+
+
+def _calibration(low, high, delta, truth, confidence=0.95):
+    """(coverage of ``truth``, mean half-width over normal_quantile(confidence) x the spread of ``delta``): the
+    intervals (low, high) and estimates ``delta`` of the experiments of one simulation, (E,) arrays each."""
+    coverage = float(np.mean((low <= truth) & (truth <= high)))
+    return coverage, float(np.mean(high - low) / 2 / (normal_quantile(confidence) * np.std(delta, ddof=1)))
+
+
+def _calibrated(coverage, width):
+    return coverage >= 0.90 and WIDTH_BAND[0] <= width <= WIDTH_BAND[1]
+
+
 @pytest.mark.parametrize("regime", ["mixed", "seed_dominated"])
 def test_hierarchical_interval_covers_the_truth_where_the_cell_bootstrap_does_not(regime):
     """Simulated experiments of the grid's shape (3 seeds, 8 cells, 5 trials with shared initial states) with a
     known effect and seed variance: the 95% hierarchical interval covers the true effect in >= 90% of 300
-    experiments; today's cell-only bootstrap, blind to seeds and trials, covers it far less often."""
+    experiments, and its half-width is that of a normal interval over the estimate's true spread (its standard
+    deviation over the experiments) within WIDTH_BAND; today's cell-only bootstrap, blind to seeds and trials,
+    covers it far less often.
+
+    The band is wider above 1: the interval is conservative where the binary trial noise dominates ("mixed": 1.42
+    here, coverage 0.99), since each level's resampling carries that noise again and the seed level's correction
+    sqrt(S / (S - 1)) inflates it; with the seeds dominating it is 1.08."""
     sds = {"mixed": (0.6, 0.7, 1.0), "seed_dominated": (1.2, 0.2, 0.5)}[regime]
     truth = _true_delta(*sds, effect=-0.4)
     rng = np.random.default_rng(1)
-    num, hits, cell_hits = 300, 0, 0
+    num, cell_hits = 300, 0
+    low, high, delta = np.empty(num), np.empty(num), np.empty(num)
     for i in range(num):
         p_control, p_method = _simulate(rng, 3, 8, 5, *sds, effect=-0.4)
         y_control = (rng.random(p_control.shape) < p_control).astype(float)
         y_method = (rng.random(p_method.shape) < p_method).astype(float)
         h = hierarchical_bootstrap([y_method - y_control], shared_trials=True, num_resamples=2000, seed=i)
-        hits += h.low <= truth <= h.high
+        low[i], high[i], delta[i] = h.low, h.high, h.delta
         c = paired_task_bootstrap(y_control.mean((0, 2)), y_method.mean((0, 2)), num_resamples=2000, seed=i)
         cell_hits += c.low <= truth <= c.high
-    assert hits / num >= 0.90, (regime, hits / num)
+    coverage, width = _calibration(low, high, delta, truth)
+    assert _calibrated(coverage, width), (regime, coverage, width)
     assert cell_hits / num <= 0.75, (regime, cell_hits / num)
+    # coverage alone passed an interval ten times too wide; the width bound refuses it, and one half as wide
+    centre = (low + high) / 2
+    for scale in (10.0, 0.5):
+        scaled = _calibration(centre + scale * (low - centre), centre + scale * (high - centre), delta, truth)
+        assert not _calibrated(*scaled), (regime, scale, scaled)
 
 
 def test_hierarchical_levels_match_their_closed_forms():
@@ -331,7 +360,7 @@ def test_trial_groups_share_initial_states_within_a_group_across_buckets():
                                       levels=("trials",), num_resamples=5000, seed=10)
     apart = hierarchical_bootstrap([d, other], [1.0, -1.0], shared_trials=False, levels=("trials",),
                                    num_resamples=5000, seed=10)
-    assert contrast.standard_error < 1e-9 < 0.1 < apart.standard_error
+    assert contrast.standard_error < 1e-9 and apart.standard_error > 0.1
     with pytest.raises(ValueError, match="one label per cell"):
         hierarchical_bootstrap([d], trial_groups=[groups[:5]])
     with pytest.raises(ValueError, match="not both"):

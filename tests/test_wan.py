@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-pytest.importorskip("diffusers")
+from scvc_lightning.latents import FrameCodec
+from scvc_lightning.wan import WanVAECodec
 
-from scvc_lightning.latents import FrameCodec  # noqa: E402
-from scvc_lightning.wan import WanVAECodec  # noqa: E402
+pytestmark = pytest.mark.usefixtures("cosmos_extra")
 
 IMAGES = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
 

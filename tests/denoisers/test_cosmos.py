@@ -14,11 +14,19 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("diffusers")
+from scvc_lightning.denoisers import Conditioning, CosmosPredict2Denoiser
+from scvc_lightning.preconditioning import EDMPreconditioning, RectifiedFlowPreconditioning
+from scvc_lightning.sampling import sample
 
-from scvc_lightning.denoisers import Conditioning, CosmosPredict2Denoiser  # noqa: E402
-from scvc_lightning.preconditioning import EDMPreconditioning, RectifiedFlowPreconditioning  # noqa: E402
-from scvc_lightning.sampling import sample  # noqa: E402
+RUNS_WITHOUT_THE_EXTRA = {"test_without_the_extra_one_message_names_the_install_command"}
+
+
+@pytest.fixture(autouse=True)
+def _cosmos_extra(request):
+    """Every test here but the missing-extra message builds diffusers' models: the cosmos extra, or a skip naming it
+    (a failure under CI)."""
+    if request.node.originalname not in RUNS_WITHOUT_THE_EXTRA:
+        request.getfixturevalue("cosmos_extra")
 
 
 class AcceptEverything:

@@ -79,9 +79,8 @@ def test_three_arms_take_every_position_equally_often() -> None:
         assert sorted(r[position] for r in rounds) == ["a", "a", "b", "b", "c", "c"]
 
 
-def test_cosmos_batched_and_sequential_branch_passes_compute_the_same_gradients() -> None:
+def test_cosmos_batched_and_sequential_branch_passes_compute_the_same_gradients(cosmos_extra) -> None:
     """The Cosmos rows compare equal work: the batched and the sequential passes give equal gradients."""
-    pytest.importorskip("diffusers")
     from scvc_lightning.benchmarks import cosmos
 
     module, _ = cosmos.build_cosmos_module(2.0, torch.device("cpu"))

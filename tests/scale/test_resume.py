@@ -13,10 +13,11 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from lightning.pytorch.callbacks import EMAWeightAveraging, ModelCheckpoint
+from lightning.pytorch.callbacks import EMAWeightAveraging, ModelCheckpoint, WeightAveraging
 from lightning.pytorch.loggers import CSVLogger
 
 from scale_fixtures import small_module, write_shards
+from scvc_lightning.callbacks import WarmupEMA
 from scvc_lightning.data import schema
 from scvc_lightning.data.datamodule import PairDataModule
 
@@ -45,11 +46,11 @@ class KeyLog(L.Callback):
 
 
 def _fit(shard_dir: Path, root: Path, version: int, num_workers: int, callbacks: list, ckpt_path: str | None = None,
-         max_steps: int = MAX_STEPS, ramp_fraction: float = 0.5):
+         max_steps: int = MAX_STEPS, ramp_fraction: float = 0.5, ema: WeightAveraging | None = None):
     L.seed_everything(0)
     module = small_module(lambda_cv=2.0, ramp_fraction=ramp_fraction)  # by default lambda still ramps at the stop
     dm = PairDataModule(str(shard_dir), batch_size=4, num_workers=num_workers, shuffle_buffer=8)
-    ema = EMAWeightAveraging(decay=0.9)
+    ema = EMAWeightAveraging(decay=0.9) if ema is None else ema
     keys = KeyLog()
     trainer = L.Trainer(max_steps=max_steps, accelerator="cpu", devices=1, limit_val_batches=0,
                         logger=CSVLogger(str(root), name="run", version=version), log_every_n_steps=1,
@@ -124,6 +125,29 @@ def test_extending_a_finished_run_matches_the_longer_run_exactly(runs) -> None:
     assert keys.keys == {s: k for s, k in full_keys.keys.items() if s >= 4}
     for name, value in full_module.state_dict().items():
         assert torch.equal(value, extended.state_dict()[name]), name
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "WarmupEMA (Lightning's WeightAveraging) copies the average into the module at on_train_end, before "
+    "ModelCheckpoint (always called last) writes last.ckpt there: that checkpoint's raw weights are the average"))
+def test_extending_from_the_last_checkpoint_a_fit_writes_as_it_ends(shard_dir: Path, tmp_path: Path) -> None:
+    """method.yaml's checkpointing (save_last, every 100 steps) under a max_steps between those steps: last.ckpt is
+    written as the fit ends, and a run extended from it ends with the raw and averaged weights of the longer run."""
+    def saver(name: str) -> ModelCheckpoint:
+        return ModelCheckpoint(dirpath=str(tmp_path / name), save_last=True, every_n_train_steps=100)
+
+    def fit(name: str, version: int, **kwargs) -> dict:
+        _fit(shard_dir, tmp_path, version, 0, [saver(name)], ramp_fraction=0.0, ema=WarmupEMA(decay=0.9), **kwargs)
+        return torch.load(tmp_path / name / "last.ckpt", weights_only=True)
+
+    full = fit("full", 0)
+    cut = fit("cut", 1, max_steps=4)
+    extended = fit("extended", 2, ckpt_path=str(tmp_path / "cut" / "last.ckpt"))
+    assert (cut["global_step"], extended["global_step"], full["global_step"]) == (4, MAX_STEPS, MAX_STEPS)
+    for key in ("current_model_state", "state_dict"):  # the raw weights, the average
+        for name, value in full[key].items():
+            assert torch.equal(value, extended[key][name]), (key, name)
 
 
 def test_loader_state_refuses_a_changed_layout(shard_dir: Path) -> None:
