@@ -18,7 +18,7 @@ import yaml
 
 from scvc_lightning import cli
 from scvc_lightning.commands import DEBUG_ENV, error_message
-from scvc_lightning.data.datamodule import CorruptSampleError
+from scvc_lightning.data.faults import CorruptSampleError
 from scvc_lightning.data.shards import ShardError
 from scvc_lightning.errors import SCVCError
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record

@@ -266,16 +266,21 @@ def test_masking_audit_blanks_the_scene_and_says_so(ckpt, tmp_path, capsys):
     assert rc == 2 and "never sees the wrist camera" in capsys.readouterr().err
 
 
-def test_num_execute_steps_is_overridden_from_the_command_line():
-    from scvc_lightning.commands.eval import build_parser, config_from_args, liberoplus_config_from_args
+def test_the_command_line_overrides_the_config_of_its_benchmark():
+    from scvc_lightning.commands.eval import build_parser, config_from_args
+    from scvc_lightning.evaluation.liberoplus import LiberoEvalConfig
 
     repo = Path(__file__).resolve().parents[2]
-    lift = build_parser().parse_args(["--config", str(repo / "configs" / "lift" / "eval_nominal.yaml"), "--ckpt", "x",
-                                      "--out", "y", "--num-execute-steps", "4"])
-    assert config_from_args(lift).num_execute_steps == 4
-    libero = build_parser().parse_args(["--config", str(repo / "configs" / "libero" / "eval_nominal.yaml"),
-                                        "--ckpt", "x", "--out", "y", "--num-execute-steps", "4"])
-    assert liberoplus_config_from_args(libero).num_execute_steps == 4
-    as_shipped = build_parser().parse_args(["--config", str(repo / "configs" / "libero" / "eval_nominal.yaml"),
-                                            "--ckpt", "x", "--out", "y"])
-    assert liberoplus_config_from_args(as_shipped).num_execute_steps == 8
+
+    def parsed(config: str, *extra: str):
+        return config_from_args(build_parser().parse_args(["--config", str(repo / "configs" / config), "--ckpt", "x",
+                                                           "--out", "y", *extra]))
+
+    lift = parsed("lift/eval_nominal.yaml", "--num-execute-steps", "4", "--max-steps", "33")
+    assert type(lift) is EvalConfig and lift.num_execute_steps == 4 and lift.max_steps == {"Lift": 33}
+    libero = parsed("libero/eval_nominal.yaml", "--num-execute-steps", "4", "--max-steps", "90", "--buckets", "all")
+    assert type(libero) is LiberoEvalConfig and libero.num_execute_steps == 4 and libero.buckets == "all"
+    assert libero.max_steps == {"libero_object": 90, "libero_spatial": 90}  # one limit per suite evaluated
+    assert parsed("libero/eval_nominal.yaml").num_execute_steps == 8  # as shipped
+    with pytest.raises(EvalConfigError, match="--suites is not a setting of benchmark 'robosuite'"):
+        parsed("eval.yaml", "--suites", "libero_goal")

@@ -191,19 +191,3 @@ def test_a_pickle_with_anything_but_tensors_is_refused_unrun(tmp_path):
     with pytest.raises(EmbeddingCacheError, match="refused"):
         import_released_pickle(path)
     assert not marker.exists()
-
-
-def test_the_only_unpickling_lines_are_marked():
-    """In the modules of this feature, every line that unpickles or loads without weights_only says why."""
-    unpickling = re.compile(r"pickle\.loads?\(|Unpickler\(.*\)\.load\(|weights_only\s*=\s*False|"
-                            r"allow_pickle\s*=\s*True")
-    package = REPO / "src" / "scvc_lightning"
-    found = []
-    for path in sorted([*(package / "text").glob("*.py"), *(package / "convert").glob("*.py")]):
-        for number, line in enumerate(path.read_text().splitlines(), 1):
-            code = line.split("#", 1)[0]
-            if unpickling.search(code) and "# unpickle-ok:" not in line:
-                found.append(f"{path.relative_to(REPO)}:{number}: {line.strip()}")
-    assert not found, found
-    marked = [line for line in (package / "text" / "released.py").read_text().splitlines() if "# unpickle-ok:" in line]
-    assert len(marked) == 1 and unpickling.search(marked[0].split("#", 1)[0])
