@@ -321,10 +321,6 @@ def test_the_exact_resume_continues_the_cut_off_run(exact_resume):
 
 @pytest.mark.slow
 @pytest.mark.sim
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "WarmupEMA (Lightning's WeightAveraging) copies the average into the module at on_train_end, before "
-    "ModelCheckpoint (always called last) writes last.ckpt there, so a last.ckpt written at the end of a fit holds "
-    "the average as its raw weights (current_model_state) and a run continued from it restarts from the average"))
 def test_the_exact_resume_ends_with_the_uninterrupted_runs_weights(exact_resume):
     """Raw and averaged weights and the optimizer state after the exact resume equal the uninterrupted run's,
     bitwise (CPU)."""

@@ -128,9 +128,6 @@ def test_extending_a_finished_run_matches_the_longer_run_exactly(runs) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "WarmupEMA (Lightning's WeightAveraging) copies the average into the module at on_train_end, before "
-    "ModelCheckpoint (always called last) writes last.ckpt there: that checkpoint's raw weights are the average"))
 def test_extending_from_the_last_checkpoint_a_fit_writes_as_it_ends(shard_dir: Path, tmp_path: Path) -> None:
     """method.yaml's checkpointing (save_last, every 100 steps) under a max_steps between those steps: last.ckpt is
     written as the fit ends, and a run extended from it ends with the raw and averaged weights of the longer run."""

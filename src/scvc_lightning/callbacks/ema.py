@@ -5,7 +5,11 @@ forgets them at rate ``decay``, so after 200 steps at decay 0.99 13 % of it is s
 :class:`WarmupEMA` uses the warm-up of Ema-style trainers, ``decay_n = min(decay, (1 + n) / (warmup + n))`` at the
 n-th update, so early averages follow the weights closely and the full ``decay`` is reached after about
 ``warmup / (1 - decay)`` updates. It is a ``WeightAveraging`` callback, so checkpoints hold the average in
-``state_dict`` and the raw weights in ``current_model_state`` exactly as with Lightning's own.
+``state_dict`` and the raw weights in ``current_model_state`` as with Lightning's own, with one fix: Lightning
+copies the average into the module at ``on_train_end`` and runs ``ModelCheckpoint`` after every other callback,
+so the ``last.ckpt`` written as a fit ends would keep the average as its "raw" weights and a run resumed or
+extended from it would start from the average. :class:`WarmupEMA` keeps the raw weights of that moment and writes
+them as ``current_model_state`` (``tests/scale/test_resume.py``, ``tests/test_readme_commands.py``).
 
 :func:`averaged_weights` lends the averaged weights to a callback whatever its position in the callback list:
 ``WeightAveraging`` swaps the average in at ``on_validation_epoch_start`` and back at ``on_validation_epoch_end``
@@ -21,6 +25,7 @@ from typing import Any, Iterator
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback, WeightAveraging
+from typing_extensions import override
 
 
 class WarmupEMA(WeightAveraging):
@@ -42,6 +47,24 @@ class WarmupEMA(WeightAveraging):
             raise ValueError(f"WarmupEMA: update_every_n_steps must be >= 1, got {update_every_n_steps}")
         self.decay, self.warmup, self.update_every_n_steps = float(decay), float(warmup), update_every_n_steps
         super().__init__(use_buffers=use_buffers, avg_fn=self.average)
+        self._raw_at_train_end: dict[str, torch.Tensor] | None = None
+
+    @override
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._raw_at_train_end = None
+        super().on_train_start(trainer, pl_module)
+
+    @override
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Keep the raw weights before Lightning copies the average into the module (module docstring)."""
+        self._raw_at_train_end = {k: v.detach().clone() for k, v in pl_module.state_dict().items()}
+        super().on_train_end(trainer, pl_module)
+
+    @override
+    def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
+        super().on_save_checkpoint(trainer, pl_module, checkpoint)
+        if self._raw_at_train_end is not None and "current_model_state" in checkpoint:
+            checkpoint["current_model_state"] = self._raw_at_train_end
 
     def decay_at(self, num_averaged: int) -> float:
         """The decay of the update after ``num_averaged`` earlier ones."""
