@@ -7,14 +7,17 @@ import json
 import os
 from pathlib import Path
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import yaml
 
 from scvc_lightning.evaluation.records import EpisodeRecord, append_record, make_task_id
-from scvc_lightning.experiment import (ExperimentConfig, ExperimentError, arm_runs, fit_name, flatten, load_experiment,
-                                       merged_fit_config, plan, result_job)
+from scvc_lightning.experiment import (Arm, ExperimentConfig, ExperimentError, Grid, Layout, StatsSettings, arm_recipe,
+                                       load_experiment, plan)
 from scvc_lightning.jobs import Job, JobSettingsError, PlanError, check_plan, run_job, status
+from scvc_lightning.mappings import flatten
 
 REPO = Path(__file__).resolve().parents[1]
 GRID = REPO / "configs" / "experiment" / "grid_lift.yaml"
@@ -25,19 +28,49 @@ def test_the_shipped_grid_plans_every_fit_and_evaluation():
     config = load_experiment(GRID)
     jobs = plan(config)
     check_plan(jobs)
+    layout = Layout.of(config)
+    assert [j.name for j in jobs] == layout.jobs()  # one layout names the plan's jobs
     kinds = {k: sum(j.kind == k for j in jobs) for k in {j.kind for j in jobs}}
     # 4 + 2 + 2 lambdas x 3 seeds, 3 A/A control seeds; 2 checkpoints x 2 suites each; one job per evaluation
     assert kinds == {"adopt_shards": 2, "adopt_reference": 1, "fit": 27, "eval": 108, "report": 1}
-    assert len(arm_runs(config)) == 27 and ("paper_lr", 0.0, 3) in arm_runs(config)
+    assert len(layout.arms) == 27 and layout.arms[-3:] == tuple(Arm("paper_lr", 0.0, s) for s in (3, 4, 5))
     by_name = {j.name: j for j in jobs}
-    fit = by_name[fit_name("authors", 0.1, 2)]
-    assert fit.needs == ("data/dart_rollouts", "reference")
-    assert fit.settings["overlay"]["model"]["lambda_cv"] == 0.1 and fit.settings["overlay"]["seed_everything"] == 2
-    nominal = by_name[result_job(fit.name, 500, "nominal", 1)]
+    arm = Arm("authors", 0.1, 2)
+    fit = by_name["fit/authors/lambda0.1/seed2"]
+    assert fit.name == arm.fit_job and fit.needs == ("data/dart_rollouts", "reference")
+    assert fit.settings["lambda_cv"] == 0.1 and fit.settings["seed"] == 2 and not fit.settings["single_view"]
+    overlay = arm_recipe(config, arm).overlay()
+    assert overlay["seed_everything"] == overlay["model"]["noise_seed"] == overlay["data"]["seed"] == 2
+    nominal = by_name["eval/authors/lambda0.1/seed2/step500/nominal/part0"]
+    assert nominal.name == layout.evaluation(arm, 500, "nominal").result_job
     assert nominal.needs == (fit.name,) and nominal.settings["eval"]["trials"] == 30
-    buckets = by_name[result_job(fit.name, 1000, "buckets", 1)].settings["eval"]
+    buckets = by_name[layout.evaluation(arm, 1000, "buckets").result_job].settings["eval"]
     assert buckets["init_states"] == "per_cell" and buckets["trials"] == 5 and len(buckets["buckets"]) == 12
     assert set(by_name["report"].needs) >= {j.name for j in jobs if j.kind in ("fit", "eval")}
+
+
+def test_the_layout_names_parts_merges_and_run_directories(tmp_path):
+    """An evaluation in parts: its part jobs, the merge that joins them into one run directory (its result job),
+    and every name of the plan, which is the layout's, in dependency order."""
+    ev = Layout(("d",), (Arm("v", 0.5, 7),), (10,), ("buckets",), 3).evaluations()[0]
+    assert ev.part_jobs == tuple(f"eval/v/lambda0.5/seed7/step10/buckets/part{i}" for i in range(3))
+    assert ev.merge_job == ev.result_job == "merge/v/lambda0.5/seed7/step10/buckets"
+    assert ev.run_dir(tmp_path) == tmp_path / "eval" / "v" / "lambda0.5" / "seed7" / "step10" / "buckets" / "run"
+    single = Layout(("d",), (Arm("v", 2, 1),), (10,), ("nominal",), 1).evaluations()[0]
+    assert single.merge_job is None and single.result_job == "eval/v/lambda2/seed1/step10/nominal/part0"
+    with pytest.raises(IndexError):
+        single.part_job(1)
+
+    config = load_experiment(SMOKE)
+    smoke = replace(config, eval=replace(config.eval, parts=2))
+    jobs = plan(smoke)
+    check_plan(jobs)
+    layout = Layout.of(smoke)
+    assert [j.name for j in jobs] == layout.jobs()
+    merges = [j for j in jobs if j.kind == "merge"]
+    assert len(merges) == 6 and all(len(j.needs) == 3 for j in merges)  # the fit and both parts
+    assert set(by for j in jobs if j.kind == "report" for by in j.needs) >= {j.name for j in merges}
+    assert layout.suites_by_job()[merges[0].name] == "buckets"
 
 
 def test_the_first_stage_of_the_grid_is_its_paper_lr_jobs_job_for_job():
@@ -66,7 +99,8 @@ def test_the_mild_camera_grid_is_the_paper_lr_grid_on_other_shards():
     for name, job in mild.items():
         if job["kind"] in ("fit", "eval"):
             expected = json.loads(json.dumps(renamed[name]).replace("/paper_lr/", "/mild/")
-                                  .replace('"data/dart"', '"data/mild"'))
+                                  .replace('"data/dart"', '"data/mild"').replace('"variant": "paper_lr"',
+                                                                                 '"variant": "mild"'))
             assert job == expected, name
 
 
@@ -79,18 +113,19 @@ def test_the_libero_grid_plans_the_benchmarks_own_evaluations():
     jobs = plan(config)
     check_plan(jobs)
     by_name = {j.name: j for j in jobs}
+    layout = Layout.of(config)
     assert by_name["reference"].kind == "adopt_reference"  # the shipped checkpoints/libero_reference.ckpt
-    assert by_name[fit_name("paper_lr", 0.1, 1)].settings["overlay"]["data"]["batch_size"] == 16
+    arm = Arm("paper_lr", 0.1, 1)
+    assert by_name[arm.fit_job].settings["batch_size"] == 16
     assert sum(j.kind == "fit" for j in jobs) == 6 and sum(j.kind == "eval" for j in jobs) == 6 * 2 * 2
-    fit = fit_name("paper_lr", 0.1, 1)
-    nominal = LiberoEvalConfig.from_dict(by_name[result_job(fit, 500, "nominal", 1)].settings["eval"])
-    buckets = LiberoEvalConfig.from_dict(by_name[result_job(fit, 1000, "buckets", 1)].settings["eval"])
+    nominal = LiberoEvalConfig.from_dict(by_name[layout.evaluation(arm, 500, "nominal").result_job].settings["eval"])
+    buckets = LiberoEvalConfig.from_dict(by_name[layout.evaluation(arm, 1000, "buckets").result_job].settings["eval"])
     assert nominal.trials == 10 and {c.bucket for c in plan_cells(nominal)} == {"nominal"}
     assert len(nominal.base_tasks) == 6 and len(plan_cells(nominal)) == 60
     cells = plan_cells(buckets)
     assert buckets.tuples_per == "base_task" and buckets.trials == 3 and "nominal" not in {c.bucket for c in cells}
     assert empty_buckets(buckets, cells) == ["c3_endpoint/pm2"]  # no tuple of the six base tasks there
-    merged = flatten(merged_fit_config(config, "paper_lr", 0.1, 1))
+    merged = flatten(arm_recipe(config, arm).merged())
     assert merged["data.shards"] == "data/libero_pairs" and len(merged["model.denoiser.init_args.instructions"]) == 6
 
 
@@ -109,24 +144,25 @@ def test_the_libero_grid_can_fit_its_reference_at_the_references_own_batch(tmp_p
         path.unlink()
     check_plan(jobs)
     by_name = {j.name: j for j in jobs}
-    assert by_name["reference"].kind == "fit" and by_name["reference"].settings["steps"] == 20000
-    reference = by_name["reference"].settings["overlay"]
-    assert reference["data"]["batch_size"] == 32 and reference["model"]["single_view"]  # its own batch, not 16 pairs
-    assert by_name[fit_name("paper_lr", 0.1, 1)].settings["overlay"]["data"]["batch_size"] == 16
+    reference = by_name["reference"]
+    assert reference.kind == "fit" and reference.settings["steps"] == 20000 and reference.needs == ("data/libero",)
+    assert reference.settings["batch_size"] == 32 and reference.settings["single_view"]  # its own batch, not 16 pairs
+    assert reference.settings["init_job"] is None and reference.settings["lambda_cv"] == 0.0
+    assert by_name[Arm("paper_lr", 0.1, 1).fit_job].settings["batch_size"] == 16
     assert sum(j.kind == "fit" for j in jobs) == 1 + 6
-    assert all("reference" in by_name[fit_name("paper_lr", lam, s)].needs for lam in (0.0, 0.1) for s in (0, 1, 2))
+    assert all("reference" in by_name[Arm("paper_lr", lam, s).fit_job].needs for lam in (0.0, 0.1) for s in (0, 1, 2))
 
 
 def test_the_fits_of_a_variant_differ_in_lambda_and_seed_only():
     config = load_experiment(GRID)
-    for variant, spec in config.variants.items():
-        base = flatten(merged_fit_config(config, variant, 0.0, config.seeds[0]))
-        for lam in spec["lambdas"]:
-            for seed in config.seeds:
-                other = flatten(merged_fit_config(config, variant, lam, seed))
+    for variant, spec in config.grid.variants.items():
+        base = flatten(arm_recipe(config, Arm(variant, 0.0, config.grid.seeds[0])).merged())
+        for lam in spec.lambdas:
+            for seed in config.grid.seeds:
+                other = flatten(arm_recipe(config, Arm(variant, lam, seed)).merged())
                 differing = {k for k in set(base) | set(other) if base.get(k) != other.get(k)}
                 assert differing <= {"model.lambda_cv", "seed_everything", "model.noise_seed", "data.seed"}
-    authors = flatten(merged_fit_config(config, "authors", 0.1, 0))
+    authors = flatten(arm_recipe(config, Arm("authors", 0.1, 0)).merged())
     assert authors["data.rollout_fraction"] == 0.5 and authors["model.optimizer.init_args.lr"] == 5e-5
     assert authors["model.scheduler.class_path"] == "scvc_lightning.schedules.WarmupSchedule"
 
@@ -147,6 +183,17 @@ def _edited(tmp_path: Path, edit) -> Path:
     (lambda d: d.pop("endpoints"), "endpoints.primary"),
     (lambda d: d.update(surprise=1), "unknown key(s) ['surprise']"),
     (lambda d: d["grid"].update(aa_seeds=[1, 5, 6]), "none of them in grid.seeds"),
+    (lambda d: d["grid"]["variants"]["paper_lr"].update(data="nowhere"), "'nowhere' is not one of data ['tiny']"),
+    (lambda d: d["arms"].update(batch_size="4"), "arms.batch_size must be an integer >= 1, got '4'"),
+    (lambda d: d["arms"].update(limit_val_batches=0), "arms.limit_val_batches must be null"),
+    (lambda d: d["arms"].update(ema_decay=1.0), "arms.ema_decay must be in [0, 1)"),
+    (lambda d: d["reference"].update(init="../../checkpoints/lift_reference.ckpt"), "init adopts a checkpoint as is"),
+    (lambda d: d["data"]["tiny"].update(shards="../../shards"), "give either shards"),
+    (lambda d: d["eval"].update(suites=["buckets", "buckets"]), "eval.suites must be drawn from"),
+    (lambda d: d["eval"]["settings"].update(trials=0), "suite buckets: "),  # the driver's refusal, with the suite
+    (lambda d: d["endpoints"].update(primary=["c2_azimuth/interpp"]), "['c2_azimuth/interpp'] are not buckets"),
+    (lambda d: d["stats"].update(confidence=1.5), "stats.confidence must be in (0, 1)"),
+    (lambda d: d["executor"].update(kind="pbs"), "executor.kind must be one of ('local', 'slurm')"),
 ])
 def test_bad_configs_are_refused_with_the_key(tmp_path, edit, message):
     path = _edited(tmp_path, edit)
@@ -156,6 +203,38 @@ def test_bad_configs_are_refused_with_the_key(tmp_path, edit, message):
         assert message in str(raised.value)
     finally:
         path.unlink()
+
+
+def test_the_sections_hold_their_types_and_refuse_bad_values_built_in_code_too():
+    config = load_experiment(SMOKE)
+    assert config.arms.base == REPO / "configs" / "method.yaml" and config.arms.checkpoints == (4,)
+    assert config.reference.kind == "fit" and config.reference.steps == 2 and config.data["tiny"].kind == "render"
+    assert config.grid.variants["paper_lr"].lambdas == (0.0, 2.0) and config.eval.suites == ("buckets",)
+    assert config.endpoints.interactions["c2_azimuth"].held_out == "c2_azimuth/extrap"
+    with pytest.raises(ExperimentError, match="multiples of checkpoint_every=4"):
+        replace(config.arms, checkpoints=(2,))
+    with pytest.raises(ExperimentError, match="at least 3 training seeds"):
+        Grid((0, 1), config.grid.variants)
+    with pytest.raises(ExperimentError, match="stats.resamples must be an integer >= 100"):
+        StatsSettings(resamples=10)
+    with pytest.raises(ExperimentError, match="executor.max_parallel"):
+        replace(config.executor, max_parallel=0)
+    with pytest.raises(ExperimentError, match="eval.settings.seed: the evaluation seed is eval.seed"):
+        replace(config.eval, settings={"seed": 3})
+
+
+def test_the_command_plans_and_names_a_bad_config(tmp_path, capsys):
+    from scvc_lightning.commands.experiment import main
+
+    assert main(["plan", str(SMOKE)]) == 0
+    printed = capsys.readouterr().out
+    assert "fit                  7 jobs: 7 pending" in printed and "15 jobs;" in printed
+    path = _edited(tmp_path, lambda d: d["grid"].update(seeds=[0, 1]))
+    try:
+        assert main(["plan", str(path)]) == 2
+    finally:
+        path.unlink()
+    assert "scvc experiment: grid.seeds: a claim about the method needs at least 3" in capsys.readouterr().err
 
 
 def test_the_runs_configs_are_checked_to_differ_in_lambda_and_seed_only(tmp_path):
@@ -267,31 +346,36 @@ def _write_runs(tmp_path: Path, config: ExperimentConfig, outcome, cells=LIFT_CE
     says, for every result job of the plan; and fit outputs with an empty metrics file. ``cells``: bucket ->
     [(task, camera)], ``trial_seed(task, k)``: the episode seed of trial k (shared states: the same for all)."""
     inputs: dict[str, dict] = {}
-    for variant, lam, seed in arm_runs(config):
-        fit = fit_name(variant, lam, seed)
-        inputs[fit] = {"metrics": str(tmp_path / "none.csv")}
-        for step in config.arms["checkpoints"]:
-            for suite in config.eval["suites"]:
-                run = tmp_path / result_job(fit, step, suite, config.eval["parts"])
-                run.mkdir(parents=True)
-                for bucket, cams in cells.items():
-                    if (bucket == "nominal") != (suite == "nominal"):
-                        continue
-                    for c, (task, cam) in enumerate(cams):
-                        for k in range(4):
-                            append_record(run / "episodes.jsonl", EpisodeRecord(
-                                make_task_id(task, cam), task, cam, bucket, k, trial_seed(task, k),
-                                bool(outcome(variant, lam, seed, step, bucket, c, k)), 10))
-                inputs[result_job(fit, step, suite, config.eval["parts"])] = {"run": str(run)}
+    layout = Layout.of(config)
+    for arm in layout.arms:
+        inputs[arm.fit_job] = {"metrics": str(tmp_path / "none.csv")}
+    for ev in layout.evaluations():
+        variant, lam, seed, step, suite = ev.arm.variant, ev.arm.lambda_cv, ev.arm.seed, ev.step, ev.suite
+        run = tmp_path / ev.result_job
+        run.mkdir(parents=True)
+        for bucket, cams in cells.items():
+            if (bucket == "nominal") != (suite == "nominal"):
+                continue
+            for c, (task, cam) in enumerate(cams):
+                for k in range(4):
+                    append_record(run / "episodes.jsonl", EpisodeRecord(
+                        make_task_id(task, cam), task, cam, bucket, k, trial_seed(task, k),
+                        bool(outcome(variant, lam, seed, step, bucket, c, k)), 10))
+        inputs[ev.result_job] = {"run": str(run)}
     return inputs
+
+
+def _paper_lr_only(config: ExperimentConfig, resamples: int | None = None) -> ExperimentConfig:
+    """The grid's paper_lr variant alone (with its A/A seeds), at ``resamples`` bootstrap resamples."""
+    stats = config.stats if resamples is None else replace(config.stats, resamples=resamples)
+    return replace(config, grid=replace(config.grid, variants={"paper_lr": config.grid.variants["paper_lr"]}),
+                   stats=stats)
 
 
 def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path):
     from scvc_lightning.report.experiment import analyse
 
-    config = load_experiment(GRID)
-    config = ExperimentConfig(**{**config.__dict__, "variants": {"paper_lr": config.variants["paper_lr"]},
-                                 "stats": {**config.stats, "resamples": 2000}})
+    config = _paper_lr_only(load_experiment(GRID), resamples=2000)
 
     def outcome(variant, lam, seed, step, bucket, cell, trial):
         if bucket == "c2_azimuth/extrap":  # the method always succeeds, the control never: +100 exactly
@@ -302,7 +386,7 @@ def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path
             return seed % 2 == 0
         return (trial + seed) % 2 == 0  # in-dist: trial noise shared by the arms: Delta 0
 
-    results = analyse(config, _write_runs(tmp_path, config, outcome))
+    results = analyse(config, Layout.of(config), _write_runs(tmp_path, config, outcome))
     rows = results["variants"]["paper_lr"]["2.0"]["rows"]
     extrap, interp = rows["c2_azimuth/extrap"], rows["c2_azimuth/interp"]
     assert extrap["hierarchical"]["delta"] == 100.0 and extrap["hierarchical"]["low"] == pytest.approx(100.0)
@@ -324,18 +408,17 @@ def test_the_report_recovers_known_differences_and_its_intervals_behave(tmp_path
 def test_the_report_tables_every_run_and_how_often_nominal_outcomes_agree(tmp_path):
     from scvc_lightning.report.experiment import per_run, per_run_markdown
 
-    config = load_experiment(GRID)
-    config = ExperimentConfig(**{**config.__dict__, "variants": {"paper_lr": config.variants["paper_lr"]}})
+    config = _paper_lr_only(load_experiment(GRID))
 
     def outcome(variant, lam, seed, step, bucket, cell, trial):
         if bucket == "nominal":  # control seeds 0 and 2 succeed from every state, seed 1 from trials 0-1 only;
             return trial < 2 if (seed == 1 and lam == 0) else lam < 2  # lambda 2 never succeeds
         return lam == 0
 
-    table = per_run(config, _write_runs(tmp_path, config, outcome))
-    assert table["runs"][fit_name("paper_lr", 0.0, 1)]["step1000/nominal"] == {
+    table = per_run(config, Layout.of(config), _write_runs(tmp_path, config, outcome))
+    assert table["runs"][Arm("paper_lr", 0.0, 1).fit_job]["step1000/nominal"] == {
         "successes": 2, "episodes": 4, "mean_steps": 10.0}
-    assert table["runs"][fit_name("paper_lr", 0.5, 0)]["step500/buckets"]["successes"] == 0
+    assert table["runs"][Arm("paper_lr", 0.5, 0).fit_job]["step500/buckets"]["successes"] == 0
     agreement = table["nominal_agreement"]
     assert agreement["paper_lr lambda 0: seed 0 vs seed 2"] == 1.0
     assert agreement["paper_lr lambda 0: seed 0 vs seed 1"] == 0.5
@@ -350,9 +433,7 @@ def test_the_report_contrasts_within_each_base_task_and_groups_its_initial_state
     and the pooled one the cell-weighted mean (2 of 3 cells); the trials are grouped by base task."""
     from scvc_lightning.report.experiment import analyse
 
-    config = load_experiment(GRID)
-    config = ExperimentConfig(**{**config.__dict__, "variants": {"paper_lr": config.variants["paper_lr"]},
-                                 "stats": {**config.stats, "resamples": 2000}})
+    config = _paper_lr_only(load_experiment(GRID), resamples=2000)
     cells = {"nominal": [("task_a", [0, 0, 100, 0, 0]), ("task_b", [0, 0, 100, 0, 0])],
              "c2_azimuth/extrap": [("task_a", [70, 0, 100, 0, 0]), ("task_a", [75, 0, 100, 0, 0]),
                                    ("task_b", [-70, 0, 100, 0, 0])],
@@ -363,7 +444,7 @@ def test_the_report_contrasts_within_each_base_task_and_groups_its_initial_state
         return lam > 0 and bucket == "c2_azimuth/extrap" and cell < 2  # task A's two extrapolation cameras
 
     inputs = _write_runs(tmp_path, config, outcome, cells, trial_seed=lambda task, k: hash(task) % 1000 * 10 + k)
-    results = analyse(config, inputs)["variants"]["paper_lr"]["0.1"]
+    results = analyse(config, Layout.of(config), inputs)["variants"]["paper_lr"]["0.1"]
     assert results["rows"]["c2_azimuth/extrap"]["initial_states"] == "shared within 2 groups"
     within = results["interactions_within_task"]["c2_azimuth"]
     assert sorted(within) == ["task_a", "task_b"]
@@ -374,14 +455,21 @@ def test_the_report_contrasts_within_each_base_task_and_groups_its_initial_state
 def test_the_report_sums_what_each_kind_of_job_cost(tmp_path):
     from scvc_lightning.report.experiment import costs, costs_markdown
 
-    for name, kind, seconds in [("fit/a", "fit", 100.0), ("fit/b", "fit", 300.0),
-                                ("eval/a/step5/nominal/part0", "eval", 20.0), ("eval/a/step5/buckets/part0", "eval", 50.0),
-                                ("eval/b/step5/buckets/part0", "eval", 70.0)]:
+    a, b = Arm("v", 0.0, 0), Arm("v", 2.0, 0)
+    layout = Layout(("d",), (a, b), (5,), ("nominal", "buckets"), 2)
+    nominal_a, buckets_a = layout.evaluation(a, 5, "nominal"), layout.evaluation(a, 5, "buckets")
+    buckets_b = layout.evaluation(b, 5, "buckets")
+    done = [(a.fit_job, "fit", 100.0), (b.fit_job, "fit", 300.0), (nominal_a.part_job(0), "eval", 20.0),
+            (buckets_a.part_job(0), "eval", 50.0), (buckets_b.part_job(1), "eval", 70.0),
+            (buckets_b.merge_job, "merge", 3.0)]  # the other parts, merges and the data never ran
+    for name, kind, seconds in done:
         (tmp_path / name).mkdir(parents=True)
         (tmp_path / name / "done.json").write_text(json.dumps({"kind": kind, "seconds": seconds}))
-    table = costs(tmp_path, ["fit/a", "fit/b", "eval/a/step5/nominal/part0", "eval/a/step5/buckets/part0",
-                             "eval/b/step5/buckets/part0", "never/ran"])
+    (tmp_path / "stray").mkdir()  # not a job of the layout: not counted
+    (tmp_path / "stray" / "done.json").write_text(json.dumps({"kind": "fit", "seconds": 1e6}))
+    table = costs(tmp_path, layout)
     assert table == {"eval (buckets)": {"jobs": 2, "seconds": 120.0, "median_seconds": 60.0},
                      "eval (nominal)": {"jobs": 1, "seconds": 20.0, "median_seconds": 20.0},
-                     "fit": {"jobs": 2, "seconds": 400.0, "median_seconds": 200.0}}
+                     "fit": {"jobs": 2, "seconds": 400.0, "median_seconds": 200.0},
+                     "merge (buckets)": {"jobs": 1, "seconds": 3.0, "median_seconds": 3.0}}
     assert "| fit | 2 | 400 | 200.0 |" in costs_markdown(table)

@@ -1,7 +1,9 @@
 # The grid experiment at smoke size: the jobs of configs/experiment/grid_lift.yaml, each as small as it can be
 # while the report is still complete (CI: tests/test_readme_commands.py, about a minute on 2 CPU cores). Its numbers
-# mean nothing; it checks the wiring: render, a reference fit, 3 seeds x 2 lambdas of 4-step arm fits, every carve
-# bucket, the report. (tests/test_experiment.py also evaluates two checkpoints and splits evaluations into parts.)
+# mean nothing; it checks the wiring through submitit's local executor: render, a reference fit, 3 seeds x 2
+# lambdas of 4-step arm fits, one evaluation of each on every carve bucket, the report. The kinds of job it leaves
+# out run in tests/experiment/test_job_kinds.py on the shipped data: adopting shards and a reference checkpoint,
+# evaluations in two parts and their merge, and A/A control seeds.
 #   scvc experiment run configs/experiment/grid_smoke.yaml --out runs/grid_smoke
 # Paths are relative to this file.
 data:

@@ -14,17 +14,24 @@ with their ``slurm_`` names.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.jobs import Job, check_plan, status
 
 EXECUTORS = ("local", "slurm")
+logger = logging.getLogger(__name__)
 
 
-class ExecutionError(RuntimeError):
+class ExecutorConfigError(SCVCError, ValueError):
+    """An executor asked for that does not exist, or a bound that cannot hold."""
+
+
+class ExecutionError(SCVCError, RuntimeError):
     """Some jobs failed; the message names each with its log file."""
 
 
@@ -48,7 +55,7 @@ def make_executor(kind: str, folder: Path, *, timeout_min: float = 24 * 60, slur
         executor = submitit.AutoExecutor(folder=str(folder / "%j"), cluster="slurm")
         executor.update_parameters(timeout_min=timeout_min, **dict(slurm or {}))
         return executor
-    raise ValueError(f"executor must be one of {EXECUTORS}, got {kind!r}")
+    raise ExecutorConfigError(f"executor must be one of {EXECUTORS}, got {kind!r}")
 
 
 def _cause(error: BaseException) -> str:
@@ -67,11 +74,12 @@ def _log_of(handle: Any) -> str:
 
 def execute(jobs: Sequence[Job], out: str | Path, run: Callable[[dict[str, Any], str], Any], *,
             kind: str = "local", max_parallel: int = 2, poll_seconds: float = 2.0, timeout_min: float = 24 * 60,
-            slurm: Mapping[str, Any] | None = None, log: Callable[[str], None] = print) -> ExecutionReport:
-    """Run every job of ``jobs`` that is not done, in dependency order (module docstring)."""
+            slurm: Mapping[str, Any] | None = None, log: Callable[[str], None] = logger.info) -> ExecutionReport:
+    """Run every job of ``jobs`` that is not done, in dependency order (module docstring); one line of progress
+    per event goes to ``log`` (the command passes ``print``)."""
     check_plan(jobs)
     if max_parallel < 1:
-        raise ValueError(f"max_parallel must be >= 1, got {max_parallel}")
+        raise ExecutorConfigError(f"max_parallel must be >= 1, got {max_parallel}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     executor = make_executor(kind, out / "_submitit", timeout_min=timeout_min, slurm=slurm)

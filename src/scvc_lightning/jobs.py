@@ -27,17 +27,18 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.runs import canonical, first_difference, git_commit, write_json_atomic
 
 SETTINGS_FILENAME = "settings.json"
 DONE_FILENAME = "done.json"
 
 
-class JobSettingsError(ValueError):
+class JobSettingsError(SCVCError, ValueError):
     """A job directory written with other settings or inputs; the message names the job, the change and the fix."""
 
 
-class PlanError(ValueError):
+class PlanError(SCVCError, ValueError):
     """A plan that cannot run (a duplicate name, a missing or circular dependency)."""
 
 

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from scvc_lightning import experiment
+from scvc_lightning.errors import SCVCError
 from scvc_lightning.executor import ExecutionError
-from scvc_lightning.experiment import ExperimentError, load_experiment, plan, run_experiment
-from scvc_lightning.jobs import JobSettingsError, PlanError, describe
+from scvc_lightning.experiment import load_experiment, plan, run_experiment
+from scvc_lightning.jobs import describe
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,8 +31,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from scvc_lightning.evaluation.bucketed import EvalConfigError
-
     try:
         config = load_experiment(args.config)
         if args.command == "plan":
@@ -43,16 +43,15 @@ def main(argv: list[str] | None = None) -> int:
                                                                                 counts.items() if n))
             print(f"{len(jobs)} jobs; `scvc experiment run {args.config} --out DIR` submits those not done")
             return 0
-        if args.executor or args.max_parallel:
-            executor = {**config.executor, **({"kind": args.executor} if args.executor else {}),
-                        **({"max_parallel": args.max_parallel} if args.max_parallel else {})}
-            config = config.__class__(**{**config.__dict__, "executor": executor})
-        report = run_experiment(config, args.out)
+        overrides = {k: v for k, v in (("kind", args.executor), ("max_parallel", args.max_parallel)) if v is not None}
+        if overrides:
+            config = dataclasses.replace(config, executor=dataclasses.replace(config.executor, **overrides))
+        report = run_experiment(config, args.out, log=print)
         print(f"report: {report}")
-    except (ExperimentError, EvalConfigError, JobSettingsError, PlanError) as exc:
-        print(f"scvc experiment: {exc}", file=sys.stderr)
-        return 2
     except ExecutionError as exc:
         print(f"scvc experiment: {exc}", file=sys.stderr)
         return 1
+    except SCVCError as exc:
+        print(f"scvc experiment: {exc}", file=sys.stderr)
+        return 2
     return 0

@@ -18,6 +18,11 @@ against its variant's control (lambda 0) with the same seeds:
 * the held-out guard of every fit at its last validation.
 
 Outputs: ``report.md``, ``results.json`` (every number), ``dose_response.png``, ``endpoints.png``.
+
+The experiment hands the report its config (:class:`scvc_lightning.experiment.ExperimentConfig`: the grid, the
+checkpoints, the endpoints, the statistics' settings) and its layout (:class:`scvc_lightning.experiment.Layout`:
+each arm's fit job, the job holding each evaluation's records, every job's name). The report reads them and
+imports nothing of the experiment, which runs it.
 """
 
 from __future__ import annotations
@@ -29,12 +34,18 @@ from typing import Any, Mapping
 import numpy as np
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.errors import SCVCError
+from scvc_lightning.mappings import flatten
 from scvc_lightning.runs import write_atomic, write_json_atomic
 from scvc_lightning.stats import hierarchical_bootstrap, paired_task_bootstrap
 
 
-class ReportDataError(ValueError):
+class ReportDataError(SCVCError, ValueError):
     """Evaluations that cannot be put on one grid (missing cells or trials)."""
+
+
+class SavedConfigError(SCVCError, ValueError):
+    """The saved configs of two fits of one variant differ in more than lambda and the training seed."""
 
 
 def _records(run_dir: str) -> list[Any]:
@@ -43,29 +54,23 @@ def _records(run_dir: str) -> list[Any]:
     return read_records(Path(run_dir) / "episodes.jsonl")
 
 
-def outcome_table(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[tuple, dict[str, Any]]:
+def outcome_table(layout: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[tuple, dict[str, Any]]:
     """(variant, lambda, seed, step, bucket) -> {"cells": [...], "tasks": [...] (each cell's simulator or base task),
-    "y": (C, K) 0/1, "seeds": (C, K) episode seeds}."""
-    from scvc_lightning.experiment import arm_runs, fit_name, result_job
-
+    "y": (C, K) 0/1, "seeds": (C, K) episode seeds}, from the records of every evaluation's result job."""
     table: dict[tuple, dict[str, Any]] = {}
-    for variant, lam, seed in arm_runs(config):
-        fit = fit_name(variant, lam, seed)
-        for step in config.arms["checkpoints"]:
-            for suite in config.eval["suites"]:
-                by_bucket: dict[str, dict[str, dict[int, Any]]] = defaultdict(lambda: defaultdict(dict))
-                run = fit
-                for r in _records(inputs[result_job(fit, step, suite, config.eval["parts"])]["run"]):
-                    by_bucket[r.bucket][r.task_id][r.trial] = r
-                for bucket, cells in by_bucket.items():
-                    names = sorted(cells)
-                    trials = sorted(cells[names[0]])
-                    if any(sorted(cells[n]) != trials for n in names):
-                        raise ReportDataError(f"{run} step {step}: the cells of {bucket} ran different trials")
-                    table[(variant, lam, seed, step, bucket)] = {
-                        "cells": names, "tasks": [cells[n][trials[0]].env_task for n in names],
-                        "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
-                        "seeds": np.array([[cells[n][k].seed for k in trials] for n in names])}
+    for ev in layout.evaluations():
+        by_bucket: dict[str, dict[str, dict[int, Any]]] = defaultdict(lambda: defaultdict(dict))
+        for r in _records(inputs[ev.result_job]["run"]):
+            by_bucket[r.bucket][r.task_id][r.trial] = r
+        for bucket, cells in by_bucket.items():
+            names = sorted(cells)
+            trials = sorted(cells[names[0]])
+            if any(sorted(cells[n]) != trials for n in names):
+                raise ReportDataError(f"{ev.result_job}: the cells of {bucket} ran different trials")
+            table[(ev.arm.variant, ev.arm.lambda_cv, ev.arm.seed, ev.step, bucket)] = {
+                "cells": names, "tasks": [cells[n][trials[0]].env_task for n in names],
+                "y": np.array([[float(cells[n][k].success) for k in trials] for n in names]),
+                "seeds": np.array([[cells[n][k].seed for k in trials] for n in names])}
     return table
 
 
@@ -98,12 +103,13 @@ def _sharing(groups: list[tuple[int, ...]]) -> str:
 
 
 def compare(table: Mapping, variant: str, lam: float, control_seeds: tuple[int, ...], method_seeds: tuple[int, ...],
-            steps: list[int], bucket: str, stats: Mapping[str, Any], control_lambda: float = 0.0) -> dict[str, Any]:
-    """One row: method (lambda ``lam``, ``method_seeds``) against the control, paired seed by seed."""
+            steps: list[int], bucket: str, stats: Any, control_lambda: float = 0.0) -> dict[str, Any]:
+    """One row: method (lambda ``lam``, ``method_seeds``) against the control, paired seed by seed (control seed i
+    with method seed i). ``stats``: the experiment's ``resamples``, ``seed`` and ``confidence``."""
     yc, cells, groups = arm_array(table, variant, control_lambda, control_seeds, steps, bucket)
     ym, _, _ = arm_array(table, variant, lam, method_seeds, steps, bucket)
     d = 100.0 * (ym - yc)
-    kw = {"num_resamples": stats["resamples"], "seed": stats["seed"], "confidence": stats["confidence"]}
+    kw = {"num_resamples": stats.resamples, "seed": stats.seed, "confidence": stats.confidence}
     hier = hierarchical_bootstrap([d], trial_groups=[groups], **kw)
     cell = paired_task_bootstrap(100 * yc.mean((0, 2)), 100 * ym.mean((0, 2)), **kw)
     per_step = {}
@@ -125,7 +131,7 @@ def compare(table: Mapping, variant: str, lam: float, control_seeds: tuple[int, 
 
 
 def contrast(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], steps: list[int], held_out: str,
-             in_dist: str, stats: Mapping[str, Any], task: str | None = None) -> dict[str, Any]:
+             in_dist: str, stats: Any, task: str | None = None) -> dict[str, Any]:
     """The interaction contrast: (held-out difference) - (in-distribution difference), seeds resampled jointly;
     with ``task``, within that task's cells (a LIBERO-Plus base task with tuples in both buckets)."""
     arrays, groups = [], []
@@ -134,8 +140,8 @@ def contrast(table: Mapping, variant: str, lam: float, seeds: tuple[int, ...], s
         ym, _, _ = arm_array(table, variant, lam, seeds, steps, bucket, task)
         arrays.append(100.0 * (ym - yc))
         groups.append(g)
-    result = hierarchical_bootstrap(arrays, [1.0, -1.0], trial_groups=groups, num_resamples=stats["resamples"],
-                                    seed=stats["seed"], confidence=stats["confidence"])
+    result = hierarchical_bootstrap(arrays, [1.0, -1.0], trial_groups=groups, num_resamples=stats.resamples,
+                                    seed=stats.seed, confidence=stats.confidence)
     return {"held_out": held_out, "in_dist": in_dist, **({"task": task} if task else {}), **result.__dict__}
 
 
@@ -206,11 +212,9 @@ def _absent_at_default(key: str, first: Mapping[str, Any], other: Mapping[str, A
 
 def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
     """The configs LightningCLI saved for the fits of each variant differ in lambda and seed only (besides the
-    run's own directories, and class arguments one config leaves out at their default); raises ``ValueError``
-    naming the first pair that differs in anything else."""
+    run's own directories, and class arguments one config leaves out at their default); raises
+    :class:`SavedConfigError` naming the first pair that differs in anything else."""
     import yaml
-
-    from scvc_lightning.experiment import flatten
 
     for variant, paths in configs_by_variant.items():
         # lists flattened too: each run's own directories sit inside the callback and logger lists
@@ -221,58 +225,54 @@ def check_saved_configs(configs_by_variant: Mapping[str, list[Path]]) -> None:
                                and k not in ALLOWED_DIFFERENCES and not any(m in k for m in RUN_PATH_MARKERS)
                                and not _absent_at_default(k, first, other))
             if differing:
-                raise ValueError(f"variant {variant}: the fits {first_path} and {path} differ in {differing}, beyond "
-                                 "lambda and the training seed")
+                raise SavedConfigError(f"variant {variant}: the fits {first_path} and {path} differ in {differing}, "
+                                       "beyond lambda and the training seed")
 
 
-def saved_configs(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, list[Path]]:
-    from scvc_lightning.experiment import arm_runs, fit_name
-
+def saved_configs(layout: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, list[Path]]:
+    """Per variant, the ``config.yaml`` LightningCLI saved beside each fit's metrics."""
     found: dict[str, list[Path]] = defaultdict(list)
-    for variant, lam, seed in arm_runs(config):
-        path = Path(inputs[fit_name(variant, lam, seed)]["metrics"]).parent / "config.yaml"
+    for arm in layout.arms:
+        path = Path(inputs[arm.fit_job]["metrics"]).parent / "config.yaml"
         if path.is_file():
-            found[variant].append(path)
+            found[arm.variant].append(path)
     return dict(found)
 
 
-def analyse(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+def analyse(config: Any, layout: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Every number of the report (``results.json``)."""
-    from scvc_lightning.experiment import arm_runs, fit_name
-
-    table = outcome_table(config, inputs)
-    saved = saved_configs(config, inputs)
+    table = outcome_table(layout, inputs)
+    saved = saved_configs(layout, inputs)
     check_saved_configs(saved)
-    steps, stats, seeds = config.arms["checkpoints"], config.stats, config.seeds
+    steps, stats, seeds = list(config.arms.checkpoints), config.stats, config.grid.seeds
     buckets = sorted({key[4] for key in table}, key=lambda b: (b != NOMINAL_BUCKET, b))
     results: dict[str, Any] = {"buckets": buckets, "variants": {}, "guard": {},
                                "configs_checked": {v: len(p) for v, p in saved.items()}}
-    for variant, spec in config.variants.items():
+    interactions = {a: c for a, c in config.endpoints.interactions.items()
+                    if c.held_out in buckets and c.in_dist in buckets}
+    for variant, spec in config.grid.variants.items():
         out: dict[str, Any] = {}
-        for lam in [x for x in spec["lambdas"] if x != 0.0]:
+        for lam in [x for x in spec.lambdas if x != 0.0]:
             rows = {b: compare(table, variant, lam, seeds, seeds, steps, b, stats) for b in buckets}
-            interactions = {a: c for a, c in dict(config.endpoints.get("interactions") or {}).items()
-                            if c["held_out"] in buckets and c["in_dist"] in buckets}
-            contrasts = {axis: contrast(table, variant, lam, seeds, steps, c["held_out"], c["in_dist"], stats)
+            contrasts = {axis: contrast(table, variant, lam, seeds, steps, c.held_out, c.in_dist, stats)
                          for axis, c in interactions.items()}
             # within each task that has tuples on both sides (LIBERO-Plus base tasks; one task: the same as above)
-            within = {axis: {task: contrast(table, variant, lam, seeds, steps, c["held_out"], c["in_dist"], stats,
-                                            task)
-                             for task in sorted(bucket_tasks(table, c["held_out"]) & bucket_tasks(table, c["in_dist"]))}
+            within = {axis: {task: contrast(table, variant, lam, seeds, steps, c.held_out, c.in_dist, stats, task)
+                             for task in sorted(bucket_tasks(table, c.held_out) & bucket_tasks(table, c.in_dist))}
                       for axis, c in interactions.items()}
             within = {axis: by_task for axis, by_task in within.items()
                       if len(by_task) > 1 or len(bucket_tasks(table, NOMINAL_BUCKET)) > 1}
             out[str(lam)] = {"rows": rows, "interactions": contrasts, "interactions_within_task": within,
                              "rliable": {b: rliable_estimates(table, variant, lam, seeds, steps, b,
-                                                              reps=min(2000, stats["resamples"]))
-                                         for b in [NOMINAL_BUCKET, *config.endpoints["primary"]] if b in buckets}}
+                                                              reps=min(2000, stats.resamples))
+                                         for b in [NOMINAL_BUCKET, *config.endpoints.primary] if b in buckets}}
         results["variants"][variant] = out
-    if config.aa_seeds:
-        first = next(iter(config.variants))
-        results["aa"] = {b: compare(table, first, 0.0, seeds, config.aa_seeds, steps, b, stats) for b in buckets}
-    for variant, lam, seed in arm_runs(config):
-        name = fit_name(variant, lam, seed)
-        results["guard"][name] = final_guard(inputs[name]["metrics"])
+    if config.grid.aa_seeds:  # the first variant's control under seeds 0.. against itself under the A/A seeds
+        first = next(iter(config.grid.variants))
+        results["aa"] = {b: compare(table, first, 0.0, seeds, config.grid.aa_seeds, steps, b, stats)
+                         for b in buckets}
+    for arm in layout.arms:
+        results["guard"][arm.fit_job] = final_guard(inputs[arm.fit_job]["metrics"])
     return results
 
 
@@ -281,17 +281,18 @@ def _pm(row: Mapping[str, Any]) -> str:
 
 
 def markdown(config: Any, results: Mapping[str, Any]) -> str:
-    primary = list(config.endpoints["primary"])
+    primary = list(config.endpoints.primary)
+    checkpoints = list(config.arms.checkpoints)
     lines = ["# Held-out viewpoint experiment: seeds x lambdas x recipes", "",
-             f"- config: `{config.path}`; seeds {list(config.seeds)}"
-             + (f"; A/A control seeds {list(config.aa_seeds)}" if config.aa_seeds else ""),
-             f"- checkpoints evaluated: steps {config.arms['checkpoints']} of {config.arms['steps']} "
+             f"- config: `{config.path}`; seeds {list(config.grid.seeds)}"
+             + (f"; A/A control seeds {list(config.grid.aa_seeds)}" if config.grid.aa_seeds else ""),
+             f"- checkpoints evaluated: steps {checkpoints} of {config.arms.steps} "
              "(differences are averaged over them; each is also reported alone)",
              f"- primary endpoints (fixed in the config): {', '.join(primary)}; interactions: "
-             + (", ".join(f"{a} ({c['held_out']} - {c['in_dist']})"
-                          for a, c in dict(config.endpoints.get("interactions") or {}).items()) or "none"),
-             f"- intervals: {int(100 * config.stats['confidence'])}% percentile intervals, "
-             f"{config.stats['resamples']} resamples; 'hierarchical' resamples training seeds (paired), cells and "
+             + (", ".join(f"{a} ({c.held_out} - {c.in_dist})"
+                          for a, c in config.endpoints.interactions.items()) or "none"),
+             f"- intervals: {int(100 * config.stats.confidence)}% percentile intervals, "
+             f"{config.stats.resamples} resamples; 'hierarchical' resamples training seeds (paired), cells and "
              "initial states with their trials; 'cell-only' resamples cells of pooled rates (the task bootstrap)",
              ""]
     for variant, by_lambda in results["variants"].items():
@@ -299,19 +300,19 @@ def markdown(config: Any, results: Mapping[str, Any]) -> str:
             lines += [f"## {variant}: lambda {lam} against lambda 0", "",
                       "| bucket | cells x trials (initial states) | control % | method % | Delta, hierarchical | "
                       "Delta, cell-only | "
-                      + " | ".join(f"step {s}" for s in config.arms["checkpoints"]) + " |",
-                      "|---|---|---:|---:|---|---|" + "---|" * len(config.arms["checkpoints"])]
+                      + " | ".join(f"step {s}" for s in checkpoints) + " |",
+                      "|---|---|---:|---:|---|---|" + "---|" * len(checkpoints)]
             for bucket, row in data["rows"].items():
                 mark = "**" if bucket in primary else ""
                 lines.append(f"| {mark}{bucket}{mark} | {row['num_cells']} x {row['num_trials']} "
                              f"({row.get('initial_states', 'shared' if row['shared_trials'] else 'per cell')}) | "
                              f"{row['control']:.1f} | "
                              f"{row['method']:.1f} | {_pm(row['hierarchical'])} | {_pm(row['cell_only'])} | "
-                             + " | ".join(_pm(row["per_step"][str(s)]) for s in config.arms["checkpoints"]) + " |")
+                             + " | ".join(_pm(row["per_step"][str(s)]) for s in checkpoints) + " |")
             lines += ["", "Per seed (difference averaged over checkpoints; interval over cells and trials only):", "",
                       "| bucket | " + " | ".join(f"seed {p['method_seed']}" for p in
                                                   next(iter(data["rows"].values()))["per_seed"]) + " |",
-                      "|---|" + "---|" * len(config.seeds)]
+                      "|---|" + "---|" * len(config.grid.seeds)]
             for bucket in [NOMINAL_BUCKET, *primary]:
                 if bucket in data["rows"]:
                     lines.append(f"| {bucket} | " + " | ".join(_pm(p) for p in data["rows"][bucket]["per_seed"])
@@ -356,7 +357,7 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    shown = [NOMINAL_BUCKET, *config.endpoints["primary"]]
+    shown = [NOMINAL_BUCKET, *config.endpoints.primary]
     fig = Figure(figsize=(4.2 * len(shown), 3.4), layout="constrained")
     axes = fig.subplots(1, len(shown), squeeze=False)[0]
     for ax, bucket in zip(axes, shown):
@@ -373,7 +374,8 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
         ax.set_title(bucket, fontsize=9)
         ax.set_xlabel("lambda")
         ax.set_ylabel("method - control (points)")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[1]:  # a bucket no suite evaluated stays an empty panel
+            ax.legend(fontsize=7)
     FigureCanvasAgg(fig)
     dose = out / "dose_response.png"
     fig.savefig(dose, dpi=110)
@@ -397,39 +399,35 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
     return {"dose_response": str(dose), "endpoints": str(forest)}
 
 
-def per_run(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+def per_run(config: Any, layout: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Each run's successes, episodes and mean episode length per checkpoint and suite, and how often two runs'
     nominal outcomes agree on the same initial states (control seed against control seed, each lambda against the
     control of its seed), at the last checkpoint."""
-    from scvc_lightning.experiment import arm_runs, fit_name, result_job
-
     runs: dict[str, dict[str, dict[str, float]]] = {}
     nominal: dict[tuple, dict[tuple, bool]] = {}
-    last = config.arms["checkpoints"][-1]
-    for variant, lam, seed in arm_runs(config):
-        fit = fit_name(variant, lam, seed)
-        for step in config.arms["checkpoints"]:
-            for suite in config.eval["suites"]:
-                records = _records(inputs[result_job(fit, step, suite, config.eval["parts"])]["run"])
-                runs.setdefault(fit, {})[f"step{step}/{suite}"] = {
-                    "successes": int(sum(r.success for r in records)), "episodes": len(records),
-                    "mean_steps": float(np.mean([r.steps for r in records])) if records else float("nan")}
-                if suite == "nominal" and step == last:
-                    nominal[(variant, float(lam), seed)] = {(r.task_id, r.trial): bool(r.success) for r in records}
+    last = config.arms.checkpoints[-1]
+    for ev in layout.evaluations():
+        arm = ev.arm
+        records = _records(inputs[ev.result_job]["run"])
+        runs.setdefault(arm.fit_job, {})[f"step{ev.step}/{ev.suite}"] = {
+            "successes": int(sum(r.success for r in records)), "episodes": len(records),
+            "mean_steps": float(np.mean([r.steps for r in records])) if records else float("nan")}
+        if ev.suite == "nominal" and ev.step == last:
+            nominal[(arm.variant, arm.lambda_cv, arm.seed)] = {(r.task_id, r.trial): bool(r.success) for r in records}
 
     def agree(a: Mapping[tuple, bool], b: Mapping[tuple, bool]) -> float:
         keys = sorted(set(a) & set(b))
         return float(np.mean([a[k] == b[k] for k in keys])) if keys else float("nan")
 
     agreement: dict[str, float] = {}
-    for variant, spec in config.variants.items():
-        controls = [s for s in config.seeds if (variant, 0.0, s) in nominal]
+    for variant, spec in config.grid.variants.items():
+        controls = [s for s in config.grid.seeds if (variant, 0.0, s) in nominal]
         for i, a in enumerate(controls):
             for b in controls[i + 1:]:
                 agreement[f"{variant} lambda 0: seed {a} vs seed {b}"] = agree(nominal[(variant, 0.0, a)],
                                                                               nominal[(variant, 0.0, b)])
-        for lam in spec["lambdas"]:
-            for s in config.seeds if float(lam) != 0.0 else []:
+        for lam in spec.lambdas:
+            for s in config.grid.seeds if float(lam) != 0.0 else []:
                 if (variant, float(lam), s) in nominal and (variant, 0.0, s) in nominal:
                     agreement[f"{variant} lambda {lam:g} vs lambda 0: seed {s}"] = agree(
                         nominal[(variant, float(lam), s)], nominal[(variant, 0.0, s)])
@@ -437,7 +435,7 @@ def per_run(config: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, A
 
 
 def per_run_markdown(config: Any, table: Mapping[str, Any]) -> str:
-    keys = [f"step{step}/{suite}" for suite in config.eval["suites"] for step in config.arms["checkpoints"]]
+    keys = [f"step{step}/{suite}" for suite in config.eval.suites for step in config.arms.checkpoints]
     lines = ["## Per run: successes / episodes (mean episode length in steps)", "",
              "| fit | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     for fit, cells in table["runs"].items():
@@ -451,21 +449,19 @@ def per_run_markdown(config: Any, table: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def costs(out: Path, names: list[str]) -> dict[str, dict[str, float]]:
-    """Per job kind (evaluations and merges per suite): how many jobs, and the seconds their last run took
-    (``done.json``), in all and per job."""
+def costs(out: Path, layout: Any) -> dict[str, dict[str, float]]:
+    """Per job kind (evaluations and merges per suite), over every job of the layout done under ``out``: how many
+    jobs, and the seconds their last run took (``done.json``), in all and per job."""
     import json
 
-    from scvc_lightning.experiment import SUITES
-
+    suites = layout.suites_by_job()
     by_kind: dict[str, list[float]] = defaultdict(list)
-    for name in names:
+    for name in layout.jobs():
         done = Path(out) / name / "done.json"
         if done.is_file():
             record = json.loads(done.read_text())
-            kind = record.get("kind", name.split("/")[0])
-            suite = [p for p in name.split("/") if p in SUITES]
-            by_kind[f"{kind} ({suite[0]})" if suite else kind].append(float(record.get("seconds", 0.0)))
+            kind = record["kind"]
+            by_kind[f"{kind} ({suites[name]})" if name in suites else kind].append(float(record.get("seconds", 0.0)))
     return {kind: {"jobs": len(v), "seconds": float(sum(v)), "median_seconds": float(np.median(v))}
             for kind, v in sorted(by_kind.items())}
 
@@ -477,12 +473,13 @@ def costs_markdown(table: Mapping[str, Mapping[str, float]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(config: Any, out: Path, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """Analyse, then write ``report.md``, ``results.json`` and the figures under ``out``; returns their paths."""
+def write_report(config: Any, layout: Any, out: Path, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Analyse, then write ``report.md``, ``results.json`` and the figures under ``out`` (the experiment's root);
+    returns their paths."""
     out = Path(out)
-    results = analyse(config, inputs)
-    results["costs"] = costs(out, sorted(inputs))
-    results["per_run"] = per_run(config, inputs)
+    results = analyse(config, layout, inputs)
+    results["costs"] = costs(out, layout)
+    results["per_run"] = per_run(config, layout, inputs)
     write_json_atomic(out / "results.json", results)
     paths = figures(config, results, out)
     write_atomic(out / "report.md", markdown(config, results) + "\n" + per_run_markdown(config, results["per_run"])
