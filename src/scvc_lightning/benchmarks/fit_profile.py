@@ -158,7 +158,7 @@ def profile_fit(configs: Sequence[str | Path], shards: str | Path, steps: int = 
     """Run ``scvc fit --config <configs...>`` on ``shards`` for ``steps`` steps with the SimpleProfiler and a
     :class:`FitPhaseTimer`; validation runs twice (every ``steps // 2`` steps) and is amortised over
     ``val_every`` (default: the configs' own ``val_check_interval``)."""
-    from scvc_lightning.experiment import deep_merge
+    from scvc_lightning.mappings import deep_merge
     from scvc_lightning.fitting import callbacks_of, launch_fit
 
     configs = [str(c) for c in configs]

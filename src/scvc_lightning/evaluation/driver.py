@@ -301,6 +301,7 @@ def evaluate(config: EvalConfig, ckpt: str | Path, out: str | Path, *, shard_ind
             raise EvalConfigError(f"{results} holds cells this config does not plan, e.g. {stray[:3]}; it was written "
                                   "by another evaluation: use another --out")
         todo = [c for c in cells if c.key not in done]
+        results.touch()  # a job-array part with no cells is a complete part with no records
         settings = WorkerSettings(config=config, ckpt=str(ckpt), video_dir=str(out / VIDEO_DIRNAME))
         if todo:
             run_cells(settings, todo, video_cells(cells, config.videos), results, show_progress)
