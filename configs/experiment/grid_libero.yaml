@@ -12,7 +12,8 @@ data:
   libero: {shards: ../../data/libero_pairs}
 reference:                      # the shipped LIBERO reference (checkpoints/libero_reference.json), adopted as is;
   init: ../../checkpoints/libero_reference.ckpt
-  # to fit it here as the first job instead (about 40 min for 20,000 steps on 2 cores), replace init with:
+  # to fit it here as the first job instead (about 40 min for 20,000 steps on 2 cores, estimated from the 0.12 s a
+  # step the reference fit measured: docs/results.md, "LIBERO scenes"), replace init with:
   #   overlays: [../libero/model.yaml, ../libero/reference.yaml]
   #   steps: 20000
   #   batch_size: 32              # the reference's batch of 32 single views (the arms: 16 pairs)

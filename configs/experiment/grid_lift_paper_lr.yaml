@@ -1,7 +1,8 @@
 # Stage 1 of the Lift grid (issue 19): the paper_lr variant of configs/experiment/grid_lift.yaml alone, job for job
 # (lambda in {0, 0.1, 0.5, 2} x seeds 0-2 at the paper's arm learning rate 5e-5, 1,000 steps from the shipped
-# reference, evaluated at steps 500 and 1,000 on the nominal camera and every carve bucket), about 1.5 hours on
-# 2 CPU cores. The full grid adds the 3e-4 rate, the authors' recipe and the A/A seeds. Results: docs/results.md.
+# reference, evaluated at steps 500 and 1,000 on the nominal camera and every carve bucket): 63 jobs in 46 min on
+# 2 CPU cores, two at a time (docs/results.md, "The Lift grid"). The full grid adds the 3e-4 rate, the authors'
+# recipe and the A/A seeds. Results: docs/results.md.
 #   scvc render --config configs/lift/render_dart.yaml --workers 2            # data/lift_dart
 #   scvc experiment run configs/experiment/grid_lift_paper_lr.yaml --out runs/grid_lift_paper_lr
 # Every job resumes where it stopped; run the same command again after an interruption. Paths are relative to this

@@ -29,7 +29,7 @@ episodes:
 
 pairs:
   chunk: 16
-  per_episode: 40                 # timesteps per demo (demos run 100-190 steps)
+  per_episode: 40                 # timesteps per demo (mean demo length 158-211 steps per task, docs/results.md)
   rollout_per_episode: 10
   episodes_per_shard: 5
 

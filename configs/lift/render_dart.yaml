@@ -1,7 +1,8 @@
 # The positive-control dataset (docs/results.md, "Positive control"): 200 scripted Lift demos with DART noise
 # (each executed arm action perturbed, N(0, 0.1^2) per dimension, the intended action kept as the label), 20
-# held-out demos and 20 noisy-expert rollouts, 64 px: 8,465 training rows and 836 held-out pairs, 263 MB, rendered
-# in 16 minutes with 2 workers on 2 (shared) CPU cores (docs/results.md).
+# held-out demos and 20 noisy-expert rollouts, 64 px: 8,465 training rows and 836 held-out pairs, 263 MB. With 2
+# workers on 2 shared CPU cores it rendered in 5 min 51 s at commit b522a5a (load not recorded; docs/results.md, "The
+# shipped reference policy") and in 15.8 min the first time, at ab5774f, at load 2-5 ("Positive control").
 #   scvc render --config configs/lift/render_dart.yaml --workers 2
 seed: 0
 tasks: [Lift]
