@@ -81,6 +81,18 @@ def _frame_mask(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return mask.to(like.device).reshape(1, -1, *([1] * (like.dim() - 2))).to(like.dtype)
 
 
+def _frame_selection(mask: torch.Tensor) -> slice | torch.Tensor:
+    """The frames ``mask`` (T,) selects: a slice when they are contiguous, else their indices."""
+    index = mask.nonzero().flatten().tolist()
+    if index == list(range(index[0], index[-1] + 1)):
+        return slice(index[0], index[-1] + 1)
+    return mask.nonzero().flatten()
+
+
+def _select(x: torch.Tensor, frames: slice | torch.Tensor) -> torch.Tensor:
+    return x[:, frames] if isinstance(frames, slice) else x.index_select(1, frames.to(x.device))
+
+
 def selective_consistency_loss(
     denoised_0: torch.Tensor,
     target_0: torch.Tensor,
@@ -136,7 +148,7 @@ def selective_consistency_loss(
     num_supervised = int(supervised_mask.sum()) * elements_per_frame
     if num_supervised == 0:
         raise ValueError("no supervised frame: every frame is conditioning")
-    sup = _frame_mask(supervised_mask, denoised_0)
+    keep = None
     if unsupervised is not None:
         if unsupervised.shape != (batch, num_frames) or unsupervised.dtype != torch.bool:
             raise ValueError(f"unsupervised must be a bool tensor of shape ({batch}, {num_frames}), got "
@@ -144,19 +156,31 @@ def selective_consistency_loss(
         if bool((unsupervised.any(1) & is_pair.to(unsupervised.device)).any()):
             raise ValueError("unsupervised removes frames of a pair row; it applies to single-view rows only")
         keep = (~unsupervised).to(denoised_0.dtype).reshape(batch, num_frames, *([1] * (denoised_0.dim() - 2)))
-        sup = sup * keep
-    cons = _frame_mask(consistency_mask, denoised_0)
-    reduce_dims = tuple(range(1, denoised_0.dim()))
 
+    # Every sum runs over the supervised frames only (a view when they are contiguous, as in every Cosmos layout):
+    # the conditioning frames add exact zeros, so leaving them out changes a sum by float rounding only, and the
+    # perturbed branch's terms are computed on the pair rows only (elsewhere they are multiplied by zero).
+    frames = _frame_selection(supervised_mask)
+    reduce_dims = tuple(range(1, denoised_0.dim()))
     weight = preconditioning.loss_weight if preconditioning is not None else (
         lambda sigma: edm.loss_weight(sigma, sigma_data))
     w_0 = weight(sigma_0)
-    w_p = weight(sigma_p)
-    err_0 = w_0 * ((denoised_0 - target_0) ** 2 * sup).sum(reduce_dims) / num_supervised
-    err_p = w_p * ((denoised_p - target_p) ** 2 * sup).sum(reduce_dims) / num_supervised
+    squared_0 = (_select(denoised_0, frames) - _select(target_0, frames)) ** 2
+    if keep is not None:
+        squared_0 = squared_0 * _select(keep, frames)
+    err_0 = w_0 * squared_0.sum(reduce_dims) / num_supervised
     pair = is_pair.to(err_0.dtype)
+    rows = is_pair.to(denoised_0.device).nonzero().flatten()
+    err_p = torch.zeros_like(err_0)
+    disagreement = torch.zeros_like(err_0)
+    if rows.numel():
+        w_p = weight(sigma_p)[rows]
+        d_0, d_p = _select(denoised_0[rows], frames), _select(denoised_p[rows], frames)
+        err_p = err_p.index_put((rows,), w_p * ((d_p - _select(target_p[rows], frames)) ** 2).sum(reduce_dims)
+                                / num_supervised)
+        cons = _frame_mask(consistency_mask[supervised_mask], d_0)  # (1, S, 1, 1, 1) over the supervised frames
+        disagreement = disagreement.index_put((rows,), ((d_0 - d_p) ** 2 * cons).sum(reduce_dims) / num_supervised)
     supervised = pair * 0.5 * (err_0 + err_p) + (1 - pair) * err_0
-    disagreement = ((denoised_0 - denoised_p) ** 2 * cons).sum(reduce_dims) / num_supervised
     consistency = pair * float(lambda_cv) * w_0 * disagreement
     return ConsistencyTerms(supervised=supervised, consistency=consistency, lambda_cv=float(lambda_cv))
 

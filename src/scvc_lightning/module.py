@@ -450,20 +450,21 @@ class SCVCModule(L.LightningModule):
         cond_rows = torch.cat([cond_0, cond_0[pair_rows]])  # pair rows are demos: the shared mask
         draw = self.objective.draw_noise(target_0, generator=generator)
         sigma_pp, noise_pp = draw.sigma_p[pair_rows], draw.noise_p[pair_rows]
-        x_sigma = torch.cat([target_0 + expand_like(draw.sigma_0, target_0) * draw.noise_0,
-                             target_pp + expand_like(sigma_pp, target_pp) * noise_pp])
-        sigma = torch.cat([draw.sigma_0, sigma_pp])
-        rows = torch.cat([all_rows, perm[pair_rows]])
-        clean = torch.cat([target_0, target_pp])
+        x_sigma = target_0 + expand_like(draw.sigma_0, target_0) * draw.noise_0
+        sigma, rows, clean = draw.sigma_0, all_rows, target_0
+        if pair_rows.numel():  # the perturbed branch of every pair row, in the same forward
+            x_sigma = torch.cat([x_sigma, target_pp + expand_like(sigma_pp, target_pp) * noise_pp])
+            sigma, rows = torch.cat([sigma, sigma_pp]), torch.cat([rows, perm[pair_rows]])
+            clean = torch.cat([clean, target_pp])
         cond = self.conditioning(batch, rows, conditioning_mask=cond_rows)
         denoised = denoise(self.denoiser, x_sigma, sigma, clean, cond, self.sigma_conditioning)  # ONE forward
         denoised_0, denoised_pp = denoised[:batch_size], denoised[batch_size:]
-        denoised_p = denoised_0.clone()
-        denoised_p[pair_rows] = denoised_pp
-        target_p = target_0.clone()
-        target_p[pair_rows] = target_pp
-        sigma_p = draw.sigma_0.clone()
-        sigma_p[pair_rows] = sigma_pp
+        denoised_p, target_p, sigma_p = denoised_0, target_0, draw.sigma_0  # single-view rows: the nominal branch
+        if pair_rows.numel():
+            denoised_p, target_p, sigma_p = denoised_0.clone(), target_0.clone(), draw.sigma_0.clone()
+            denoised_p[pair_rows] = denoised_pp
+            target_p[pair_rows] = target_pp
+            sigma_p[pair_rows] = sigma_pp
         step = int(self.global_step) if self._trainer is not None else 0
         terms = self.objective(denoised_0, target_0, denoised_p, target_p, draw.sigma_0, sigma_p, is_pair,
                                step=step, total_steps=total_steps,

@@ -20,8 +20,16 @@ DEFAULT_SIGMA_CONDITIONING = 1e-4  # Cosmos-Predict2's sigma_conditioning
 
 def replace_frames(x: torch.Tensor, clean: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """x with the frames selected by ``mask`` ((T,) or per row (B, T)) taken from ``clean``; both (B, T, C, H, W)."""
+    if mask.dim() == 1:  # one mask for every row: a concatenation of frame runs, the values of the where below
+        chosen = mask.tolist()
+        runs, start = [], 0
+        for f in range(1, len(chosen) + 1):
+            if f == len(chosen) or chosen[f] != chosen[start]:
+                runs.append((clean if chosen[start] else x)[:, start:f])
+                start = f
+        return torch.cat(runs, dim=1)  # a new tensor, as where's, even for a single run
     mask = mask.to(x.device)
-    m = mask.reshape(*(mask.shape if mask.dim() == 2 else (1, -1)), *([1] * (x.dim() - 2)))
+    m = mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
     return torch.where(m, clean, x)
 
 

@@ -46,7 +46,9 @@ class WarmupEMA(WeightAveraging):
         if update_every_n_steps < 1:
             raise ValueError(f"WarmupEMA: update_every_n_steps must be >= 1, got {update_every_n_steps}")
         self.decay, self.warmup, self.update_every_n_steps = float(decay), float(warmup), update_every_n_steps
-        super().__init__(use_buffers=use_buffers, avg_fn=self.average)
+        # one foreach update per dtype group instead of one Python call per tensor, bit for bit :meth:`average`'s
+        # ``averaged + (current - averaged) * (1 - decay)`` (tests/callbacks/test_ema.py)
+        super().__init__(use_buffers=use_buffers, multi_avg_fn=self.average_many)
         self._raw_at_train_end: dict[str, torch.Tensor] | None = None
 
     @override
@@ -75,6 +77,16 @@ class WarmupEMA(WeightAveraging):
             return current.clone()
         decay = self.decay_at(int(num_averaged))
         return averaged + (current - averaged) * (1.0 - decay)
+
+    def average_many(self, averaged: list[torch.Tensor], current: list[torch.Tensor],
+                     num_averaged: torch.Tensor | int) -> None:
+        """:meth:`average` of a group of tensors of one dtype, in place (``AveragedModel``'s ``multi_avg_fn``)."""
+        if not averaged[0].is_floating_point():
+            torch._foreach_copy_(averaged, current)
+            return
+        step = torch._foreach_sub(current, averaged)
+        torch._foreach_mul_(step, 1.0 - self.decay_at(int(num_averaged)))
+        torch._foreach_add_(averaged, step)
 
     def should_update(self, step_idx: int | None = None, epoch_idx: int | None = None) -> bool:
         return step_idx is not None and step_idx % self.update_every_n_steps == 0

@@ -166,24 +166,27 @@ class FrameTransformer(nn.Module):
         clean = cond.row_mask(b).to(device).long()  # (B, T)
         frame_bias = (self.frame_embed[None] + self.role_embed(cond.frame_roles.to(device))[None]
                       + self.clean_embed(clean) + self.sigma_embed(pre.c_noise(sigma)))  # (B, T, dim)
+        # frames are read with unbind and written with stack: the same values as slicing and assigning frame by
+        # frame, whose backward allocates and adds a full-size gradient per frame (a third of a CPU step)
+        frames, sigmas, biases = x_sigma.unbind(1), sigma.unbind(1), frame_bias.unbind(1)  # T x (B, C, H, W), (B,)
         tokens, spans, inputs = [], [], {}
         for f, kind in enumerate(kinds):
-            s = sigma[:, f]  # (B,)
+            s = sigmas[f]  # (B,)
             if kind == "blank":
                 continue
             if kind == "vector":
                 length = lengths[f]
                 counts = copy_counts(length, c * h * w, device).to(x_sigma.dtype)
                 s_eff = s[:, None] / counts.sqrt()  # (B, L): the noise left on the average of the copies
-                mean = extract(x_sigma[:, f], length)  # (B, L)
+                mean = extract(frames[f], length)  # (B, L)
                 inputs[f] = (mean, s_eff)
                 padded = nn.functional.pad(pre_v.c_in(s_eff) * mean, (0, self.max_vector_length - length))
                 token = padded @ self.vector_in[f] + self.vector_in_bias[f]  # (B, dim)
-                tokens.append(token[:, None] + frame_bias[:, f, None])
+                tokens.append(token[:, None] + biases[f][:, None])
             else:
-                x_in = pre.c_in(s)[:, None, None, None] * x_sigma[:, f]
+                x_in = pre.c_in(s)[:, None, None, None] * frames[f]
                 patches = x_in.reshape(b, c, gh, p, gw, p).permute(0, 2, 4, 1, 3, 5).reshape(b, gh * gw, c * p * p)
-                tokens.append(self.patch_in(patches) + self.patch_embed[None] + frame_bias[:, f, None])
+                tokens.append(self.patch_in(patches) + self.patch_embed[None] + biases[f][:, None])
             spans.append((f, tokens[-1].shape[1]))
         text, text_pad = self._text_tokens(cond, b, device)
         if self.instruction_bias is not None:  # the instruction on every frame token, as sigma (instruction_bias)
@@ -193,23 +196,24 @@ class FrameTransformer(nn.Module):
         seq = torch.cat([text, *tokens], dim=1)
         pad = torch.cat([text_pad, torch.zeros(b, seq.shape[1] - text.shape[1], dtype=torch.bool, device=device)], 1)
         out = self.norm(self.blocks(seq, src_key_padding_mask=pad))
-        denoised = torch.zeros_like(x_sigma)  # blank frames: zeros (conditioning; replaced by the clean frame)
+        blank = x_sigma.new_zeros(b, c, h, w)  # blank frames: zeros (conditioning; replaced by the clean frame)
+        denoised = [blank] * t
         start = text.shape[1]
         for f, num in spans:
             hidden = out[:, start:start + num]
             start += num
-            s = sigma[:, f]
+            s = sigmas[f]
             if kinds[f] == "vector":
                 mean, s_eff = inputs[f]
                 length = lengths[f]
                 raw = (hidden[:, 0] @ self.vector_out[f] + self.vector_out_bias[f])[:, :length]
                 vector = pre_v.c_skip(s_eff) * mean + pre_v.c_out(s_eff) * raw
-                denoised[:, f] = inject(vector, (c, h, w))
+                denoised[f] = inject(vector, (c, h, w))
             else:
                 raw = self.patch_out(hidden).reshape(b, gh, gw, c, p, p).permute(0, 3, 1, 4, 2, 5).reshape(b, c, h, w)
-                denoised[:, f] = (pre.c_skip(s)[:, None, None, None] * x_sigma[:, f]
-                                  + pre.c_out(s)[:, None, None, None] * raw)
-        return denoised
+                denoised[f] = (pre.c_skip(s)[:, None, None, None] * frames[f]
+                               + pre.c_out(s)[:, None, None, None] * raw)
+        return torch.stack(denoised, dim=1)  # (B, T, C, H, W)
 
 
 DEFAULT_VECTOR_SIGMA_DATA = 0.05  # EDM's vector frames: measured best of 0.5, 0.15, 0.05 (ReferenceDenoiser)
