@@ -66,7 +66,14 @@ def test_table_rows_and_bad_skip(capsys) -> None:
     assert "| render | not measured: no OpenGL |" in text and "- cpu: 2 cores" in text and "Note: shared." in text
     with pytest.raises(SystemExit):
         bench.main(["--skip", "gpu"])
-    assert "--skip ['gpu']: choose from data, fit, render, eval, large, liberoplus, cosmos" in capsys.readouterr().err
+    assert ("--skip ['gpu']: choose from data, fit, render, eval, large, liberoplus, cosmos, cosmos2b"
+            in capsys.readouterr().err)
+    with pytest.raises(SystemExit):
+        bench.main(["--only", "cosmos2b,gpu"])
+    assert "--only ['gpu']: choose from step, data, fit" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench.main(["--cosmos2b-batch", "0"])
+    assert "--cosmos2b-batch 0: give a number of pairs >= 1" in capsys.readouterr().err
 
 
 def test_three_arms_take_every_position_equally_often() -> None:
@@ -131,3 +138,65 @@ def test_the_env_step_row_times_two_steps_that_end_in_one_state() -> None:
     (row,) = bench_env_step(quick=True)
     assert row.measured.endswith("ms / step") and row.reference.endswith("ms / step"), row
     assert float(row.ratio) > 0 and "both end in the same MuJoCo state" in row.note
+
+
+GPU_COMMAND = "scvc bench --device cuda --only cosmos2b"
+
+
+def test_device_cuda_without_a_gpu_is_refused_in_one_line(capsys, monkeypatch) -> None:
+    """Before anything is measured: exit code 2 and one line naming the problem and what to do, from the command
+    and from the `scvc` entry point."""
+    from scvc_lightning import cli
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for run in (lambda: bench.main(["--device", "cuda", "--only", "cosmos2b"]),
+                lambda: cli.main(["bench", "--device", "cuda"])):
+        assert run() == 2
+        out, err = capsys.readouterr()
+        assert out == "" and len(err.strip().splitlines()) == 1, err
+        assert err.startswith("scvc bench: --device cuda, but torch sees no CUDA device")
+        assert "run it on a machine with a GPU" in err and "--device cpu for the CPU rows" in err
+
+
+def test_only_the_2b_rows_on_cpu_say_where_they_run(tmp_path, capsys) -> None:
+    """`--only cosmos2b` keeps the 2B rows alone; on CPU they are one row naming the GPU command, in the table and
+    in the JSON."""
+    import json
+
+    out, rows_json = tmp_path / "table.md", tmp_path / "rows.json"
+    assert bench.main(["--device", "cpu", "--only", "cosmos2b", "--out", str(out), "--json", str(rows_json)]) == 0
+    data = json.loads(rows_json.read_text())
+    assert data["command"] == f"scvc bench --device cpu --only cosmos2b --out {out} --json {rows_json}"
+    (row,) = data["rows"]
+    assert row["figure"] == "Cosmos-Predict2-2B rows" and row["measured"].startswith("not measured: no CUDA device")
+    assert GPU_COMMAND in row["measured"] and f"| Cosmos-Predict2-2B rows | {row['measured']} |" in out.read_text()
+    assert data["facts"]["device"] == "CPU only" and "| figure | measured |" in capsys.readouterr().out
+
+
+def test_the_gpu_check_script_stops_at_once_without_a_gpu(tmp_path, repo_root) -> None:
+    """scripts/gpu_check.sh runs the documented command; with no CUDA device visible it ends with the one-line
+    refusal and exit code 2, writing no table."""
+    import os
+    import stat
+    import subprocess
+    import sys
+
+    script = repo_root / "scripts" / "gpu_check.sh"
+    assert script.stat().st_mode & stat.S_IXUSR and GPU_COMMAND in script.read_text()
+    shim = tmp_path / "bin" / "scvc"  # this checkout's scvc, whatever the installed entry point points at
+    shim.parent.mkdir()
+    shim.write_text(f"#!/bin/sh\nexec {sys.executable} -m scvc_lightning.cli \"$@\"\n")
+    shim.chmod(0o755)
+    env = {**os.environ, "PATH": f"{shim.parent}{os.pathsep}{os.environ['PATH']}", "CUDA_VISIBLE_DEVICES": "",
+           "PYTHONPATH": os.pathsep.join([str(repo_root / "src"), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run(["bash", str(script), str(tmp_path / "out")], capture_output=True, text=True, env=env,
+                          cwd=repo_root, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("scvc bench: --device cuda, but torch sees no CUDA device")
+    assert not (tmp_path / "out" / "cosmos2b.md").exists()
+
+
+@pytest.mark.parametrize("doc", ["docs/cosmos.md", "docs/benchmarks.md"])
+def test_the_docs_give_the_gpu_command_and_say_it_has_not_run(doc, repo_root) -> None:
+    text = (repo_root / doc).read_text()
+    assert "scripts/gpu_check.sh" in text and GPU_COMMAND in text and "not run" in text

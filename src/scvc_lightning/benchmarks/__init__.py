@@ -1,7 +1,9 @@
 """``scvc bench``: the performance figures of scvc_lightning, measured side by side in one run, as a markdown table.
 
-    scvc bench [--quick] [--out docs/benchmarks.md] [--shards shards] [--skip render,eval]
+    scvc bench [--quick] [--out docs/benchmarks.md] [--json rows.json] [--shards shards] [--skip render,eval]
+               [--only GROUPS] [--device cpu|cuda] [--cosmos2b-batch PAIRS] [--cosmos2b-small-batch PAIRS]
     python -m scvc_lightning.benchmarks [same options]
+    scvc bench --device cuda --only cosmos2b    # the Cosmos-Predict2-2B rows on one GPU (scripts/gpu_check.sh)
 
 Rows (each measured on the current machine in this run; a row that cannot run says ``not measured: <why>``):
 
@@ -25,9 +27,13 @@ Rows (each measured on the current machine in this run; a row that cannot run sa
 - on CUDA also: bf16-mixed step time and peak memory against float32.
 - the tiny Cosmos-Predict2 denoiser (configs/cosmos/tiny.yaml, the cosmos extra): method/control step time,
   peak step memory, batched against sequential two-branch forward (:mod:`.cosmos`).
+- on CUDA: Cosmos-Predict2-2B at its released sizes on Cosmos Policy's 224 px scene-only layout (:mod:`.cosmos2b`):
+  the bf16-mixed training step with and without gradient checkpointing and its peak memory, the batched two-branch
+  pass against two sequential ones, one action chunk's latency with the release's sampler steps, the parameter count
+  and the saved activations against their estimates. ``--device cuda`` without a CUDA device is refused, in one line.
 
 One module per group of rows: :mod:`.step` (training step, two-branch pass, bf16), :mod:`.data`, :mod:`.render`,
-:mod:`.evaluation`, :mod:`.bootstrap`, :mod:`.cosmos`, :mod:`.liberoplus`; :mod:`.common` holds the row type and
+:mod:`.evaluation`, :mod:`.bootstrap`, :mod:`.cosmos`, :mod:`.cosmos2b`, :mod:`.liberoplus`; :mod:`.common` holds the row type and
 the timing helpers, :mod:`.table` runs the rows and writes the markdown. :mod:`.data`, :mod:`.render`,
 :mod:`.bootstrap`, :mod:`.data_profile` and :mod:`.eval_profile` also run alone, e.g.
 ``python -m scvc_lightning.benchmarks.render --help``.

@@ -12,6 +12,8 @@ from typing import Any, Callable
 
 import torch
 
+from scvc_lightning.errors import SCVCError
+
 GOAL_STEP_RATIO = 1.03
 GOAL_BRANCH_RATIO = 0.9
 GOAL_DATA_OVER_CONSUMPTION = 10.0
@@ -36,6 +38,29 @@ def not_measured(figure: str, why: str) -> Row:
     return Row(figure, f"not measured: {why}")
 
 
+class DeviceUnavailable(SCVCError, RuntimeError):
+    """``scvc bench --device cuda`` where torch sees no CUDA device; the message says where the rows can run."""
+
+
+DEVICES = ("cpu", "cuda")
+
+
+def resolve_device(name: str | None) -> torch.device:
+    """The device the rows run on: ``name`` (cpu or cuda), or CUDA when torch sees one and the CPU otherwise.
+
+    ``cuda`` without a CUDA device raises :class:`DeviceUnavailable` (one line: the problem and what to do)."""
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in DEVICES:
+        raise ValueError(f"device {name!r}: choose from {', '.join(DEVICES)}")
+    if name == "cuda" and not torch.cuda.is_available():
+        build = f"CUDA {torch.version.cuda} build" if torch.version.cuda else "a CPU-only build"
+        raise DeviceUnavailable(
+            f"--device cuda, but torch sees no CUDA device (torch {torch.__version__}, {build}); run it on a machine "
+            "with a GPU (scripts/gpu_check.sh runs the GPU rows), or use --device cpu for the CPU rows")
+    return torch.device(name)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Machine facts and helpers
 
@@ -50,6 +75,9 @@ def machine_facts() -> dict[str, str]:
         "torch threads": str(torch.get_num_threads()),
         "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "CPU only",
     }
+    if torch.cuda.is_available():
+        total = torch.cuda.get_device_properties(0).total_memory
+        facts["device"] += f" ({total / 2 ** 30:.0f} GiB, CUDA {torch.version.cuda})"
     return facts
 
 

@@ -4,7 +4,6 @@ against two sequential ones (time and peak memory), both at a larger denoiser, a
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 import statistics
 from typing import Any, Callable
@@ -83,10 +82,10 @@ def make_train_step(module, optimizer, batch: dict[str, Any], autocast_dtype: to
     def step() -> float:
         generator, perm_generator = module.noise_generators(0, counter["step"])
         counter["step"] += 1
+        optimizer.zero_grad(set_to_none=True)  # before the forward, as Lightning does: no gradients held through it
         with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
             out = module.pair_forward(batch, generator=generator, perm_generator=perm_generator)
             loss = out["terms"].loss.mean()
-        optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         return float(loss.detach())
@@ -151,28 +150,30 @@ def branch_inputs_of(module, batch: dict[str, Any]):
     return x_sigma, torch.cat([sigma, sigma]), torch.cat([target_0, target_p]), cond
 
 
-def make_branch_pass(module, x_sigma, sigma, clean, cond, batched: bool) -> Callable[[], None]:
-    """Forward + backward of both branches, in one call of 2B rows or two calls of B rows."""
-    from scvc_lightning.denoisers.base import Conditioning
+def make_branch_pass(module, x_sigma, sigma, clean, cond, batched: bool,
+                     autocast_dtype: torch.dtype | None = None) -> Callable[[], None]:
+    """Forward + backward of both branches, in one call of 2B rows or two calls of B rows (the forward under
+    ``autocast_dtype`` when given, as bf16-mixed runs it; the backward outside autocast)."""
     from scvc_lightning.sampling import denoise
 
     half = x_sigma.shape[0] // 2
-
-    def cond_rows(sl: slice) -> Conditioning:
-        return dataclasses.replace(cond, text=None if cond.text is None else cond.text[sl], text_embeddings=None)
+    device_type = x_sigma.device.type
 
     def run() -> None:
         module.zero_grad(set_to_none=True)
-        if batched:
-            out = denoise(module.denoiser, x_sigma, sigma, clean, cond, module.sigma_conditioning)
-            loss = ((out - clean) ** 2).mean()
-        else:
-            first, second = slice(0, half), slice(half, 2 * half)
-            out_0 = denoise(module.denoiser, x_sigma[first], sigma[first], clean[first], cond_rows(first),
-                            module.sigma_conditioning)
-            out_p = denoise(module.denoiser, x_sigma[second], sigma[second], clean[second], cond_rows(second),
-                            module.sigma_conditioning)
-            loss = 0.5 * (((out_0 - clean[first]) ** 2).mean() + ((out_p - clean[second]) ** 2).mean())
+        with torch.autocast(device_type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+            if batched:
+                out = denoise(module.denoiser, x_sigma, sigma, clean, cond, module.sigma_conditioning)
+                loss = ((out.float() - clean) ** 2).mean()
+            else:
+                first, second = slice(0, half), slice(half, 2 * half)
+                losses = []
+                for sl in (first, second):  # each half with its own rows' text and text embeddings
+                    rows = torch.arange(sl.start, sl.stop, device=x_sigma.device)
+                    out = denoise(module.denoiser, x_sigma[sl], sigma[sl], clean[sl], cond.select(rows),
+                                  module.sigma_conditioning)
+                    losses.append(((out.float() - clean[sl]) ** 2).mean())
+                loss = 0.5 * (losses[0] + losses[1])
         loss.backward()
 
     return run

@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
-import torch
-
 from scvc_lightning.benchmarks.bootstrap import bench_bootstrap
-from scvc_lightning.benchmarks.common import Row, machine_facts, not_measured
+from scvc_lightning.benchmarks.common import Row, machine_facts, not_measured, resolve_device
 from scvc_lightning.benchmarks.data import bench_data
 from scvc_lightning.benchmarks.evaluation import bench_env_step, bench_eval
 from scvc_lightning.benchmarks.render import bench_render
 from scvc_lightning.benchmarks.step import LARGER_DENOISER, bench_bf16, bench_branches, bench_train_step
+from scvc_lightning.runs import write_json_atomic
 
-SKIP_NAMES = ("data", "fit", "render", "eval", "large", "liberoplus", "cosmos")  # the rows `scvc bench --skip` leaves out
+# the groups of rows `scvc bench --skip` leaves out and `--only` keeps ("step": the training-step and two-branch rows
+# of the reference denoiser, with bf16 on CUDA; "bootstrap": the paired task bootstrap)
+SKIP_NAMES = ("data", "fit", "render", "eval", "large", "liberoplus", "cosmos", "cosmos2b")
+ROW_GROUPS = ("step",) + SKIP_NAMES + ("bootstrap",)
 
 
 def markdown(rows: list[Row], facts: dict[str, str], command: str, shared_note: str | None) -> str:
@@ -61,43 +64,65 @@ KEPT_MARKER = "<!-- kept by scvc bench --out: the sections below name the comman
 
 
 def run(quick: bool = False, shards: Path | None = Path("shards"), skip: set[str] = frozenset(),
-        device: str | None = None) -> tuple[list[Row], dict[str, str]]:
-    """Measure every row; returns the rows and the machine facts (load average taken before anything runs)."""
+        device: str | None = None, only: set[str] | None = None, cosmos2b_batch: int | None = None,
+        cosmos2b_small_batch: int | None = None) -> tuple[list[Row], dict[str, str]]:
+    """Measure every row (those of the ``only`` groups when given, less ``skip``); returns the rows and the machine
+    facts (load average taken before anything runs). ``device`` cuda without a CUDA device raises
+    :class:`~scvc_lightning.benchmarks.common.DeviceUnavailable` before anything runs."""
+    dev = resolve_device(device)
     facts = machine_facts()
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+    def wanted(group: str) -> bool:
+        return group not in skip and (only is None or group in only)
+
     batch_size = 16
     rounds = 12 if quick else 30  # multiples of 6: every arm order equally often
     num_procs = max(2, os.cpu_count() or 1)
     rows: list[Row] = []
-    step_rows, method_step = bench_train_step(dev, batch_size, rounds)
-    rows += step_rows
-    rows += bench_branches(dev, batch_size, max(6, rounds // 2))
-    if "large" not in skip:
+    method_step = None
+    if wanted("step"):
+        step_rows, method_step = bench_train_step(dev, batch_size, rounds)
+        rows += step_rows
+        rows += bench_branches(dev, batch_size, max(6, rounds // 2))
+    if wanted("large"):
         large_rounds = 6 if quick else 12
         rows += bench_train_step(dev, batch_size, large_rounds, LARGER_DENOISER)[0]
         rows += bench_branches(dev, batch_size, large_rounds, LARGER_DENOISER, with_memory=False)
-    if "cosmos" not in skip:
+    if wanted("cosmos"):
         from scvc_lightning.benchmarks.cosmos import bench_cosmos
 
         rows += bench_cosmos(dev, batch_size, rounds)
-    if dev.type == "cuda":
+    if wanted("cosmos2b"):
+        from scvc_lightning.benchmarks import cosmos2b
+
+        rows += cosmos2b.bench_cosmos2b(dev, cosmos2b_batch or cosmos2b.DEFAULT_BATCH,
+                                        cosmos2b_small_batch or cosmos2b.DEFAULT_SMALL_BATCH)
+    if wanted("step") and dev.type == "cuda":
         rows += bench_bf16(dev, batch_size, rounds)
-    if "data" not in skip:
+    if wanted("data"):
         rows += bench_data(shards, batch_size, num_workers=2, repeats=1 if quick else 3, method_step_s=method_step)
-    if "fit" not in skip:
+    if wanted("fit"):
         from scvc_lightning.benchmarks.fit_profile import bench_fit
 
         rows += bench_fit(shards, quick)
-    rows += (bench_render(num_procs, quick) if "render" not in skip
-             else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
-    rows += (bench_env_step(quick) + bench_eval(num_procs, quick, shards) if "eval" not in skip
-             else [not_measured("closed-loop evaluation episodes/min", "skipped with --skip eval")])
-    if "liberoplus" not in skip:
+    if only is None or "render" in only:
+        rows += (bench_render(num_procs, quick) if "render" not in skip
+                 else [not_measured("pair rendering pairs/s / raw render bound", "skipped with --skip render")])
+    if only is None or "eval" in only:
+        rows += (bench_env_step(quick) + bench_eval(num_procs, quick, shards) if "eval" not in skip
+                 else [not_measured("closed-loop evaluation episodes/min", "skipped with --skip eval")])
+    if wanted("liberoplus"):
         from scvc_lightning.benchmarks.liberoplus import bench_liberoplus
 
         rows += bench_liberoplus(num_procs, quick, shards)
-    rows += bench_bootstrap(3 if quick else 5)
+    if wanted("bootstrap"):
+        rows += bench_bootstrap(3 if quick else 5)
     return rows, facts
+
+
+def write_json(path: Path, rows: list[Row], facts: dict[str, str], command: str) -> None:
+    """The rows as JSON: ``{"command", "facts", "rows": [{figure, measured, reference, ratio, goal, note}]}``."""
+    write_json_atomic(path, {"command": command, "facts": facts, "rows": [dataclasses.asdict(r) for r in rows]})
 
 
 def write_report(path: Path, text: str) -> None:
