@@ -284,3 +284,24 @@ def test_the_command_line_overrides_the_config_of_its_benchmark():
     assert parsed("libero/eval_nominal.yaml").num_execute_steps == 8  # as shipped
     with pytest.raises(EvalConfigError, match="--suites is not a setting of benchmark 'robosuite'"):
         parsed("eval.yaml", "--suites", "libero_goal")
+
+
+@pytest.mark.sim
+def test_job_array_parts_and_their_merge_give_the_one_shot_records(ckpt, reference, tmp_path, capsys):
+    """`scvc eval --shard-index I --num-shards 2` twice, then `--merge --num-shards 2`: the merged run holds the
+    records of the one-shot reference run, cell for cell; merging before every part ran is refused by name."""
+    out = tmp_path / "array"
+    assert main(eval_args(ckpt, out, "--shard-index", "0", "--num-shards", "2")) == 0
+    capsys.readouterr()
+    assert main(eval_args(ckpt, out, "--merge", "--num-shards", "2")) == 2
+    assert "part-0001-of-0002: not run yet" in capsys.readouterr().err
+    assert main(eval_args(ckpt, out, "--shard-index", "1", "--num-shards", "2")) == 0
+    parts = [record_set(out / f"part-{i:04d}-of-0002") for i in (0, 1)]
+    assert parts[0] and parts[1] and not parts[0] & parts[1]  # each (task, camera) cell in one part
+    assert main(eval_args(ckpt, out, "--merge", "--num-shards", "2")) == 0
+    assert record_set(out) == parts[0] | parts[1] == record_set(reference)
+    assert main(eval_args(ckpt, out, "--merge", "--num-shards", "2")) == 0  # idempotent
+    assert record_set(out) == record_set(reference)
+    capsys.readouterr()
+    assert main(eval_args(ckpt, tmp_path / "bad", "--shard-index", "0")) == 2
+    assert "--shard-index needs --num-shards" in capsys.readouterr().err
