@@ -138,3 +138,27 @@ def test_adamw_implementations_reach_the_same_parameters(option):
     for p, q in zip(params, twins):
         torch.testing.assert_close(q, p, rtol=1e-6, atol=1e-7)
         assert not torch.equal(p, torch.randn(p.shape, generator=torch.Generator().manual_seed(0)))
+
+
+def test_a_compiled_denoiser_gives_the_eager_losses_and_gradients():
+    """model.compile traces the denoiser (the eager backend: the graph capture inductor compiles, without codegen)
+    and keeps the state_dict's keys; its step is the eager step up to float rounding."""
+    from make_step_reference import small_module
+    from scvc_testing import make_batch
+
+    def one_step(**options):
+        module = small_module(lambda_cv=2.0, **options)
+        module.setup("fit")
+        out = module.pair_forward(make_batch(batch_size=8, num_rollout=3, seed=1),
+                                  generator=torch.Generator().manual_seed(7), total_steps=None)
+        out["terms"].loss.mean().backward()
+        return module, out["terms"].loss.detach()
+
+    eager, loss = one_step()
+    compiled, compiled_loss = one_step(compile="eager")
+    assert list(compiled.state_dict()) == list(eager.state_dict())
+    torch.testing.assert_close(compiled_loss, loss, rtol=1e-5, atol=1e-7)
+    for (name, p), (_, q) in zip(eager.named_parameters(), compiled.named_parameters()):
+        torch.testing.assert_close(q.grad, p.grad, rtol=1e-4, atol=1e-6, msg=name)
+    with pytest.raises(ValueError, match="compile='fast'"):
+        small_module(compile="fast")

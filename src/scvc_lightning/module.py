@@ -77,6 +77,11 @@ def run_record() -> dict[str, Any]:
             "commit": None if commit is None else str(commit), "cwd": os.getcwd()}
 
 
+# torch.compile backends model.compile accepts: inductor compiles (CPU and CUDA); aot_eager traces without codegen
+# (the quick check that a denoiser compiles, and what the tests use)
+COMPILE_BACKENDS = ("inductor", "aot_eager", "eager")
+
+
 def _default_optimizer(params):
     return torch.optim.AdamW(params, lr=3e-4, weight_decay=0.01)
 
@@ -134,6 +139,12 @@ class SCVCModule(L.LightningModule):
             and applied alike to a view's current and future image (:class:`scvc_lightning.augment.
             PhotometricAugmentation`, the authors' recipe); seeded by (noise_seed, step, rank); None (default)
             trains on the rendered pixels. Validation, the guard and the policy see unaugmented images.
+        compile: compile the denoiser with ``torch.compile`` and this backend (``inductor``; null, the default,
+            runs it eagerly), in place so that checkpoints keep their keys. Measured on 2 CPU cores (issue 27,
+            ``python -m scvc_lightning.benchmarks.step_options --compile``): no gain for the reference denoiser's
+            step (its time is in small matmuls and the objective), after 55 to 90 s of compilation; it is there for
+            a GPU and for larger denoisers. The computed values are the eager ones up to float rounding
+            (``tests/test_step_equivalence.py``).
     """
 
     def __init__(
@@ -163,6 +174,7 @@ class SCVCModule(L.LightningModule):
         use_stored_latents: bool = True,
         init_weights: str | None = None,
         augmentation: nn.Module | None = None,
+        compile: str | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=_unsaved_arguments(denoiser=denoiser, codec=codec,
@@ -172,6 +184,8 @@ class SCVCModule(L.LightningModule):
             raise ValueError(f"rollout_actions must be 'conditioning' or 'supervised', got {rollout_actions!r}")
         if not sigma_conditioning > 0:
             raise ValueError(f"sigma_conditioning must be > 0 (c_noise = ln(sigma) / 4), got {sigma_conditioning}")
+        if compile is not None and compile not in COMPILE_BACKENDS:
+            raise ValueError(f"compile={compile!r}: use null (eager) or a torch.compile backend of {COMPILE_BACKENDS}")
         if val_action_batches is not None and val_action_batches < 0:
             raise ValueError(f"val_action_batches must be >= 0 or None (all), got {val_action_batches}")
         self.block_spec = BlockSpec.coerce(block_spec)
@@ -216,6 +230,8 @@ class SCVCModule(L.LightningModule):
         self.use_stored_latents = use_stored_latents
         self.action_metrics = nn.ModuleDict({name: MeanMetric() for name in ACTION_METRICS})
         self.augmentation = augmentation
+        self.compile_backend = compile
+        self._compiled = False
         self._init_weights_stats: dict | None = None
         self.trained_on: TrainedOn | None = None  # what the weights were trained on (checkpoints.TrainedOn)
         self._init_trained_on: TrainedOn | None = None
@@ -256,6 +272,9 @@ class SCVCModule(L.LightningModule):
 
     # ---- setup and checkpoint state -----------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
+        if self.compile_backend is not None and not self._compiled:  # in place: the state_dict keys stay the same
+            self.denoiser.compile(backend=self.compile_backend, dynamic=True)
+            self._compiled = True
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         stats = datamodule.normalization_stats() if datamodule is not None and hasattr(
             datamodule, "normalization_stats") else None

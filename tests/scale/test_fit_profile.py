@@ -19,6 +19,9 @@ def _record(gaps: list[float], validation_at: int, validation_s: float) -> dict:
     n = len(starts)
     return {"step_starts": starts, "warmup": 1, "validations": [validation_s], "val_check_interval": 50,
             "durations": {"run_training_batch": [0.5] + [0.06] * (n - 1),
+                          "[Strategy]SingleDeviceStrategy.training_step": [0.2] + [0.025] * (n - 1),
+                          "[Strategy]SingleDeviceStrategy.backward": [0.2] + [0.02] * (n - 1),
+                          "[LightningModule]SCVCModule.optimizer_step": [0.45] + [0.055] * (n - 1),
                           "[_TrainingEpochLoop].train_dataloader_next": [0.3] + [0.01] * (n - 1),
                           "[Callback]WarmupEMA.on_train_batch_end": [0.0] + [0.004] * (n - 1),
                           "[Callback]ModelCheckpoint{'monitor': None}.on_train_batch_end": [0.0] * n,
@@ -36,7 +39,10 @@ def test_summary_of_a_known_record() -> None:
     shares = profile.shares()
     assert shares["validation (incl. guard)"] == pytest.approx(0.5) and shares["guard"] == pytest.approx(0.2)
     assert shares["compute"] == pytest.approx(0.3)
-    assert sum(v for k, v in shares.items() if k != "guard") == pytest.approx(1.0)
+    # compute splits into the forward, the backward and the optimizer (the optimizer_step around the two)
+    assert (profile.forward_s, profile.backward_s, profile.optimizer_s) == pytest.approx((0.025, 0.02, 0.01))
+    parts = ("forward", "backward", "optimizer", "guard")  # inside compute, or inside validation
+    assert sum(v for k, v in shares.items() if k not in parts) == pytest.approx(1.0)
 
 
 def test_too_short_a_profile_is_refused() -> None:
@@ -57,4 +63,12 @@ def test_a_real_fit_is_profiled(tmp_path, monkeypatch) -> None:
     # time left over (a phase taken from other steps than the wall clock could exceed it)
     inside = profile.compute_s + profile.data_s + profile.ema_s + profile.checkpoint_s
     assert 0 < profile.loop_logging_s < 0.5 * profile.step_s and inside < profile.step_s
+    split = profile.forward_s + profile.backward_s + profile.optimizer_s
+    assert 0 < profile.forward_s and 0 < profile.backward_s and 0 < profile.optimizer_s
+    assert 0.8 * profile.compute_s < split <= 1.01 * profile.compute_s  # the split accounts for compute
+    rows = {name: (fwd, bwd) for name, fwd, bwd in profile.modules.rows()}
+    assert {"network.blocks.0", "network.blocks.3", "network.patch_in", "network.patch_out"} <= set(rows)
+    assert all(f > 0 for f, _ in rows.values()) and rows["network.blocks.0"][1] > 0  # backward hooks fired
+    assert sum(f for f, _ in rows.values()) == pytest.approx(profile.modules.forward["denoiser"], rel=1e-6)
+    assert profile.modules.forward["denoiser"] < profile.forward_s  # the objective and assembly are outside it
     assert not list(tmp_path.iterdir())  # the profile's run directory is removed

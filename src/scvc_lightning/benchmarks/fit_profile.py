@@ -6,13 +6,19 @@ configs in order, Lightning's own loop, loggers, checkpointing, EMA and the cova
 :class:`~lightning.pytorch.profilers.SimpleProfiler` for the phases inside a step and :class:`FitPhaseTimer`
 for the wall clock around them:
 
-- compute: Lightning's ``run_training_batch`` (forward of both views, backward, clipping, AdamW);
+- compute: Lightning's ``run_training_batch``, split into the forward (``training_step``: latent assembly, noise,
+  the denoiser over both views, the objective), the backward and the optimizer (clipping and AdamW: what remains of
+  ``optimizer_step`` around the two);
 - data: ``train_dataloader_next`` (the DataModule's batch, including a worker's wait);
 - EMA and checkpoints: those callbacks' hooks;
 - validation: the whole validation loop (``val/*`` and the guard), reported per validation and amortised over
   the interval the configs set (a validation every ``val_check_interval`` steps);
 - the guard: :class:`~scvc_lightning.callbacks.CovariantGuard`'s ``on_validation_epoch_end`` (inside validation);
 - loop and logging: the rest of the fit loop's wall time (hooks, ``self.log``, the loggers' writes).
+
+Per module of the denoiser (:class:`ModuleTimer`): forward and backward wall clock of each of its parts (the
+children of its network, a transformer's layers one by one), from forward hooks and full backward hooks; what the
+denoiser does between its parts (token assembly, vector frames, reshapes) is its "other".
 
 The first steps (``--warmup``) are left out of the per-step figures: they include allocation and the first
 batch's shard opening.
@@ -21,6 +27,7 @@ batch's shard opening.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import tempfile
@@ -30,10 +37,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import Callback
 
 TIMER = "scvc_lightning.benchmarks.fit_profile.FitPhaseTimer"
+MODULE_TIMER = "scvc_lightning.benchmarks.fit_profile.ModuleTimer"
 GOAL_OVERHEAD_SHARE = 0.15  # issue 19: no phase beside compute above 15% of a step
+COMPUTE_PARTS = ("compute", "forward", "backward", "optimizer")
 
 
 class FitPhaseTimer(Callback):
@@ -72,6 +82,103 @@ class FitPhaseTimer(Callback):
             Path(self.out).write_text(json.dumps(record))
 
 
+def denoiser_parts(denoiser: torch.nn.Module) -> dict[str, torch.nn.Module]:
+    """The parts a step's denoiser time is split into: the children of its main network (the child with the most
+    parameters when the denoiser wraps one), a container's members one by one."""
+    children = dict(denoiser.named_children())
+    if len(children) == 1:  # a wrapper (ReferenceDenoiser.network, a diffusers transformer inside its wrapper)
+        (name, inner), = children.items()
+        children = {f"{name}.{n}": m for n, m in inner.named_children()}
+    parts: dict[str, torch.nn.Module] = {}
+    for name, module in children.items():
+        layers = getattr(module, "layers", None)
+        if isinstance(module, (torch.nn.ModuleList, torch.nn.Sequential)):
+            layers = module
+        if isinstance(layers, (torch.nn.ModuleList, torch.nn.Sequential)):
+            parts.update({f"{name}.{i}": layer for i, layer in enumerate(layers)})
+        elif any(True for _ in module.parameters()):
+            parts[name] = module
+    return parts
+
+
+class ModuleTimer(Callback):
+    """Forward and backward seconds of each :func:`denoiser_parts` part and of the whole denoiser, per training step
+    after ``warmup``, written as JSON to ``out`` at the end (main-thread wall clock between hooks)."""
+
+    def __init__(self, out: str, warmup: int = 5) -> None:
+        self.out, self.warmup = out, warmup
+        self.forward: dict[str, float] = {}
+        self.backward: dict[str, float] = {}
+        self.steps = 0
+        self._open: dict[tuple[str, str], float] = {}
+        self._handles: list[Any] = []
+        self._active = False
+
+    def _hooks(self, name: str, module: torch.nn.Module) -> None:
+        def start(kind: str):
+            def hook(*_: Any) -> None:
+                if self._active:
+                    self._open[(name, kind)] = time.perf_counter()
+            return hook
+
+        def stop(kind: str, totals: dict[str, float]):
+            def hook(*_: Any) -> None:
+                begun = self._open.pop((name, kind), None)
+                if self._active and begun is not None:
+                    totals[name] = totals.get(name, 0.0) + time.perf_counter() - begun
+            return hook
+
+        self._handles += [module.register_forward_pre_hook(start("f")),
+                          module.register_forward_hook(stop("f", self.forward)),
+                          module.register_full_backward_pre_hook(start("b")),
+                          module.register_full_backward_hook(stop("b", self.backward))]
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        denoiser = pl_module.denoiser
+        self._hooks("denoiser", denoiser)
+        for name, part in denoiser_parts(denoiser).items():
+            self._hooks(name, part)
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any,
+                             batch_idx: int) -> None:
+        self._active = trainer.global_step >= self.warmup  # a training step's forward and backward only
+        self.steps += int(self._active)
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        self._active = False
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        for handle in self._handles:
+            handle.remove()
+        if trainer.is_global_zero:
+            Path(self.out).write_text(json.dumps({"steps": self.steps, "forward": self.forward,
+                                                  "backward": self.backward}))
+
+
+@dataclass
+class ModuleProfile:
+    """Mean seconds per step of the denoiser and of each of its parts, forward and backward."""
+
+    forward: dict[str, float]
+    backward: dict[str, float]
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> "ModuleProfile":
+        steps = max(1, int(record["steps"]))
+        return cls({k: v / steps for k, v in record["forward"].items()},
+                   {k: v / steps for k, v in record["backward"].items()})
+
+    def rows(self) -> list[tuple[str, float, float | None]]:
+        """(part, forward s, backward s), the parts by total time, then the denoiser's forward between its parts
+        (its backward there has no hook of its own: the fit's backward minus the parts' is the rest)."""
+        parts = sorted((k for k in self.forward if k != "denoiser"),
+                       key=lambda k: -(self.forward[k] + self.backward.get(k, 0.0)))
+        rows: list[tuple[str, float, float | None]] = [(k, self.forward[k], self.backward.get(k, 0.0)) for k in parts]
+        return rows + [("between the parts (token assembly, vector frames)",
+                        self.forward.get("denoiser", 0.0) - sum(r[1] for r in rows), None)]
+
+
 @dataclass
 class FitProfile:
     """Seconds per training step of one fit, by phase (steps after the warm-up), and per validation."""
@@ -79,6 +186,9 @@ class FitProfile:
     steps: int
     step_s: float                 # wall clock per step without validation, mean of the timed steps
     compute_s: float
+    forward_s: float              # training_step (inside compute)
+    backward_s: float             # the backward pass (inside compute)
+    optimizer_s: float            # clipping and the optimizer's step (inside compute)
     data_s: float
     ema_s: float
     checkpoint_s: float
@@ -86,6 +196,7 @@ class FitProfile:
     validation_s: float           # one validation loop (val/* metrics and the guard)
     guard_s: float                # the guard's share of one validation
     val_every: int                # the configs' val_check_interval
+    modules: ModuleProfile | None = None  # the denoiser's parts (ModuleTimer), when recorded
 
     @property
     def amortised_step_s(self) -> float:
@@ -93,15 +204,25 @@ class FitProfile:
         return self.step_s + self.validation_s / self.val_every
 
     def shares(self) -> dict[str, float]:
-        """Each phase as a share of :attr:`amortised_step_s` (validation and guard amortised)."""
+        """Each phase as a share of :attr:`amortised_step_s` (validation and guard amortised); forward, backward
+        and optimizer are the parts of compute."""
         total = self.amortised_step_s
-        return {"compute": self.compute_s / total, "data": self.data_s / total, "EMA": self.ema_s / total,
+        return {"compute": self.compute_s / total, "forward": self.forward_s / total,
+                "backward": self.backward_s / total, "optimizer": self.optimizer_s / total,
+                "data": self.data_s / total, "EMA": self.ema_s / total,
                 "checkpoints": self.checkpoint_s / total, "loop and logging": self.loop_logging_s / total,
                 "validation (incl. guard)": self.validation_s / self.val_every / total,
                 "guard": self.guard_s / self.val_every / total}
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "amortised_step_s": self.amortised_step_s, "shares": self.shares()}
+
+
+def _strategy_records(durations: dict[str, list[float]], hook: str) -> list[float]:
+    """Per-step seconds of a strategy or LightningModule hook the SimpleProfiler timed (e.g. ``.backward``)."""
+    names = [n for n in durations if n.endswith(hook) and (n.startswith("[Strategy]") or
+                                                           n.startswith("[LightningModule]"))]
+    return durations[names[0]] if names else []
 
 
 def _hook_records(durations: dict[str, list[float]], callback: str) -> list[float]:
@@ -133,6 +254,9 @@ def summarise(record: dict[str, Any]) -> FitProfile:
     def at(values: list[float], k: int) -> float:
         return values[k] if k < len(values) else 0.0
 
+    forward = _strategy_records(durations, ".training_step")
+    backward = _strategy_records(durations, ".backward")
+    optimizer = _strategy_records(durations, ".optimizer_step")  # holds the closure: forward and backward
     steps = [k for k in range(warmup, len(starts) - 1)
              if k < len(batch) and k + 1 < len(data) and not (val and starts[k + 1] - starts[k] >= 0.5 * val)]
     if not steps:
@@ -146,7 +270,10 @@ def summarise(record: dict[str, Any]) -> FitProfile:
     guard_runs = [v for k, vs in durations.items() if "CovariantGuard" in k and k.endswith(".on_validation_epoch_end")
                   for v in vs]
     mean = statistics.mean
-    return FitProfile(steps=len(steps), step_s=mean(gap), compute_s=mean(compute), data_s=mean(data_s),
+    fwd, bwd = [at(forward, k) for k in steps], [at(backward, k) for k in steps]
+    opt = [max(0.0, at(optimizer, k) - f - b) for k, f, b in zip(steps, fwd, bwd)]
+    return FitProfile(steps=len(steps), step_s=mean(gap), compute_s=mean(compute), forward_s=mean(fwd),
+                      backward_s=mean(bwd), optimizer_s=mean(opt), data_s=mean(data_s),
                       ema_s=mean(ema), checkpoint_s=mean(ckpt), loop_logging_s=mean(rest), validation_s=val,
                       guard_s=statistics.median(guard_runs) if guard_runs else 0.0,
                       val_every=int(record["val_check_interval"]))
@@ -172,8 +299,10 @@ def profile_fit(configs: Sequence[str | Path], shards: str | Path, steps: int = 
         configured_every = (merged.get("trainer") or {}).get("val_check_interval") or steps
         overlay = deep_merge({}, overlay or {})
         callbacks = (overlay.get("trainer") or {}).pop("callbacks", None) or callbacks_of(configs)
-        callbacks = callbacks + [{"class_path": TIMER, "init_args": {
-            "out": str(tmp / "timer.json"), "warmup": warmup}}]
+        callbacks = callbacks + [{"class_path": TIMER, "init_args": {"out": str(tmp / "timer.json"),
+                                                                    "warmup": warmup}},
+                                 {"class_path": MODULE_TIMER, "init_args": {"out": str(tmp / "modules.json"),
+                                                                           "warmup": warmup}}]
         base = {"trainer": {"max_steps": steps, "val_check_interval": max(1, steps // 2),
                             "check_val_every_n_epoch": None, "default_root_dir": str(tmp),
                             "enable_progress_bar": False, "num_sanity_val_steps": 0,
@@ -185,8 +314,9 @@ def profile_fit(configs: Sequence[str | Path], shards: str | Path, steps: int = 
                 "data": {"shards": str(shards)}}
         launch_fit(configs, overlay=deep_merge(base, overlay), overlay_path=tmp / "overlay.yaml", quiet=True)
         record = json.loads((tmp / "timer.json").read_text())
+        modules = ModuleProfile.from_record(json.loads((tmp / "modules.json").read_text()))
     record["val_check_interval"] = int(val_every or configured_every)
-    return summarise(record)
+    return dataclasses.replace(summarise(record), modules=modules)
 
 
 def _with_dirpath(callbacks: list[Any], dirpath: Path) -> list[Any]:
@@ -202,8 +332,18 @@ def format_profile(profile: FitProfile) -> str:
              f"one validation (val/* and the guard): {profile.validation_s:.2f} s, of which the guard "
              f"{profile.guard_s:.2f} s"]
     for name, share in profile.shares().items():
-        flag = "  ABOVE 15%" if name != "compute" and share > GOAL_OVERHEAD_SHARE else ""
-        lines.append(f"  {name:<26} {100 * share:5.1f}%{flag}")
+        flag = "  ABOVE 15%" if name not in COMPUTE_PARTS and share > GOAL_OVERHEAD_SHARE else ""
+        indent = "    " if name in ("forward", "backward", "optimizer") else "  "
+        lines.append(f"{indent}{name:<26} {100 * share:5.1f}%{flag}")
+    if profile.modules is not None:
+        rows = profile.modules.rows()
+        lines.append(f"the denoiser, per part (ms a step, forward / backward); its whole forward "
+                     f"{1e3 * profile.modules.forward.get('denoiser', 0.0):.1f} of the step's "
+                     f"{1e3 * profile.forward_s:.1f}")
+        for name, fwd, bwd in rows:
+            lines.append(f"  {name:<50} {1e3 * fwd:7.2f} / " + ("      -" if bwd is None else f"{1e3 * bwd:7.2f}"))
+        rest = profile.backward_s - sum(b for _, _, b in rows if b is not None)
+        lines.append(f"  the backward outside the parts (objective, assembly, between the parts): {1e3 * rest:.1f}")
     return "\n".join(lines)
 
 
@@ -220,6 +360,7 @@ def report(argv: list[str] | None = None) -> str:
     parser.add_argument("--val-every", type=int, default=None,
                         help="amortise validation over this many steps (default: the configs' val_check_interval)")
     parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--num-workers", type=int, default=None, help="data.num_workers (default: the configs')")
     parser.add_argument("--init", type=Path, default=None, help="model.init_weights (e.g. a reference checkpoint)")
     parser.add_argument("--guard-max-batches", type=int, default=None)
     parser.add_argument("--limit-val-batches", type=int, default=None)
@@ -229,6 +370,8 @@ def report(argv: list[str] | None = None) -> str:
     overlay: dict[str, Any] = {}
     if args.batch_size:
         overlay["data"] = {"batch_size": args.batch_size}
+    if args.num_workers is not None:
+        overlay.setdefault("data", {})["num_workers"] = args.num_workers
     if args.init:
         overlay["model"] = {"init_weights": str(args.init)}
     if args.limit_val_batches:
@@ -250,25 +393,39 @@ if __name__ == "__main__":
     print(report())
 
 
-def bench_fit(shards: Path | None, quick: bool, configs: Sequence[str | Path] = ("configs/method.yaml",)) -> list:
-    """The ``scvc bench`` row: a real two-view fit of ``configs`` on ``shards``, its step time with validation
-    amortised at the configs' interval, and the largest phase beside compute against the 15% goal."""
+# the two steps every experiment pays for: the arms' two-view step and the single-view reference's
+PROFILED_FITS = {"two-view": ("configs/method.yaml",),
+                 "single-view reference": ("configs/method.yaml", "configs/lift/reference.yaml")}
+
+
+def bench_fit(shards: Path | None, quick: bool, fits: dict[str, Sequence[str]] | None = None) -> list:
+    """The ``scvc bench`` rows: a real fit of each of ``fits`` (default :data:`PROFILED_FITS`) on ``shards``, its
+    step time with validation amortised at the configs' interval, the split of compute into forward, backward and
+    optimizer, the denoiser's largest part, and the largest phase beside compute against the 15% goal."""
     from scvc_lightning.benchmarks.common import Row, not_measured
 
-    figure = "fit step, two-view (scvc fit --config " + " --config ".join(map(str, configs)) + ")"
-    missing = [str(c) for c in configs if not Path(c).is_file()] + (
-        [] if shards is not None and (Path(shards) / "index.json").is_file() else [f"{shards}/index.json"])
-    if missing:
-        return [not_measured(figure, f"{', '.join(missing)} not found (run from the repository root)")]
-    steps = 40 if quick else 100
-    profile = profile_fit(configs, shards, steps)
-    shares = profile.shares()
-    overhead = {k: v for k, v in shares.items() if k not in ("compute", "guard")}
-    worst = max(overhead, key=overhead.get)
-    verdict = "" if overhead[worst] <= GOAL_OVERHEAD_SHARE else "; GOAL MISSED"
-    note = (f"{profile.steps} timed steps of {steps} with Lightning's SimpleProfiler; validation "
-            f"{profile.validation_s:.1f} s (guard {profile.guard_s:.1f} s) every {profile.val_every} steps; shares: "
-            + ", ".join(f"{k} {100 * v:.1f}%" for k, v in shares.items()) + verdict)
-    return [Row(figure, f"{1e3 * profile.amortised_step_s:.0f} ms / step",
-                f"{1e3 * profile.compute_s:.0f} ms compute", f"{overhead[worst]:.3f} ({worst})",
-                f"<= {GOAL_OVERHEAD_SHARE} each beside compute", note)]
+    rows = []
+    for label, configs in (fits or PROFILED_FITS).items():
+        figure = f"fit step, {label} (scvc fit --config " + " --config ".join(map(str, configs)) + ")"
+        missing = [str(c) for c in configs if not Path(c).is_file()] + (
+            [] if shards is not None and (Path(shards) / "index.json").is_file() else [f"{shards}/index.json"])
+        if missing:
+            rows.append(not_measured(figure, f"{', '.join(missing)} not found (run from the repository root)"))
+            continue
+        steps = 40 if quick else 100
+        profile = profile_fit(configs, shards, steps)
+        shares = profile.shares()
+        overhead = {k: v for k, v in shares.items() if k not in (*COMPUTE_PARTS, "guard")}
+        worst = max(overhead, key=overhead.get)
+        verdict = "" if overhead[worst] <= GOAL_OVERHEAD_SHARE else "; GOAL MISSED"
+        parts = profile.modules.rows() if profile.modules is not None else []
+        largest = (f"; largest denoiser part {parts[0][0]} {1e3 * (parts[0][1] + (parts[0][2] or 0.0)):.1f} ms"
+                   if parts else "")
+        note = (f"{profile.steps} timed steps of {steps} with Lightning's SimpleProfiler; validation "
+                f"{profile.validation_s:.1f} s (guard {profile.guard_s:.1f} s) every {profile.val_every} steps; "
+                "shares: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in shares.items()) + largest + verdict
+                + "; per part: python -m scvc_lightning.benchmarks.fit_profile")
+        rows.append(Row(figure, f"{1e3 * profile.amortised_step_s:.0f} ms / step",
+                        f"{1e3 * profile.compute_s:.0f} ms compute", f"{overhead[worst]:.3f} ({worst})",
+                        f"<= {GOAL_OVERHEAD_SHARE} each beside compute", note))
+    return rows

@@ -1,5 +1,5 @@
-"""Lightning callbacks: the held-out covariant guard, the bucketed closed-loop evaluation, a warm-up EMA and a
-step-counting progress bar.
+"""Lightning callbacks: the held-out covariant guard, the bucketed closed-loop evaluation, a warm-up EMA, a
+step-counting progress bar and torch's thread counts.
 
 ``BucketedEval`` loads the simulator lazily, so importing this package does not import robosuite.
 """
@@ -14,6 +14,7 @@ _EXPORTS = {
     "BucketedEval": "scvc_lightning.callbacks.bucketed_eval",
     "WarmupEMA": "scvc_lightning.callbacks.ema",
     "StepProgressBar": "scvc_lightning.callbacks.progress",
+    "TorchThreads": "scvc_lightning.callbacks.threads",
 }
 __all__ = sorted(_EXPORTS)
 
