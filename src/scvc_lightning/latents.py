@@ -17,6 +17,7 @@ from torch import nn
 
 from scvc_lightning import batch_keys as keys
 from scvc_lightning.blocks import SOURCES, BlockSpec
+from scvc_lightning.errors import SCVCError
 
 
 @runtime_checkable
@@ -123,7 +124,9 @@ class VectorNormalizer:
         low = self.low[key].to(like.device, like.dtype)
         span = (self.high[key] - self.low[key]).to(like.device, like.dtype)
         if like.shape[-1] != low.shape[0]:
-            raise ValueError(f"{key!r} has {like.shape[-1]} features but its statistics have {low.shape[0]}")
+            raise ValueError(f"{key!r} has {like.shape[-1]} features but its statistics have {low.shape[0]}; the "
+                             "data's layout must be the statistics' (Cosmos Policy's released statistics: 7 actions "
+                             "and the 9-d robot_states proprio, render.proprio: cosmos_policy)")
         return low, span
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -134,6 +137,55 @@ class VectorNormalizer:
     def denormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
         low, span = self._span(key, x)
         return low + (x + 1.0) * 0.5 * span
+
+
+class StatisticsFileError(SCVCError, ValueError):
+    """A normalisation statistics file that cannot be used; the message names the file, the key and the fix."""
+
+
+# The released file's fields per batch key: the future proprio shares the proprio statistics (Cosmos Policy
+# normalises both with proprio_min / proprio_max) and the value is already a rescaled return in [-1, 1].
+RELEASED_FIELDS = {keys.ACTIONS: "actions", keys.PROPRIO: "proprio", keys.PROPRIO_FUTURE: "proprio"}
+
+
+def released_statistics(path: str) -> dict[str, dict[str, list[float]]]:
+    """Cosmos Policy's ``libero_dataset_statistics.json`` as the statistics :class:`VectorNormalizer` takes.
+
+    The release's file holds ``actions_min``, ``actions_max``, ``actions_mean``, ``actions_std``,
+    ``actions_median`` and the same five for ``proprio``, each a list over features (7 actions; 9 proprio:
+    gripper qpos 2, eef position 3, eef quaternion x-y-z-w 4), computed over every step of the training demos; the
+    release maps both to [-1, 1] with ``2 (x - min) / (max - min) - 1`` (cosmos_policy/datasets/dataset_utils.py,
+    ``rescale_data``) and back with its inverse (cosmos_policy/experiments/robot/cosmos_utils.py,
+    ``unnormalize_actions``), which is :class:`VectorNormalizer`'s min-max map. The value keeps min -1, max 1.
+    """
+    import json
+    from pathlib import Path
+
+    file = Path(path)
+    if not file.is_file():
+        raise StatisticsFileError(f"normalisation statistics file {path} does not exist; pass the release's "
+                                  "libero_dataset_statistics.json (beside its model .pt)")
+    try:
+        data = json.loads(file.read_text())
+    except json.JSONDecodeError as exc:
+        raise StatisticsFileError(f"{path} is not JSON ({exc}); pass the release's "
+                                  "libero_dataset_statistics.json") from None
+    if not isinstance(data, dict):
+        raise StatisticsFileError(f"{path}: expected a mapping of statistics, got {type(data).__name__}")
+    out: dict[str, dict[str, list[float]]] = {}
+    for key, field in RELEASED_FIELDS.items():
+        missing = [f"{field}_{s}" for s in ("min", "max") if f"{field}_{s}" not in data]
+        if missing:
+            raise StatisticsFileError(f"{path} lacks {missing} (has {sorted(data)}); the release's statistics "
+                                      "name them <actions|proprio>_<min|max|mean|std|median>")
+        entry = {"min": [float(v) for v in np.ravel(data[f"{field}_min"])],
+                 "max": [float(v) for v in np.ravel(data[f"{field}_max"])]}
+        if f"{field}_mean" in data:
+            entry["mean"] = [float(v) for v in np.ravel(data[f"{field}_mean"])]
+        out[key] = entry
+    out[keys.VALUE] = {"min": [-1.0], "max": [1.0]}
+    VectorNormalizer(out)  # refuses non-finite or mismatched min / max, naming the key
+    return out
 
 
 class LatentAssembler:

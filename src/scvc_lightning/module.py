@@ -381,13 +381,15 @@ class SCVCModule(L.LightningModule):
                      conditioning_mask: torch.Tensor | None = None) -> Conditioning:
         """The :class:`Conditioning` of batch ``rows``; ``conditioning_mask`` (len(rows), T) for per-row clean frames."""
         text = batch.get(schema.LANGUAGE)
-        emb = batch.get("text_embeddings")
+        emb = batch.get(schema.TEXT_EMBEDDINGS)
+        text_mask = batch.get(schema.TEXT_MASK)
         kinds, lengths = self.frame_layout()
         return Conditioning(
             frame_roles=self.block_spec.role_ids(self.device),
             conditioning_mask=self.objective.conditioning_mask if conditioning_mask is None else conditioning_mask,
             text=None if text is None else [text[i] for i in rows.tolist()],
-            text_embeddings=None if emb is None else emb[rows],
+            text_embeddings=None if emb is None else emb[rows.to(emb.device)].to(self.device),
+            text_mask=None if text_mask is None else text_mask[rows.to(text_mask.device)].to(self.device),
             frame_kinds=kinds,
             vector_lengths=lengths,
         )

@@ -87,3 +87,41 @@ def test_without_a_layout_every_frame_is_read_as_image_patches():
     seq, out = block_input(net, clean, sigma, cond(2, kinds=None, lengths=None))
     assert seq.shape[1] == net.network.max_text_tokens + 7 * 16
     assert out.shape == clean.shape
+
+
+def test_pooled_text_is_the_mean_over_the_instructions_tokens():
+    from scvc_lightning.denoisers.reference import pooled_text
+
+    emb = torch.randn(2, 5, 3, generator=torch.Generator().manual_seed(0))
+    mask = torch.tensor([[True, True, False, False, False], [True, True, True, True, False]])
+    pooled = pooled_text(emb, mask)
+    assert torch.allclose(pooled[0], emb[0, :2].mean(0)) and torch.allclose(pooled[1], emb[1, :4].mean(0))
+    zeroed = emb * mask[..., None]  # the cache's zero padding stands in for the mask
+    assert torch.allclose(pooled_text(zeroed), pooled)
+
+
+def test_mean_pooled_text_embeddings_ignore_the_padding_and_follow_the_tokens():
+    """text_pooling: mean reads the cached T5 embedding as one token over the instruction's tokens only."""
+    x, sigma = latents(2), edm.frame_sigma(torch.full((2,), 1.0), SPEC.mask(["conditioning"]), 1e-4)
+    emb = torch.randn(2, 6, 4, generator=torch.Generator().manual_seed(3))
+    mask = torch.tensor([[True] * 3 + [False] * 3] * 2)
+
+    def out(net, e):
+        c = cond(2)
+        c.text_embeddings, c.text_mask = e, mask
+        seq, result = block_input(net, x, sigma, c)
+        return seq, result
+
+    padded = emb.clone()
+    padded[:, 3:] = 5.0  # past the mask
+    moved = emb.clone()
+    moved[:, 0] += 1.0  # an instruction token
+    pooled = make(text_embed_dim=4, text_pooling="mean")
+    seq, base = out(pooled, emb)
+    assert seq.shape[1] == 1 + 16 + 16 + 4  # one text token, two image frames of 16 patches, four vectors
+    # (the output projections start at zero, so the network's input sequence is where the text shows)
+    assert torch.equal(out(pooled, padded)[0], seq) and torch.equal(out(pooled, padded)[1], base)
+    assert not torch.allclose(out(pooled, moved)[0][:, 0], seq[:, 0])
+    tokens = make(text_embed_dim=4)  # the default: every position is a token
+    assert out(tokens, emb)[0].shape[1] == 6 + 16 + 16 + 4
+    assert not torch.allclose(out(tokens, padded)[0][:, 3:6], out(tokens, emb)[0][:, 3:6])

@@ -24,9 +24,11 @@ from typing_extensions import override
 
 from scvc_lightning.callbacks.ema import averaged_weights
 from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.data.text import TextEmbeddingAttacher
 from scvc_lightning.evaluation.config import WorkerSettings
 from scvc_lightning.evaluation.driver import DEFAULT_BENCHMARK, benchmark_of, load_eval_config
 from scvc_lightning.evaluation.policy import SCVCPolicy
+from scvc_lightning.evaluation.rollout import policy_options
 
 
 def rank_cells(cells: Sequence[EvalCell], rank: int, world_size: int) -> list[EvalCell]:
@@ -70,7 +72,10 @@ class BucketedEval(Callback):
         benchmark: the benchmark of :data:`scvc_lightning.evaluation.driver.BENCHMARKS` (``robosuite``, or
             ``liberoplus`` with its extra installed).
         options: further keys of that benchmark's eval config (e.g. ``{suites: [libero_goal], base_tasks: [...]}``
-            for LIBERO-Plus); episodes run one at a time in this process.
+            for LIBERO-Plus; the image convention and ``proprio_layout`` of a Cosmos Policy model); episodes run
+            one at a time in this process.
+        text_cache: an ``scvc embed`` cache: the policy looks up each task's instruction in it (``scvc eval``'s
+            ``text_cache``); None: the data module's ``text_cache`` when it has one, else text only.
     """
 
     def __init__(
@@ -90,6 +95,7 @@ class BucketedEval(Callback):
         weights: Literal["ema", "current"] = "ema",
         benchmark: str = DEFAULT_BENCHMARK,
         options: dict[str, Any] | None = None,
+        text_cache: str | None = None,
     ) -> None:
         super().__init__()
         if every_n_steps < 1:
@@ -102,7 +108,7 @@ class BucketedEval(Callback):
             "buckets": list(buckets) if buckets is not None else [NOMINAL_BUCKET], "official_tasks": official_tasks,
             "carve": carve, "tuples_per_bucket": tuples_per_bucket, "trials": trials, "seed": seed,
             "num_execute_steps": num_execute_steps, "num_sample_steps": num_sample_steps, "chunk_size": chunk_size,
-            "weights": weights, "workers": 1, "batch_size": 1, **(options or {})}
+            "weights": weights, "workers": 1, "batch_size": 1, "text_cache": text_cache, **(options or {})}
         if isinstance(max_steps, dict):
             settings["max_steps"] = dict(max_steps)
         else:  # one limit for every task (robosuite) or suite (LIBERO-Plus)
@@ -138,10 +144,12 @@ class BucketedEval(Callback):
     def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, float]:
         """Run this rank's cells, gather every rank's results, return the success rates (every rank the same)."""
         mine: list[tuple[str, bool]] = []
+        options = policy_options(self.config)
+        attached = getattr(getattr(trainer, "datamodule", None), "text", None)
+        if options["text_cache"] is None and isinstance(attached, TextEmbeddingAttacher):
+            options["text_cache"] = attached.cache  # the embeddings the model trains on
         with self.evaluation_weights(trainer, pl_module) as module:
-            policy = SCVCPolicy(module, num_execute_steps=self.config.num_execute_steps,
-                                num_sample_steps=self.config.num_sample_steps, chunk_size=self.config.chunk_size,
-                                weights=self.weights)
+            policy = SCVCPolicy(module, weights=self.weights, **options)
             evaluator = benchmark_of(self.config).evaluator(WorkerSettings(self.config, ckpt=""), policy=policy)
             try:
                 for cell in rank_cells(self.cells, trainer.global_rank, trainer.world_size):

@@ -25,6 +25,8 @@ from scvc_lightning.data.latent_shards import stored_latents
 from scvc_lightning.data.loader import PairLoader
 from scvc_lightning.data.shards import REGENERATE_HINT, ShardError, ShardIndex, load_index, merge_stats, verify_shards
 from scvc_lightning.data.streams import PairHeldoutStream, PairTrainStream
+from scvc_lightning.data.text import TextEmbeddingAttacher
+from scvc_lightning.latents import released_statistics
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +58,17 @@ class PairDataModule(L.LightningDataModule):
             authors' recipe: half demo pairs, half rollouts), rounded to whole rows; None (default) keeps the
             shards' own mix (the shipped Lift shards: about 2% rollout rows). The rollout rows are those of kind
             ``rollout`` in the shards' ``manifest.jsonl``; they cycle when there are fewer than the batches use.
+        text_cache: an instruction embedding cache written by ``scvc embed`` (safetensors); every batch then gains
+            ``text_embeddings`` (B, L, D) float32 and ``text_mask`` (B, L) bool of each row's instruction
+            (:mod:`scvc_lightning.data.text`), what Cosmos-Predict2's cross-attention takes. ``setup`` refuses
+            shards whose instructions the cache lacks, naming them and the ``scvc embed`` command that adds them.
+            None (default): batches carry the instructions as text only.
+        normalization: the action and proprio normalisation statistics as a file instead of the training shards'
+            min and max: Cosmos Policy's released ``libero_dataset_statistics.json`` (``actions_min`` /
+            ``actions_max``, ``proprio_min`` / ``proprio_max``, ... per feature;
+            :func:`scvc_lightning.latents.released_statistics`), so post-training keeps the units the released
+            weights were trained in. The future proprio is normalised with the proprio statistics and the value
+            (already in [-1, 1]) is left as it is, as the release does. None (default): the shards' statistics.
     """
 
     def __init__(
@@ -74,6 +87,8 @@ class PairDataModule(L.LightningDataModule):
         verify: Literal["counts", "full", "none"] = "counts",
         worker_start_method: Literal["fork", "spawn", "forkserver"] | None = None,
         rollout_fraction: float | None = None,
+        text_cache: str | None = None,
+        normalization: str | None = None,
     ) -> None:
         super().__init__()
         checks = {"batch_size": batch_size >= 1, "num_workers": num_workers >= 0, "shuffle_buffer": shuffle_buffer >= 0,
@@ -100,6 +115,8 @@ class PairDataModule(L.LightningDataModule):
         self.seed, self.pin_memory, self.include_wrist = seed, pin_memory, include_wrist
         self.verify, self.worker_start_method = verify, worker_start_method
         self.rollout_fraction, self.num_rollout_rows = rollout_fraction, num_rollout
+        self.text = None if text_cache is None else TextEmbeddingAttacher(text_cache)
+        self.normalization = normalization
         self.skipped_samples: list[SkippedSample] = []
         self._index: ShardIndex | None = None
         self._verified = False
@@ -114,10 +131,13 @@ class PairDataModule(L.LightningDataModule):
         return self._index
 
     def normalization_stats(self) -> dict[str, dict[str, np.ndarray]]:
-        """min / max / mean / std per vector key over the training shards only (from the index).
+        """min / max / mean / std per vector key over the training shards only (from the index), or the
+        ``normalization`` file's statistics when one is given.
 
         A NaN or inf in any training sample makes its shard's running sums non-finite; that is refused here,
         naming the shard, the key and the samples, because it would otherwise turn every batch's loss NaN."""
+        if self.normalization is not None:
+            return released_statistics(self.normalization)
         entries = self.index.entries(schema.SPLIT_TRAIN)
         bad = [(e, key) for e in entries for key, s in e["stats"].items()
                if not all(np.isfinite(np.asarray(s[f], dtype=np.float64)).all() for f in ("min", "max", "sum"))]
@@ -201,11 +221,24 @@ class PairDataModule(L.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         self._verify()
+        if self.text is not None:
+            self._check_instructions()
         rank, world_size = self._rank_and_world()
         if stage in (None, "fit"):
             self._train = self.build_train_dataset(rank, world_size)
         if stage in (None, "fit", "validate", "test", "predict") and self.index.entries(schema.SPLIT_HELDOUT):
             self._heldout = self.build_heldout_dataset(rank, world_size)
+
+    def _check_instructions(self) -> None:
+        """Every instruction of the shards' manifest (when they have one) must be in the text cache."""
+        import json
+
+        manifest = Path(self.shards) / "manifest.jsonl"
+        if not manifest.is_file():
+            return  # shards without a manifest: each batch's lookup names what is missing
+        with open(manifest) as f:
+            instructions = {json.loads(line).get("language") for line in f if line.strip()}
+        self.text.check(sorted(i for i in instructions if isinstance(i, str)))
 
     def _epoch(self) -> int:
         trainer = self.trainer
@@ -215,7 +248,7 @@ class PairDataModule(L.LightningDataModule):
                 ) -> PairLoader:
         context = self.worker_start_method if self.num_workers > 0 else None
         return PairLoader(dataset, skipped=self.skipped_samples, epoch_fn=epoch_fn, num_workers=self.num_workers,
-                          pin_memory=self.pin_memory, multiprocessing_context=context)
+                          pin_memory=self.pin_memory, multiprocessing_context=context, transform=self.text)
 
     def train_dataloader(self) -> PairLoader:
         if self._train is None:

@@ -49,10 +49,14 @@ class PairLoader(DataLoader):
     (seed, epoch, rank, worker), so the resumed epoch replays the consumed batches in its workers without
     delivering them and continues with the next one. Lightning fetches exactly one batch per training step when
     the loader has a length (no prefetch), so the count is the number of batches the training loop consumed.
+
+    ``transform``: applied in this (the main) process to every batch once it is made of tensors, before pinning;
+    :class:`~scvc_lightning.data.text.TextEmbeddingAttacher` adds the instructions' text embeddings this way.
     """
 
     def __init__(self, dataset: PairTrainStream | PairHeldoutStream, *, skipped: list[SkippedSample],
-                 epoch_fn: Callable[[], int] | None = None, pin_memory: bool = False, **kwargs: Any) -> None:
+                 epoch_fn: Callable[[], int] | None = None, pin_memory: bool = False,
+                 transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None, **kwargs: Any) -> None:
         # Batches come collated (numpy arrays from a worker, see collate.collate_for_transport) and are made
         # tensors (and pinned) here in _collect, so the DataLoader itself neither converts nor pins. Workers persist
         # across epochs (starting them costs more than an epoch of the shipped shards takes to read); each
@@ -65,6 +69,7 @@ class PairLoader(DataLoader):
         self._workers_finalizer: weakref.finalize | None = None
         self.skipped = skipped
         self.epoch_fn = epoch_fn
+        self.transform = transform  # applied to every tensor batch in this process (e.g. text embeddings)
         self._num_iters = 0
         self._num_delivered = 0  # batches handed out in the epoch of dataset.epoch
         self._resume_state: dict[str, int] | None = None
@@ -154,6 +159,8 @@ class PairLoader(DataLoader):
         this_epoch: list[SkippedSample] = []
         for batch in batches:
             batch = as_tensors(batch)
+            if self.transform is not None:
+                batch = self.transform(batch)
             if self.pin_batches:
                 batch = {k: v.pin_memory() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             for record in batch.pop(SKIPPED_BATCH_KEY, []):

@@ -12,7 +12,7 @@ import hashlib
 import io
 import json
 import math
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -182,6 +182,16 @@ def encode_sample(
         members[schema.WRIST_FUTURE_PNG] = encode_png(wrist_future)
     members[schema.CHECKSUM_TXT] = member_checksum(members).encode()
     return {"__key__": key, **members}
+
+
+def map_images(sample: Mapping[str, Any], fn: Callable[[np.ndarray], np.ndarray]) -> dict[str, Any]:
+    """An encoded sample (:func:`encode_sample`) with every image member replaced by ``fn(image)`` (uint8
+    (H, W, 3) in and out) and its checksum recomputed; the other members are kept byte for byte."""
+    images = {f"{name}.png" for name in schema.IMAGE_MEMBER_NAMES}
+    members = {name: (encode_png(fn(decode_png(data))) if name in images else data)
+               for name, data in sample.items() if not name.startswith("__") and name != schema.CHECKSUM_TXT}
+    members[schema.CHECKSUM_TXT] = member_checksum(members).encode()
+    return {"__key__": sample["__key__"], **members}
 
 
 def decode_sample(raw: Mapping[str, Any]) -> dict[str, Any]:

@@ -27,7 +27,12 @@ class Conditioning:
     conditioning_mask: the clean frames, (T,) bool, or (B, T) when they differ per row (a rollout row's action
         frame is conditioning, Cosmos Policy's ``world_model_sample_mask``).
     text: the B task instructions, or None.
-    text_embeddings: precomputed instruction embeddings (B, L, E) from the user's own text encoder, or None.
+    text_embeddings: precomputed instruction embeddings (B, L, E), e.g. the T5 cache of ``scvc embed`` that
+        ``PairDataModule(text_cache=...)`` and the policy attach by instruction, or None.
+    text_mask: (B, L) bool, True on an instruction's tokens and False on its zero padding (the cache's
+        :meth:`~scvc_lightning.text.cache.EmbeddingCache.lookup`), or None. Cosmos Policy attends to all L
+        positions (its released text mask is all ones), so the Cosmos denoiser ignores it; a denoiser that pools or
+        masks its text uses it.
     frame_kinds: per frame "blank", "image" or "vector" (how the frame was built), or None if unknown.
     vector_lengths: per frame the length L of the vector tiled into it (0 for other frames), or None: element j of
         a vector frame's flattened C x H x W holds vector[j mod L] (:func:`scvc_lightning.latents.inject`). A
@@ -39,6 +44,7 @@ class Conditioning:
     conditioning_mask: torch.Tensor
     text: list[str] | None = None
     text_embeddings: torch.Tensor | None = None
+    text_mask: torch.Tensor | None = None
     frame_kinds: tuple[str, ...] | None = None
     vector_lengths: tuple[int, ...] | None = None
 
@@ -48,10 +54,11 @@ class Conditioning:
 
     def select(self, rows: torch.Tensor) -> "Conditioning":
         text = None if self.text is None else [self.text[i] for i in rows.tolist()]
-        emb = None if self.text_embeddings is None else self.text_embeddings[rows]
+        emb = None if self.text_embeddings is None else self.text_embeddings[rows.to(self.text_embeddings.device)]
+        text_mask = None if self.text_mask is None else self.text_mask[rows.to(self.text_mask.device)]
         mask = self.conditioning_mask
         mask = mask[rows.to(mask.device)] if mask.dim() == 2 else mask
-        return replace(self, conditioning_mask=mask, text=text, text_embeddings=emb)
+        return replace(self, conditioning_mask=mask, text=text, text_embeddings=emb, text_mask=text_mask)
 
     def row_mask(self, batch: int) -> torch.Tensor:
         """The clean frames as (B, T) bool."""

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import re
 import zlib
+from typing import Literal
 
 import torch
 from torch import nn
@@ -59,6 +60,21 @@ def copy_counts(length: int, frame_numel: int, device: torch.device) -> torch.Te
     return torch.bincount(torch.arange(frame_numel, device=device) % length, minlength=length)
 
 
+TEXT_POOLINGS = ("tokens", "mean")
+
+
+def pooled_text(embeddings: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The mean of (B, L, E) text embeddings over each row's tokens: (B, E).
+
+    ``mask`` (B, L) bool is True on tokens (:meth:`~scvc_lightning.text.cache.EmbeddingCache.lookup`); without one
+    the tokens are the rows that are not all zero (the cache zeroes the padding). A row without any token pools
+    to zeros."""
+    if mask is None:
+        mask = embeddings.ne(0).any(dim=-1)
+    weights = mask.to(embeddings.dtype)[..., None]  # (B, L, 1)
+    return (embeddings * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
+
+
 class UnknownInstructionError(SCVCError, ValueError):
     """An instruction the denoiser's per-instruction embedding was not trained with; names it and the known ones."""
 
@@ -74,8 +90,11 @@ class FrameTransformer(nn.Module):
                  dim: int, depth: int, num_heads: int, text_vocab_size: int, max_text_tokens: int,
                  text_embed_dim: int | None, max_vector_length: int, preconditioning: Preconditioning,
                  vector_preconditioning: Preconditioning, instructions: list[str] | None = None,
-                 instruction_bias: bool = False) -> None:
+                 instruction_bias: bool = False, text_pooling: str = "tokens") -> None:
         super().__init__()
+        if text_pooling not in TEXT_POOLINGS:
+            raise ValueError(f"text_pooling must be one of {TEXT_POOLINGS}, got {text_pooling!r}")
+        self.text_pooling = text_pooling
         self.instructions = None if instructions is None else [normalise_instruction(t) for t in instructions]
         if self.instructions is not None and (not self.instructions or len(set(self.instructions)) !=
                                               len(self.instructions)):
@@ -125,7 +144,10 @@ class FrameTransformer(nn.Module):
             if self.text_proj is None:
                 raise ValueError("this denoiser was built without text_embed_dim; set it to use precomputed text "
                                  "embeddings, or pass raw instructions")
-            emb = self.text_proj(cond.text_embeddings.to(device).float())
+            emb = cond.text_embeddings.to(device).float()  # (B, L, E)
+            if self.text_pooling == "mean":  # one token: the mean over the instruction's own tokens
+                emb = pooled_text(emb, None if cond.text_mask is None else cond.text_mask.to(device))[:, None]
+            emb = self.text_proj(emb)
             return emb, torch.zeros(emb.shape[:2], dtype=torch.bool, device=device)
         texts = cond.text if cond.text is not None else [""] * batch
         if self.instruction_embed is not None:  # one learned token per training instruction
@@ -246,7 +268,12 @@ class ReferenceDenoiser(nn.Module):
         instruction_bias: with ``instructions``, also add a learned per-instruction vector to every frame token
             (as the noise level is), not only one token the others may attend to. Tasks that share a scene (two
             libero_spatial tasks with the same two bowls) differ only in the instruction.
-        text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch), if used.
+        text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch, e.g. the T5 cache
+            of ``scvc embed`` that ``data.text_cache`` attaches), if used; a batch with them conditions on them
+            instead of the hashed words.
+        text_pooling: how those embeddings enter: ``"tokens"`` (default) projects every one of the L positions to
+            a token; ``"mean"`` projects their mean over the instruction's tokens (``text_mask``) to ONE token,
+            which keeps a 512-token T5 embedding from multiplying the sequence of a small network.
         max_vector_length: the longest vector a vector frame may hold (the 16 x 7 action chunk: 112).
         vector_sigma_data: the data spread the vector frames are preconditioned for (None: under EDM
             :data:`DEFAULT_VECTOR_SIGMA_DATA`, under rectified flow, whose spread is 1 by construction, its own). EDM's
@@ -276,6 +303,7 @@ class ReferenceDenoiser(nn.Module):
         preconditioning: Preconditioning | None = None,
         instructions: list[str] | None = None,
         instruction_bias: bool = False,
+        text_pooling: Literal["tokens", "mean"] = "tokens",
     ) -> None:
         super().__init__()
         if preconditioning is None:
@@ -291,7 +319,7 @@ class ReferenceDenoiser(nn.Module):
                                         num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
                                         max_vector_length, preconditioning,
                                         vector_preconditioning(preconditioning, vector_sigma_data), instructions,
-                                        instruction_bias)
+                                        instruction_bias, text_pooling)
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.network(x_sigma, sigma, cond)

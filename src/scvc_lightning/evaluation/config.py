@@ -16,8 +16,10 @@ from typing import Any, Callable, ClassVar, Mapping
 import yaml
 
 from scvc_lightning.cameras import NOMINAL_BUCKET
+from scvc_lightning.data.conventions import ImageConvention, ImageConventionError
 from scvc_lightning.errors import SCVCError
 from scvc_lightning.evaluation.masking import FILLS, MASK_TARGETS, MaskSpec
+from scvc_lightning.evaluation.policy import PROPRIO_LAYOUT_CHOICES as PROPRIO_LAYOUTS
 
 # How episodes step their envs: "lean" is SimEnv.lean_step (robosuite's OSC_POSE step without its per-substep
 # bookkeeping, the same MuJoCo state bit for bit, sim/lean_step.py); "robosuite" is robosuite's own env.step.
@@ -80,6 +82,15 @@ class EvalConfig:
         (another is refused, naming both).
     allow_mismatch: run a checkpoint whose training does not fit the evaluation (another benchmark's scenes,
         another image size) instead of refusing it; the mismatch is still warned about and recorded.
+    text_cache: an instruction embedding cache written by ``scvc embed``; the policy looks up each task's
+        instruction in it (what a Cosmos checkpoint cross-attends to) and an instruction it lacks is refused,
+        naming the ``scvc embed`` command that adds it. null: instructions as text only.
+    image_orientation, image_source_size, jpeg_quality, center_crop: the image convention the checkpoint was
+        trained with (:class:`scvc_lightning.data.conventions.ImageConvention`; all null: the render is the
+        image). Cosmos Policy's: ``upright`` (its vertical flip), 256 (rendered at 256 px and resized to the
+        checkpoint's 224), 95, and for its released checkpoint (trained with random crops) ``center_crop: 0.9``.
+    proprio_layout: how proprio is read from the env: ``scvc`` (default, the package's 8-d state) or
+        ``cosmos_policy`` (the release's 9-d ``robot_states``: gripper qpos, eef position, eef quaternion x-y-z-w).
     """
 
     BENCHMARK: ClassVar[str] = "robosuite"
@@ -115,6 +126,12 @@ class EvalConfig:
     env_step: str = "lean"
     image_size: int | None = None
     allow_mismatch: bool = False
+    text_cache: str | None = None
+    image_orientation: str | None = None
+    image_source_size: int | None = None
+    jpeg_quality: int | None = None
+    center_crop: float | None = None
+    proprio_layout: str = "scvc"
 
     def __post_init__(self) -> None:
         self.check(self.need)
@@ -155,6 +172,13 @@ class EvalConfig:
         need(self.videos >= 0, "videos", "use >= 0")
         need(self.image_size is None or (isinstance(self.image_size, int) and self.image_size >= 8), "image_size",
              "use null (the checkpoint's) or its training image size in px")
+        need(self.text_cache is None or isinstance(self.text_cache, str), "text_cache",
+             "give the path of an scvc embed cache (.safetensors) or null")
+        need(self.proprio_layout in PROPRIO_LAYOUTS, "proprio_layout", f"use one of {PROPRIO_LAYOUTS}")
+        try:
+            self.image_convention
+        except ImageConventionError as exc:
+            raise EvalConfigError(f"eval config: {exc}") from None
 
     def step_limit_keys(self) -> list[str]:
         """What ``max_steps`` is indexed by: the entries of :attr:`STEP_LIMIT_KEY` (robosuite: the tasks)."""
@@ -180,6 +204,12 @@ class EvalConfig:
     @property
     def mask_spec(self) -> MaskSpec:
         return MaskSpec(self.mask, self.fill)
+
+    @property
+    def image_convention(self) -> ImageConvention:
+        """The checkpoint's image convention from ``image_orientation``, ``image_source_size``, ``jpeg_quality``
+        and ``center_crop``."""
+        return ImageConvention(self.image_orientation, self.image_source_size, self.jpeg_quality, self.center_crop)
 
 
 def read_eval_yaml(path: str | Path) -> dict[str, Any]:

@@ -12,14 +12,22 @@ Policy contract (what :func:`~scvc_lightning.evaluation.rollout.run_episode` rel
    same episode seed gives the same chunks.
 2. While ``needs_observation`` is True, call ``plan(obs)`` with the current :class:`Observation`; then call
    ``next_action()`` once per environment step. ``act(obs)`` does both.
-3. The observation is what the policy is allowed to see: the third-person scene image (upright uint8 (H, W, 3) at
-   the checkpoint's image size, rendered after ``sim.forward()`` as the training frames were), the proprio vector
-   in raw units (P,), the instruction, and the wrist image for wrist-enabled layouts. Camera parameters never
-   reach the model.
+3. The observation is what the policy is allowed to see: the third-person scene image (uint8 (H, W, 3) at
+   :attr:`SCVCPolicy.image_size`, rendered after ``sim.forward()`` as the training frames were, in the env's
+   orientation), the proprio vector in raw units (P,), the instruction, and the wrist image for wrist-enabled
+   layouts. Camera parameters never reach the model.
 
 Sampling fills the batch format of :mod:`scvc_lightning.data.schema`: the observed image goes to view slot 0 (and
 is copied to slot 1, which sampling ignores); the targets (actions, future proprio, value, future images) are
 zeros of the right shapes, since sampling replaces every non-conditioning frame with noise.
+
+Conventions (each one setting, identity by default): an :class:`~scvc_lightning.data.conventions.ImageConvention`
+turns each observed image into the model's (Cosmos Policy: rendered at 256 px, flipped vertically, JPEG quality
+95, resized to 224 px, optionally its test-time centre crop), so the env renders at the convention's source size;
+a text embedding cache (``scvc embed``) adds the instruction's ``text_embeddings`` and ``text_mask`` to the batch,
+and an instruction it lacks is refused by name with the command that adds it; ``proprio_layout`` names how the
+evaluation reads proprio from the env (``scvc``: the package's 8-d state; ``cosmos_policy``: the release's 9-d
+``robot_states``, :data:`scvc_lightning.sim.hdf5_demos.PROPRIO_LAYOUTS`).
 """
 
 from __future__ import annotations
@@ -34,12 +42,14 @@ import numpy as np
 import torch
 
 from scvc_lightning.checkpoints import INFERENCE_KEY
+from scvc_lightning.data.conventions import ImageConvention
 from scvc_lightning.errors import SCVCError
 from scvc_lightning.data import schema
 from scvc_lightning.sim.pairs import CHUNK
 
 Weights = Literal["ema", "current"]
 WEIGHT_CHOICES: tuple[str, ...] = ("ema", "current")
+PROPRIO_LAYOUT_CHOICES: tuple[str, ...] = ("scvc", "cosmos_policy")  # sim.hdf5_demos.PROPRIO_LAYOUTS
 CURRENT_STATE_KEY = "current_model_state"  # where Lightning's EMAWeightAveraging keeps the raw weights
 
 
@@ -55,6 +65,7 @@ class Observation:
     proprio: np.ndarray  # float32 (P,), raw units (sim.env.proprio)
     language: str  # the task instruction
     wrist: np.ndarray | None = None  # uint8 (H, W, 3), eye-in-hand; required by the wrist-enabled layout
+    orientation: str | None = None  # how the env rendered the images ("upright" | "libero"); None: unknown
 
 
 @dataclass(frozen=True)
@@ -78,10 +89,17 @@ class SCVCPolicy:
             back to the data pipeline's default :data:`scvc_lightning.sim.pairs.CHUNK` = 16 for a module that has
             never seen a batch. A value that disagrees with the checkpoint's K is refused.
         weights: a label for reports: which weights the module holds ("ema", "current" or "single").
+        text_cache: an ``scvc embed`` cache (path or :class:`~scvc_lightning.text.cache.EmbeddingCache`): each
+            plan's batch gets the instruction's ``text_embeddings`` and ``text_mask`` (what a Cosmos denoiser
+            cross-attends to); None: the instruction as text only.
+        image_convention: how observed images become the model's (module docstring); None: as rendered.
+        proprio_layout: how the evaluation reads the proprio vector from the env (``scvc`` or ``cosmos_policy``);
+            the policy checks the vector's length against the checkpoint's.
     """
 
     def __init__(self, module: Any, *, num_execute_steps: int | None = None, num_sample_steps: int | None = None,
-                 chunk_size: int | None = None, weights: str = "current") -> None:
+                 chunk_size: int | None = None, weights: str = "current", text_cache: Any = None,
+                 image_convention: ImageConvention | None = None, proprio_layout: str = "scvc") -> None:
         if module.normalizer is None:
             raise ValueError("the module has no normalisation statistics: load it from a checkpoint written by "
                              "`scvc fit` (SCVCModule.load_for_inference) or call module.set_normalization(stats)")
@@ -101,6 +119,8 @@ class SCVCPolicy:
             raise ValueError(f"num_execute_steps must be in [1, chunk_size={chunk_size}], got {num_execute_steps}")
         if num_sample_steps is not None and num_sample_steps < 1:
             raise ValueError(f"num_sample_steps must be >= 1 or None, got {num_sample_steps}")
+        if proprio_layout not in PROPRIO_LAYOUT_CHOICES:
+            raise ValueError(f"proprio_layout must be one of {PROPRIO_LAYOUT_CHOICES}, got {proprio_layout!r}")
         self.module = module
         self.chunk_size = int(chunk_size)
         self.num_execute_steps = num_execute_steps
@@ -114,11 +134,29 @@ class SCVCPolicy:
         self.action_dim = int(module.normalizer.low[schema.ACTIONS].shape[0])
         with torch.no_grad():
             probe = module.codec.decode(torch.zeros(1, *module.frame_shape, device=module.device))
-        self.image_size: tuple[int, int] = (int(probe.shape[-2]), int(probe.shape[-1]))
+        # the checkpoint's image size, and the size of the observations it takes (the convention's render size)
+        self.model_image_size: tuple[int, int] = (int(probe.shape[-2]), int(probe.shape[-1]))
+        self.image_convention = image_convention if image_convention is not None else ImageConvention()
+        if not self.image_convention.is_identity and self.model_image_size[0] != self.model_image_size[1]:
+            raise ValueError(f"an image convention resizes to square images; the checkpoint's are "
+                             f"{self.model_image_size}")
+        side = self.image_convention.render_size(self.model_image_size[0])
+        self.image_size: tuple[int, int] = (side, side) if self.image_convention.source_size else \
+            self.model_image_size
+        self.proprio_layout = proprio_layout
+        self.text_cache = self._load_text_cache(text_cache)
         self._queue: deque[np.ndarray] = deque()
         self._generator = torch.Generator(device=module.device)
         self.last_plan: Plan | None = None
         self.num_plans = 0
+
+    @staticmethod
+    def _load_text_cache(text_cache: Any) -> Any:
+        if text_cache is None or not isinstance(text_cache, (str, Path)):
+            return text_cache
+        from scvc_lightning.text.cache import EmbeddingCache
+
+        return EmbeddingCache.load(text_cache)
 
     # ---- construction ---------------------------------------------------------------------------------------------
     @classmethod
@@ -255,14 +293,19 @@ class SCVCPolicy:
                      value=None if value is None else float(value[i, 0])) for i in range(len(rows))]
 
     # ---- batch building ---------------------------------------------------------------------------------------------
-    def _image(self, image: np.ndarray, name: str) -> torch.Tensor:
+    def _image(self, image: np.ndarray, name: str, orientation: str | None = None) -> torch.Tensor:
         image = np.asarray(image)
         h, w = self.image_size
         if image.dtype != np.uint8 or image.shape != (h, w, 3):
-            raise ValueError(f"observation {name} image must be uint8 ({h}, {w}, 3), the checkpoint's image size, "
+            what = "the checkpoint's image size" if self.image_convention.source_size is None else \
+                "the image convention's source size"
+            raise ValueError(f"observation {name} image must be uint8 ({h}, {w}, 3), {what}, "
                              f"got {image.dtype} {image.shape}; render the env at image_size={h}")
+        if not self.image_convention.is_identity:
+            image = self.image_convention.prepare(image, self.model_image_size[0], orientation)
+        mh, mw = self.model_image_size
         chw = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))  # (3, H, W)
-        return chw.unsqueeze(0).unsqueeze(0).expand(1, 2, 3, h, w).contiguous().to(self.module.device)
+        return chw.unsqueeze(0).unsqueeze(0).expand(1, 2, 3, mh, mw).contiguous().to(self.module.device)
 
     def build_batch(self, obs: Observation) -> dict[str, Any]:
         """The one-row batch (:mod:`~scvc_lightning.data.schema`) whose conditioning frames come from ``obs``."""
@@ -270,11 +313,12 @@ class SCVCPolicy:
         proprio = np.asarray(obs.proprio, dtype=np.float32)
         if proprio.shape != (self.proprio_dim,):
             raise ValueError(f"observation proprio must have shape ({self.proprio_dim},) like the training data, "
-                             f"got {proprio.shape}")
+                             f"got {proprio.shape} (read with proprio_layout {self.proprio_layout!r}; the "
+                             f"layouts are {PROPRIO_LAYOUT_CHOICES}: scvc 8-d, cosmos_policy 9-d)")
         if not isinstance(obs.language, str) or not obs.language:
             raise ValueError(f"observation language must be a non-empty instruction, got {obs.language!r}")
-        h, w = self.image_size
-        scene = self._image(obs.scene, "scene")  # (1, V, 3, H, W), the observed view in slot 0
+        h, w = self.model_image_size
+        scene = self._image(obs.scene, "scene", obs.orientation)  # (1, V, 3, H, W), the observed view in slot 0
         zeros_image = torch.zeros_like(scene)
         batch: dict[str, Any] = {
             schema.IMAGE_CURRENT: scene,
@@ -290,9 +334,12 @@ class SCVCPolicy:
             if obs.wrist is None:
                 raise ValueError("this checkpoint's layout conditions on the wrist camera, but the observation has no "
                                  "wrist image; render robot0_eye_in_hand too")
-            batch[schema.WRIST_CURRENT] = self._image(obs.wrist, "wrist")
+            batch[schema.WRIST_CURRENT] = self._image(obs.wrist, "wrist", obs.orientation)
         if self.has_future_wrist:
             batch[schema.WRIST_FUTURE] = torch.zeros(1, 2, 3, h, w, dtype=torch.uint8, device=device)
+        if self.text_cache is not None:  # raises MissingInstructionError naming the scvc embed command
+            embeddings, mask = self.text_cache.lookup([obs.language], device=device)
+            batch[schema.TEXT_EMBEDDINGS], batch[schema.TEXT_MASK] = embeddings, mask  # (1, L, D), (1, L)
         return batch
 
 

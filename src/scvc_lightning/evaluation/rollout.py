@@ -79,20 +79,29 @@ def video_cells(cells: Sequence[Any], num_videos: int) -> set[tuple[str, int]]:
 # One episode
 
 
-def observe(env: Any, with_wrist: bool, renderer: Any | None = None) -> Observation:
+def observe(env: Any, with_wrist: bool, renderer: Any | None = None, proprio_layout: str = "scvc") -> Observation:
     """The policy's view of the env now: forward first, so the render shows the current state exactly.
 
     ``renderer``: another env of the task whose render context draws this one (``sim.env.render_with``), for envs
-    built without one; None renders with the env's own."""
-    from scvc_lightning.sim.env import AGENTVIEW, WRIST, proprio, render, render_with
+    built without one; None renders with the env's own. ``proprio_layout``: how the proprio vector is read
+    (:data:`scvc_lightning.sim.hdf5_demos.PROPRIO_LAYOUTS`). The observation records the env's render orientation,
+    which the policy's image convention converts from."""
+    from scvc_lightning.sim.env import AGENTVIEW, WRIST, render, render_with
+    from scvc_lightning.sim.hdf5_demos import proprio_reader
 
+    read_proprio = proprio_reader(proprio_layout)
     env.sim.forward()
 
     def draw(camera: str) -> np.ndarray:
         return render(env, camera) if renderer is None else render_with(renderer, env, camera)
 
-    return Observation(scene=draw(AGENTVIEW), proprio=proprio(env), language=env.language,
-                       wrist=draw(WRIST) if with_wrist else None)
+    return Observation(scene=draw(AGENTVIEW), proprio=read_proprio(env), language=env.language,
+                       wrist=draw(WRIST) if with_wrist else None, orientation=getattr(env, "orientation", None))
+
+
+def layout_of(policy: Any) -> str:
+    """The proprio layout a policy reads (``scvc`` for a policy that does not say)."""
+    return getattr(policy, "proprio_layout", "scvc")
 
 
 @dataclass
@@ -107,6 +116,10 @@ class EpisodeResult:
 def video_frame(seen: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
     """The view the policy saw beside the future scene it predicted at its last plan (black before any)."""
     right = np.zeros_like(seen) if predicted is None else predicted
+    if right.shape != seen.shape:  # an image convention renders at another size than the model predicts
+        from scvc_lightning.data.conventions import resize
+
+        right = resize(np.ascontiguousarray(right), seen.shape[0])
     frame = np.concatenate([seen, right], axis=1)  # (H, 2W, 3)
     return frame.repeat(VIDEO_SCALE, axis=0).repeat(VIDEO_SCALE, axis=1)
 
@@ -143,7 +156,7 @@ def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int
     plans_before, steps = policy.num_plans, 0
     while steps < max_steps and not success:
         if policy.needs_observation or record_video:
-            seen = mask(observe(env, policy.needs_wrist))
+            seen = mask(observe(env, policy.needs_wrist, proprio_layout=layout_of(policy)))
             if policy.needs_observation:
                 policy.plan(seen)
             if record_video:
@@ -153,7 +166,8 @@ def run_episode(env: Any, policy: SCVCPolicy, *, camera: CameraParams, seed: int
         steps += 1
     if record_video:
         predicted = policy.last_plan.future_scene if policy.last_plan is not None else None
-        frames.append(video_frame(mask(observe(env, policy.needs_wrist)).scene, predicted))
+        frames.append(video_frame(mask(observe(env, policy.needs_wrist, proprio_layout=layout_of(policy))).scene,
+                                  predicted))
     return EpisodeResult(success=success, steps=steps, num_plans=policy.num_plans - plans_before, frames=frames,
                          actions=actions)
 
@@ -212,7 +226,7 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
 
     def finish(r: _Running) -> None:
         if r.spec.record_video:
-            last = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer)).scene
+            last = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer, layout_of(policy))).scene
             predicted = r.lane.last_plan.future_scene if r.lane.last_plan is not None else None
             r.frames.append(video_frame(last, predicted))
         results[r.index] = EpisodeResult(success=r.success, steps=r.steps, num_plans=r.lane.num_plans,
@@ -241,7 +255,8 @@ def run_episodes(policy: SCVCPolicy, specs: Sequence[EpisodeSpec],
         seen: dict[int, Any] = {}
         for r in running:
             if r.lane.needs_observation or r.spec.record_video:
-                seen[r.index] = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer))
+                seen[r.index] = r.spec.mask(observe(r.spec.env, policy.needs_wrist, r.spec.renderer,
+                                                    layout_of(policy)))
         planning = [r for r in running if r.lane.needs_observation]
         if planning:
             plans = policy.plan_batch([seen[r.index] for r in planning], [r.lane.generator for r in planning])
@@ -312,12 +327,18 @@ def finish_episode(cell: Any, env_task: str, result: EpisodeResult, video_dir: s
     return record, videos
 
 
+def policy_options(config: Any) -> dict[str, Any]:
+    """The :class:`SCVCPolicy` keyword arguments an eval config sets (sampling, text cache, image convention,
+    proprio layout): the same for ``scvc eval``'s workers and for ``BucketedEval``."""
+    return {"num_execute_steps": config.num_execute_steps, "num_sample_steps": config.num_sample_steps,
+            "chunk_size": config.chunk_size, "text_cache": config.text_cache,
+            "image_convention": config.image_convention, "proprio_layout": config.proprio_layout}
+
+
 def load_policy(settings: WorkerSettings) -> SCVCPolicy:
     """The policy a worker evaluates: the checkpoint's weights with the config's sampling settings."""
     config = settings.config
-    return SCVCPolicy.from_checkpoint(settings.ckpt, weights=config.weights,
-                                      num_execute_steps=config.num_execute_steps,
-                                      num_sample_steps=config.num_sample_steps, chunk_size=config.chunk_size)
+    return SCVCPolicy.from_checkpoint(settings.ckpt, weights=config.weights, **policy_options(config))
 
 
 def check_policy(policy: SCVCPolicy, mask: MaskSpec) -> None:

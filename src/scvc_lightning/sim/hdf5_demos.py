@@ -1,4 +1,4 @@
-"""LIBERO demonstration files (robomimic HDF5 layout) as :class:`~scvc_lightning.sim.episodes.Episode` objects.
+"""LIBERO demonstration files as :class:`~scvc_lightning.sim.episodes.Episode` objects, in either of two layouts.
 
 The layout LIBERO's dataset scripts write (one file per task, e.g. ``put_the_bowl_on_top_of_the_cabinet_demo.hdf5``)::
 
@@ -10,6 +10,22 @@ The layout LIBERO's dataset scripts write (one file per task, e.g. ``put_the_bow
     data/demo_<N>/actions     float (T, 7)               OSC_POSE deltas, 20 Hz (as executed)
     data/demo_<N>/intended_actions  float (T, 7)         optional: DART labels (scvc demos); read instead
     data/demo_<N>/obs/...     agentview_rgb, eye_in_hand_rgb (T, H, W, 3), ee_pos, ee_ori, gripper_states, ...
+
+The LIBERO-Cosmos-Policy layout (the release's demonstrations, LIBERO's demos replayed at 256 px with no-op actions
+and failures dropped: NVlabs/cosmos-policy ``experiments/robot/libero/regenerate_libero_dataset.py``), one file
+``<task>_demo.hdf5`` per task, the task named by the file alone (no attributes)::
+
+    data/demo_<N>/states        (T, 1 + nq + nv)   the state before each action (the first is the original demo's)
+    data/demo_<N>/actions       (T, 7)             the original demo's actions
+    data/demo_<N>/robot_states  (T, 9)             gripper qpos (2), eef position (3), eef quaternion x-y-z-w (4)
+    data/demo_<N>/rewards, dones (T,)              1 at the last step
+    data/demo_<N>/obs/agentview_rgb_jpeg, eye_in_hand_rgb_jpeg   (T,) variable-length uint8: JPEG bytes
+                                                   (quality 95) of the 256 px renders, flipped vertically
+    data/demo_<N>/obs/gripper_states, joint_states, ee_states, ee_pos, ee_ori
+
+The instruction is the task name with underscores as spaces, LIBERO-10's ``<SCENE>_SCENE<n>_`` prefix dropped (the
+release's ``LIBERODataset`` rule; :func:`scvc_lightning.sim.liberoplus.tasks.instruction`). The file records no
+scene (``model_file``), so fixtures stand where the benchmark's reset puts them.
 
 Only ``states`` and ``actions`` are read: every image is re-rendered from the restored state under the cameras a
 pair needs (the recorded images are of the original LIBERO camera, in the GL read-out orientation). A demo of T
@@ -27,7 +43,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -35,6 +51,9 @@ from scvc_lightning.errors import SCVCError
 from scvc_lightning.sim.episodes import DISCOUNT, Episode, monte_carlo_returns, rescale_value
 
 _DEMO = re.compile(r"^demo_(\d+)$")
+LAYOUTS = ("libero", "cosmos_policy")
+COSMOS_POLICY_MEMBERS = ("states", "actions", "robot_states")  # per demo, beside obs/*_rgb_jpeg
+COSMOS_POLICY_IMAGES = ("agentview_rgb_jpeg", "eye_in_hand_rgb_jpeg")
 
 
 class DemoFileError(SCVCError, ValueError):
@@ -46,8 +65,9 @@ class DemoFile:
     path: Path
     task: str  # the base task (BDDL stem)
     suite: str | None  # the BDDL's folder, when the file records it
-    language: str  # the file's problem_info instruction (for reference; pairs use the benchmark's)
+    language: str  # the file's instruction (for reference; pairs use the benchmark's)
     demos: tuple[str, ...]  # demo group names, in numeric order
+    layout: str = "libero"  # one of LAYOUTS
 
     @property
     def num_demos(self) -> int:
@@ -91,12 +111,71 @@ def read_demo_file(path: str | Path) -> DemoFile:
             env_args = json.loads(data.attrs.get("env_args", "{}"))
             bddl = env_args.get("bddl_file") or env_args.get("env_kwargs", {}).get("bddl_file_name")
         if not bddl:
+            if is_cosmos_policy_layout(data[demos[0]]):
+                return _cosmos_policy_file(path, demos, data)
             raise DemoFileError(f"{path}: neither data.attrs['bddl_file_name'] nor env_args names the task's BDDL "
-                                "file; LIBERO's files carry both")
+                                "file (LIBERO's layout carries both), and data/" + demos[0] + " is not in the "
+                                "LIBERO-Cosmos-Policy layout either (states, actions, robot_states, "
+                                "obs/agentview_rgb_jpeg, obs/eye_in_hand_rgb_jpeg)")
         bddl = Path(str(bddl))
         info = json.loads(data.attrs.get("problem_info", "{}"))
     return DemoFile(path=path, task=bddl.stem, suite=bddl.parent.name or None,
                     language=str(info.get("language_instruction", "")), demos=tuple(demos))
+
+
+def is_cosmos_policy_layout(demo: Any) -> bool:
+    """Whether an HDF5 demo group has the LIBERO-Cosmos-Policy members (module docstring)."""
+    return all(m in demo for m in COSMOS_POLICY_MEMBERS) and "obs" in demo and \
+        all(m in demo["obs"] for m in COSMOS_POLICY_IMAGES)
+
+
+def task_of_file_name(path: Path) -> str:
+    """The task of a LIBERO-Cosmos-Policy file: its name without ``_demo.hdf5`` (the release writes
+    ``{task.name}_demo.hdf5``)."""
+    stem = path.name[: -len(".hdf5")] if path.name.endswith(".hdf5") else path.stem
+    if not stem.endswith("_demo"):
+        raise DemoFileError(f"{path}: a LIBERO-Cosmos-Policy file is named <task>_demo.hdf5, as the release "
+                            "writes it; the task is read from the name")
+    return stem[: -len("_demo")]
+
+
+def _cosmos_policy_file(path: Path, demos: list[str], data: Any) -> DemoFile:
+    from scvc_lightning.sim.liberoplus.tasks import SUITES, instruction
+
+    task = task_of_file_name(path)
+    # the release's suite folders are named after the suite (e.g. libero_spatial_no_noops_rerendered)
+    suite = next((s for s in SUITES if path.parent.name == s or path.parent.name.startswith(s + "_")), None)
+    for key in demos:
+        missing = [m for m in COSMOS_POLICY_MEMBERS if m not in data[key]]
+        if missing:
+            raise DemoFileError(f"{path}: data/{key} lacks {missing} of the LIBERO-Cosmos-Policy layout")
+    return DemoFile(path=path, task=task, suite=suite, language=instruction(task), demos=tuple(demos),
+                    layout="cosmos_policy")
+
+
+def cosmos_policy_proprio(env: Any) -> np.ndarray:
+    """float32 (9,): the release's ``robot_states``, gripper finger qpos (2), eef position (3, world, m), eef
+    quaternion x-y-z-w (4), as robosuite's ``robot0_gripper_qpos``, ``robot0_eef_pos`` and ``robot0_eef_quat``
+    observables give them (``regenerate_libero_dataset.py``; the evaluation's ``prepare_observation``)."""
+    robot = env.raw.robots[0]
+    data = env.sim.data
+    gripper = np.array([data.qpos[i] for i in robot._ref_gripper_joint_pos_indexes], dtype=np.float64)
+    eef_pos = np.array(data.site_xpos[robot.eef_site_id], dtype=np.float64)
+    wxyz = np.array(data.get_body_xquat(robot.robot_model.eef_name), dtype=np.float64)
+    return np.concatenate([gripper, eef_pos, wxyz[1:], wxyz[:1]]).astype(np.float32)
+
+
+def proprio_reader(layout: str) -> Callable[[Any], np.ndarray]:
+    """The function that reads proprio of ``layout`` (:data:`PROPRIO_LAYOUTS`) from an env."""
+    from scvc_lightning.sim.env import proprio
+
+    readers = {"scvc": proprio, "cosmos_policy": cosmos_policy_proprio}
+    if layout not in readers:
+        raise DemoFileError(f"proprio layout {layout!r} is not one of {PROPRIO_LAYOUTS}")
+    return readers[layout]
+
+
+PROPRIO_LAYOUTS = ("scvc", "cosmos_policy")  # scvc: sim.env.proprio (8-d); cosmos_policy: the release's (9-d)
 
 
 def fixture_poses(model_xml: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -152,9 +231,13 @@ def load_demo(demo_file: DemoFile, index: int) -> tuple[np.ndarray, np.ndarray, 
     return states, actions, (None if model_xml is None else str(model_xml))
 
 
-def demo_episode(env: Any, demo_file: DemoFile, index: int, *, split_kind: str = "demo") -> Episode:
-    """Restore every state of demo ``index`` in ``env`` (the task's LIBERO-Plus env) into an :class:`Episode`."""
-    from scvc_lightning.sim.env import proprio, restore_state
+def demo_episode(env: Any, demo_file: DemoFile, index: int, *, split_kind: str = "demo",
+                 proprio_layout: str = "scvc") -> Episode:
+    """Restore every state of demo ``index`` in ``env`` (the task's LIBERO-Plus env) into an :class:`Episode`,
+    its proprio read in ``proprio_layout`` (:data:`PROPRIO_LAYOUTS`) from each restored state."""
+    from scvc_lightning.sim.env import restore_state
+
+    proprio = proprio_reader(proprio_layout)
 
     if env.task != demo_file.task:
         raise DemoFileError(f"{demo_file.path} records task {demo_file.task!r}, the env is {env.task!r}")

@@ -55,12 +55,36 @@ class RenderConfigError(SCVCError, ValueError):
 
 @dataclass(frozen=True)
 class RenderOptions:
-    """Offscreen settings (see :class:`scvc_lightning.sim.env.RenderSettings`); ``wrist`` adds eye-in-hand images."""
+    """Offscreen settings (see :class:`scvc_lightning.sim.env.RenderSettings`); ``wrist`` adds eye-in-hand images.
+
+    ``image_size`` is the size of the stored images, the model's. The image convention
+    (:class:`scvc_lightning.data.conventions.ImageConvention`; Cosmos Policy's in ``configs/cosmos/render_libero.
+    yaml``) is four more settings, each null by default (the render is the stored image): ``orientation``
+    (``upright``, Cosmos Policy's vertical flip of the GL read-out, or ``libero``; null: the env's own),
+    ``source_size`` (render at this size, then resize to ``image_size``; Cosmos Policy: 256 to 224) and
+    ``jpeg_quality`` (a JPEG round trip of every render before the resize; Cosmos Policy's files: 95).
+    ``proprio``: how the proprio of every state is read, ``scvc`` (default, 8-d) or ``cosmos_policy`` (the
+    release's 9-d ``robot_states``; :data:`scvc_lightning.sim.hdf5_demos.PROPRIO_LAYOUTS`).
+    """
 
     image_size: int = 64
     msaa: bool = False
     reflections: bool = False
     wrist: bool = False
+    orientation: str | None = None
+    source_size: int | None = None
+    jpeg_quality: int | None = None
+    proprio: str = "scvc"
+
+    @property
+    def convention(self) -> Any:
+        """The :class:`~scvc_lightning.data.conventions.ImageConvention` of these settings (no crop)."""
+        from scvc_lightning.data.conventions import ImageConvention
+
+        return ImageConvention(self.orientation, self.source_size, self.jpeg_quality)
+
+
+_CONVENTION_DEFAULTS = {"orientation": None, "source_size": None, "jpeg_quality": None, "proprio": "scvc"}
 
 
 @dataclass(frozen=True)
@@ -144,6 +168,9 @@ class RenderConfig:
         for key in ("train_families", "train_max_offset"):  # unset: as before these options existed
             if out["cameras"][key] is None:
                 out["cameras"].pop(key)
+        for key, default in _CONVENTION_DEFAULTS.items():  # the same: shards rendered before keep resuming
+            if out["render"][key] == default:
+                out["render"].pop(key)
         return out
 
 
@@ -186,6 +213,7 @@ def _validate(config: RenderConfig) -> None:
             raise RenderConfigError(f"tasks: unknown task {task!r}; supported tasks are {sorted(TASKS)}")
     positive_int("seed", config.seed, 0)
     positive_int("render.image_size", config.render.image_size, 8)
+    _validate_convention(config.render)
     e, p, c = config.episodes, config.pairs, config.cameras
     positive_int("episodes.num_train", e.num_train, 0)
     positive_int("episodes.num_heldout", e.num_heldout, 0)
@@ -235,6 +263,22 @@ def _validate(config: RenderConfig) -> None:
                     CameraParams.from_sequence(camera)
                 except (TypeError, ValueError) as exc:
                     raise RenderConfigError(f"cameras.explicit.{split}: {exc}") from None
+
+
+def _validate_convention(render: RenderOptions) -> None:
+    from scvc_lightning.data.conventions import ImageConventionError
+    from scvc_lightning.sim.hdf5_demos import PROPRIO_LAYOUTS
+
+    try:
+        convention = render.convention
+    except ImageConventionError as exc:
+        raise RenderConfigError(f"render: {exc}") from None
+    if convention.source_size is not None and convention.source_size < render.image_size:
+        raise RenderConfigError(f"render.source_size={convention.source_size} is smaller than render.image_size="
+                                f"{render.image_size}; the source is the larger render that is resized down "
+                                "(Cosmos Policy: 256 to 224)")
+    if render.proprio not in PROPRIO_LAYOUTS:
+        raise RenderConfigError(f"render.proprio={render.proprio!r}; use one of {PROPRIO_LAYOUTS}")
 
 
 def _validate_libero(config: RenderConfig) -> None:
@@ -435,15 +479,18 @@ def _env_for(config: RenderConfig, task: str):
     from scvc_lightning.sim.env import make_env
 
     r = config.render
-    key = (task, r.image_size, r.msaa, r.reflections)
+    size = r.convention.render_size(r.image_size)  # the convention's source size, else the stored size
+    key = (task, size, r.msaa, r.reflections, r.orientation)
     if key not in _ENVS and config.libero_demos:
         from scvc_lightning.sim.liberoplus.env import make_liberoplus_env
 
-        _ENVS[key] = make_liberoplus_env(task, image_size=r.image_size, msaa=r.msaa, reflections=r.reflections,
+        _ENVS[key] = make_liberoplus_env(task, image_size=size, msaa=r.msaa, reflections=r.reflections,
                                          seed=config.seed)
     if key not in _ENVS:
-        _ENVS[key] = make_env(task, image_size=r.image_size, render=True, msaa=r.msaa, reflections=r.reflections,
+        _ENVS[key] = make_env(task, image_size=size, render=True, msaa=r.msaa, reflections=r.reflections,
                               horizon=config.episodes.max_steps + 10, seed=config.seed)
+    if r.orientation is not None:
+        _ENVS[key].orientation = r.orientation  # sim.env.render reads it at every render
     return _ENVS[key]
 
 
@@ -478,7 +525,7 @@ def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
         from scvc_lightning.sim.hdf5_demos import demo_episode, read_demo_file
 
         demo_file = next(f for f in map(read_demo_file, config.libero_demos) if f.task == task)
-        episode = demo_episode(env, demo_file, index)
+        episode = demo_episode(env, demo_file, index, proprio_layout=config.render.proprio)
         save_episode(path, episode)
         return episode
     rollout = kind == schema.KIND_ROLLOUT
@@ -490,8 +537,23 @@ def ensure_episode(config: RenderConfig, task: str, kind: str, index: int):
     episode = record_episode(env, expert, kind=kind, index=index, seed=episode_seed(config.seed, task, kind, index),
                              max_steps=config.episodes.max_steps, num_hold_steps=config.episodes.num_hold_steps,
                              noise_std=noise)
+    if config.render.proprio != "scvc":
+        episode = with_proprio(env, episode, config.render.proprio)
     save_episode(path, episode)
     return episode
+
+
+def with_proprio(env: Any, episode: Any, layout: str) -> Any:
+    """``episode`` with its proprio re-read in ``layout`` from each of its recorded states (restored in ``env``)."""
+    from scvc_lightning.sim.env import restore_state
+    from scvc_lightning.sim.hdf5_demos import proprio_reader
+
+    read = proprio_reader(layout)
+    rows = []
+    for state in episode.states:
+        restore_state(env, state)
+        rows.append(read(env))
+    return replace(episode, proprio=np.stack(rows).astype(np.float32))
 
 
 def shard_rows(config: RenderConfig, plan: ShardPlan, source: CameraSource | None = None):
@@ -528,6 +590,7 @@ def _indexed_names(output_dir: Path) -> set[str]:
 def build_shard(config: RenderConfig, plan: ShardPlan, source: CameraSource | None = None,
                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Build one shard end to end (module docstring); returns a small summary. Skips an indexed shard."""
+    from scvc_lightning.data.samples import map_images
     from scvc_lightning.data.shards import update_index, write_shard_atomic
     from scvc_lightning.sim.pairs import render_pair
 
@@ -539,10 +602,14 @@ def build_shard(config: RenderConfig, plan: ShardPlan, source: CameraSource | No
     episodes, rows = shard_rows(config, plan, source)
     write_atomic(manifest_part_path(config, plan), _rows_jsonl(rows, plan.name))
     env = _env_for(config, plan.task)
+    convention, size = config.render.convention, config.render.image_size
     samples = []
     for row in rows:
         episode = episodes[(row["kind"], row["episode"])]
-        samples.append(render_pair(env, episode, row, wrist=config.render.wrist, chunk=config.pairs.chunk))
+        sample = render_pair(env, episode, row, wrist=config.render.wrist, chunk=config.pairs.chunk)
+        if not convention.is_identity:  # JPEG and resize each render (it is already in the convention's orientation)
+            sample = map_images(sample, lambda image: convention.prepare(image, size))
+        samples.append(sample)
         if progress is not None:
             progress(1)
     # a shard on disk but missing from the index was cut off before indexing; its rebuild is identical
