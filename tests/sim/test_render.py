@@ -61,6 +61,10 @@ def test_plan_shards_splits_by_episode_and_covers_every_episode():
     ({"episodes": {"num_trian": 3}}, "unknown key"),
     ({"cameras": {"carve": None, "explicit": None}}, "cameras"),
     ({"cameras": {"carve": None, "explicit": {"train": [[1, 2, 3]]}}}, "5 numbers"),
+    ({"render": {"jpeg_quality": 0}}, "jpeg_quality=0 is invalid"),
+    ({"render": {"image_size": 32, "source_size": 16}}, "source_size=16 is smaller than render.image_size=32"),
+    ({"render": {"orientation": "sideways"}}, "orientation='sideways' is invalid"),
+    ({"render": {"proprio": "joints"}}, r"render.proprio='joints'; use one of \('scvc', 'cosmos_policy'\)"),
 ])
 def test_bad_config_names_the_key(bad, match):
     from scvc_lightning.sim.render import RenderConfigError, load_config
@@ -228,3 +232,20 @@ def test_shipped_render_config_matches_shipped_shards():
     assert json.loads((shards / "render_config.json").read_text()) == config.fingerprint()
     total = sum(p.stat().st_size for p in shards.iterdir() if p.is_file())
     assert total <= 25_000_000, f"shipped shards are {total / 1e6:.1f} MB, over the 25 MB budget"
+
+
+def test_the_image_convention_keeps_old_fingerprints_and_records_new_settings():
+    from scvc_lightning.data.conventions import ImageConvention
+    from scvc_lightning.sim.render import load_config
+
+    plain = load_config(None, {"cameras": {"carve": "default"}})
+    assert not {"orientation", "source_size", "jpeg_quality", "proprio"} & set(plain.fingerprint()["render"])
+    assert plain.render.convention.is_identity
+    from scvc_lightning.sim.render import RenderConfigError
+
+    with pytest.raises(RenderConfigError, match="pattern 'LIBERO-Cosmos-Policy/success_only/.*matches no file"):
+        load_config(REPO / "configs" / "cosmos" / "render_libero.yaml")
+    cosmos = load_config(REPO / "configs" / "cosmos" / "render_libero.yaml", {"libero_demos": []})
+    assert cosmos.render.convention == ImageConvention.cosmos_policy()  # the release's, without the eval crop
+    assert (cosmos.render.image_size, cosmos.render.proprio, cosmos.pairs.chunk) == (224, "cosmos_policy", 16)
+    assert cosmos.fingerprint()["render"]["source_size"] == 256

@@ -148,8 +148,9 @@ class RenderConfig:
     episodes: EpisodeOptions = field(default_factory=EpisodeOptions)
     pairs: PairOptions = field(default_factory=PairOptions)
     cameras: CameraOptions = field(default_factory=CameraOptions)
-    # LIBERO demonstration HDF5 files (docs/liberoplus.md): when given, the episodes are their demos (in file order:
-    # the first episodes.num_train train, the next num_heldout held out) and the tasks are their base tasks,
+    # LIBERO demonstration HDF5 files (docs/liberoplus.md), in LIBERO's or the LIBERO-Cosmos-Policy layout
+    # (sim/hdf5_demos.py), glob patterns allowed (expanded, sorted): when given, the episodes are their demos (in
+    # file order: the first episodes.num_train train, the next num_heldout held out) and the tasks are their base tasks,
     # rendered in the LIBERO-Plus environments (liberoplus extra) instead of scripted robosuite episodes. Rollout
     # rows (episodes.num_rollout) come from the LIBERO scripted expert with noise, recorded here as for Lift.
     libero_demos: tuple[str, ...] = ()
@@ -297,10 +298,29 @@ def _validate_libero(config: RenderConfig) -> None:
                                     f"episodes.num_train + episodes.num_heldout = {e.num_train + e.num_heldout}")
 
 
+def expand_demo_paths(paths: Sequence[str]) -> tuple[str, ...]:
+    """``libero_demos`` with every glob pattern (``*``, ``?``, ``[``) replaced by its matches, sorted; a pattern
+    that matches nothing is refused by name."""
+    import glob
+
+    out: list[str] = []
+    for entry in paths:
+        if not any(c in str(entry) for c in "*?["):
+            out.append(str(entry))
+            continue
+        matches = sorted(glob.glob(str(entry)))
+        if not matches:
+            raise RenderConfigError(f"libero_demos: the pattern {entry!r} matches no file; download the "
+                                    "demonstrations there (docs/cosmos.md) or list the files")
+        out += matches
+    return tuple(out)
+
+
 def _libero_tasks(config: RenderConfig) -> RenderConfig:
     """The config with ``tasks`` set to the base tasks of its ``libero_demos`` files (one file per task)."""
     from scvc_lightning.sim.hdf5_demos import DemoFileError, read_demo_file
 
+    config = replace(config, libero_demos=expand_demo_paths(config.libero_demos))
     try:
         tasks = [read_demo_file(p).task for p in config.libero_demos]
     except DemoFileError as exc:

@@ -101,3 +101,79 @@ def write_libero_demo_file(path, env, num_demos: int = 3, num_steps: int = 24, s
         data.attrs["num_demos"] = num_demos
         data.attrs["total"] = total
     return path
+
+
+def jpeg_bytes(image, quality: int = 95):
+    """uint8 (N,) JPEG bytes of an RGB image through PIL, as the release's ``jpeg_encode_image`` stores them."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buffer, format="JPEG", quality=quality)
+    return np.frombuffer(buffer.getvalue(), dtype=np.uint8)
+
+
+def write_cosmos_policy_demo_file(path, env, num_demos: int = 2, num_steps: int = 20, seed: int = 0):
+    """A small demonstration file in the LIBERO-Cosmos-Policy layout, recorded from a real LIBERO-Plus env.
+
+    The layout of the release's ``regenerate_libero_dataset.py`` (NVlabs/cosmos-policy): no attributes, the task
+    named by the file (``<task>_demo.hdf5``); per demo ``states``, ``actions``, ``robot_states`` (the benchmark's
+    ``robot0_gripper_qpos``, ``robot0_eef_pos``, ``robot0_eef_quat`` observables), ``rewards`` and ``dones``, and
+    under ``obs`` the images as JPEG bytes (quality 95, variable-length uint8) of the renders flipped vertically
+    (``np.flipud`` of the GL read-out, which is the package's "upright" orientation) with the per-step states LIBERO
+    records. Actions are smooth random OSC_POSE deltas.
+    """
+    import h5py
+    import numpy as np
+    import robosuite.utils.transform_utils as T
+
+    from scvc_lightning.sim.env import AGENTVIEW, WRIST, render
+
+    rng = np.random.default_rng(seed)
+    rendered_in = env.orientation
+    env.orientation = "upright"  # the release's flipud of the read-out
+    try:
+        with h5py.File(path, "w") as f:
+            data = f.create_group("data")
+            for d in range(num_demos):
+                env.set_init_state(d, num_wait_steps=0)
+                states, actions, robot_states, agentview, wrist = [], [], [], [], []
+                ee_states, gripper_states, joint_states = [], [], []
+                direction = rng.uniform(-0.6, 0.6, 3)
+                for t in range(num_steps):
+                    env.sim.forward()
+                    states.append(env.sim.get_state().flatten())
+                    o = env.raw._get_observations(force_update=True)
+                    robot_states.append(np.concatenate([o["robot0_gripper_qpos"], o["robot0_eef_pos"],
+                                                        o["robot0_eef_quat"]]))
+                    agentview.append(jpeg_bytes(render(env, AGENTVIEW)))
+                    wrist.append(jpeg_bytes(render(env, WRIST)))
+                    ee_states.append(np.concatenate([o["robot0_eef_pos"], T.quat2axisangle(o["robot0_eef_quat"])]))
+                    gripper_states.append(o["robot0_gripper_qpos"])
+                    joint_states.append(o["robot0_joint_pos"])
+                    action = np.concatenate([direction + rng.normal(0, 0.1, 3), rng.normal(0, 0.05, 3),
+                                             [1.0 if t > num_steps // 2 else -1.0]])
+                    actions.append(np.clip(action, -1, 1))
+                    env.step(actions[-1])
+                demo = data.create_group(f"demo_{d}")
+                obs = demo.create_group("obs")
+                obs.create_dataset("gripper_states", data=np.stack(gripper_states))
+                obs.create_dataset("joint_states", data=np.stack(joint_states))
+                obs.create_dataset("ee_states", data=np.stack(ee_states))
+                obs.create_dataset("ee_pos", data=np.stack(ee_states)[:, :3])
+                obs.create_dataset("ee_ori", data=np.stack(ee_states)[:, 3:])
+                vlen = h5py.vlen_dtype(np.dtype("uint8"))
+                obs.create_dataset("agentview_rgb_jpeg", data=agentview, dtype=vlen)
+                obs.create_dataset("eye_in_hand_rgb_jpeg", data=wrist, dtype=vlen)
+                demo.create_dataset("actions", data=np.stack(actions))
+                demo.create_dataset("states", data=np.stack(states))
+                demo.create_dataset("robot_states", data=np.stack(robot_states))
+                ends = np.zeros(num_steps, dtype=np.uint8)
+                ends[-1] = 1
+                demo.create_dataset("rewards", data=ends)
+                demo.create_dataset("dones", data=ends)
+    finally:
+        env.orientation = rendered_in
+    return path
