@@ -58,3 +58,19 @@ def test_bad_role_and_source_are_named():
         Frame("x", 0, "invariant", "lidar")
     with pytest.raises(ValueError, match="unknown BlockSpec preset 'nope'"):
         BlockSpec.preset("nope")
+
+
+def test_the_presets_follow_the_released_frame_order():
+    """The release's latent frame order (NVlabs/cosmos-policy run_libero_eval.py and libero_dataset.py), typed here
+    as the facts they are; the scene-only layout drops the two wrist frames."""
+    from scvc_lightning.blocks import SOURCES
+
+    released = ["blank", "proprio", "wrist", "scene", "action", "future_proprio", "future_wrist", "future_scene",
+                "value"]
+    wrist = BlockSpec.cosmos_wrist()
+    assert [f.source for f in wrist.frames] == released
+    assert wrist.conditioning == (0, 1, 2, 3)  # min/max_num_conditional_frames = 4 (1 blank + 3)
+    scene_only = BlockSpec.cosmos_scene_only()
+    assert [f.source for f in scene_only.frames] == [s for s in released if "wrist" not in s]
+    assert scene_only.conditioning == (0, 1, 2)
+    assert all(f.source in SOURCES for f in wrist.frames)

@@ -71,6 +71,7 @@ model:
   denoiser:
     class_path: scvc_lightning.denoisers.CosmosPredict2Denoiser
     init_args:
+      frame_channels: null          # the converted transformer's (16, the Wan VAE's latent channels)
       pretrained: models/cosmos_policy_libero   # scvc convert cosmos-policy ... --out models/cosmos_policy_libero
       subfolder: null
       local_files_only: true

@@ -129,7 +129,10 @@ class BlockSpec:
 
     @classmethod
     def cosmos_scene_only(cls) -> "BlockSpec":
-        """The 7-frame Cosmos Policy scene-only layout (method-notes): invariant {3, 4, 6}, covariant {5}."""
+        """The 7-frame Cosmos Policy scene-only layout (method-notes): invariant {3, 4, 6}, covariant {5}.
+
+        The release's frame order without its wrist frames (NVlabs/cosmos-policy ``datasets/libero_dataset.py`` with
+        ``use_wrist_images=False``): blank, proprio, scene, action, future proprio, future scene, value."""
         c, i, v = FrameRole.CONDITIONING, FrameRole.INVARIANT, FrameRole.COVARIANT
         return cls(frames=(
             Frame("blank", 0, c, "blank"),
@@ -144,7 +147,11 @@ class BlockSpec:
     @classmethod
     def cosmos_wrist(cls, pair_type: str = "third_person") -> "BlockSpec":
         """The 9-frame wrist-enabled layout. A ``third_person`` pair moves only the scene camera, so the future
-        wrist frame is invariant; a ``wrist_moves`` pair makes it covariant."""
+        wrist frame is invariant; a ``wrist_moves`` pair makes it covariant.
+
+        The released LIBERO checkpoint's order (``experiments/robot/libero/run_libero_eval.py``: "0: blank, 1: curr
+        proprio, 2: curr wrist img, 3: curr primary img, 4: action, 5: future proprio, 6: future wrist img, 7:
+        future primary img, 8: value"; ``state_t=9`` with 4 conditioning frames in its LIBERO config)."""
         if pair_type not in PAIR_TYPES:
             raise ValueError(f"pair_type must be one of {PAIR_TYPES}, got {pair_type!r}")
         c, i, v = FrameRole.CONDITIONING, FrameRole.INVARIANT, FrameRole.COVARIANT

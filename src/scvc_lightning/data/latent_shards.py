@@ -63,10 +63,11 @@ def build_codec(path: str | Path) -> tuple[torch.nn.Module, dict]:
     if not path.is_file():
         raise FileNotFoundError(f"--latents {path}: no such file (give a fit config with model.codec, e.g. "
                                 "configs/cosmos/tiny_wan.yaml, or a YAML with class_path / init_args)")
-    # resolved as LightningCLI's omegaconf mode resolves it (e.g. ${oc.env:COSMOS_PREDICT2})
-    raw = OmegaConf.to_container(OmegaConf.load(path), resolve=True) or {}
-    spec = raw.get("model", {}).get("codec") if isinstance(raw.get("model"), Mapping) else None
-    spec = spec if spec is not None else raw
+    # resolved as LightningCLI's omegaconf mode resolves it (e.g. ${oc.env:COSMOS_PREDICT2}), the codec alone: a
+    # fit overlay may interpolate keys of the configs it is composed with (a logger named after ${model.frames})
+    loaded = OmegaConf.load(path)
+    codec = OmegaConf.select(loaded, "model.codec", default=None)
+    spec = OmegaConf.to_container(codec if codec is not None else loaded, resolve=True) or {}
     if not isinstance(spec, Mapping) or "class_path" not in spec:
         raise ValueError(f"--latents {path}: found no codec (a `model.codec` or a top-level `class_path` with "
                          "`init_args`)")
