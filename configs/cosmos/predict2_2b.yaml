@@ -25,5 +25,7 @@ model:
       local_files_only: false
       missing_text: error            # Predict2 was trained on T5 embeddings of the prompt: supply them
       gradient_checkpointing: true   # recompute each of the 28 blocks in the backward pass
+      fps: 16.0                      # diffusers' pipeline passes 16 (24/16 RoPE rescale); Cosmos Policy's weights
+                                     # need null (trained without FPS modulation): configs/cosmos/policy_libero.yaml
       preconditioning:
         class_path: scvc_lightning.preconditioning.RectifiedFlowPreconditioning

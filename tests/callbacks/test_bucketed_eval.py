@@ -113,3 +113,40 @@ def test_logs_bucket_success_during_fit(tmp_path):
     assert logged["eval/success"] == pytest.approx((logged["eval/nominal/success"]
                                                     + logged["eval/c2_azimuth/extrap/success"]) / 2)
     assert callback.state_dict()["last_eval_step"] == 2
+
+
+@pytest.mark.sim
+def test_the_policy_looks_up_the_instruction_in_the_text_cache_the_model_trains_on(tmp_path, monkeypatch):
+    """With PairDataModule(text_cache=...), the in-training evaluation conditions on the same cached embeddings
+    (a text_cache of its own takes precedence, as scvc eval's); the reference network reads their mean."""
+    import scvc_lightning.callbacks.bucketed_eval as bucketed
+    from scvc_lightning.text.cache import EmbeddingCache
+
+    shard_dir = tmp_path / "shards"
+    write_shards(shard_dir)
+    emb = torch.zeros(6, 4)
+    emb[:3] = torch.randn(3, 4, generator=torch.Generator().manual_seed(0))
+    EmbeddingCache({"lift the red cube": emb}, {"lift the red cube": 3}, "test-t5", 4, 6).save(
+        tmp_path / "text.safetensors", "float32")
+    built = []
+
+    class Recording(bucketed.SCVCPolicy):
+        def build_batch(self, obs):
+            batch = super().build_batch(obs)
+            built.append(batch)
+            return batch
+
+    monkeypatch.setattr(bucketed, "SCVCPolicy", Recording)
+    module = SCVCModule(denoiser=ReferenceDenoiser(num_frames=7, frame_channels=192, frame_height=4, frame_width=4,
+                                                   patch_size=2, dim=32, depth=1, num_heads=2, text_embed_dim=4,
+                                                   text_pooling="mean"),
+                        codec=SpaceToDepthCodec(8), num_sample_steps=2)
+    callback = BucketedEval(every_n_steps=1, buckets=["nominal"], trials=1, max_steps=2)
+    trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, callbacks=[callback],
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        limit_val_batches=0)
+    trainer.fit(module, datamodule=PairDataModule(str(shard_dir), batch_size=2, num_workers=0, shuffle_buffer=0,
+                                                  text_cache=str(tmp_path / "text.safetensors")))
+    assert built and torch.equal(built[0][schema.TEXT_EMBEDDINGS][0], emb)
+    assert built[0][schema.TEXT_MASK].tolist() == [[True] * 3 + [False] * 3]
+    assert BucketedEval(buckets=["nominal"], text_cache="other.safetensors").config.text_cache == "other.safetensors"

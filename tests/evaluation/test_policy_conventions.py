@@ -111,3 +111,14 @@ def test_the_eval_config_keys_reach_the_policy():
         EvalConfig(jpeg_quality=0)
     with pytest.raises(EvalConfigError, match="proprio_layout='joints' is invalid"):
         EvalConfig(proprio_layout="joints")
+
+
+def test_the_new_keys_leave_an_old_evaluations_fingerprint_as_it_was():
+    """A run directory written before the convention keys existed is the same evaluation at their defaults."""
+    from scvc_lightning.evaluation.config import CONVENTION_DEFAULTS
+
+    plain = EvalConfig().to_dict()
+    assert not set(CONVENTION_DEFAULTS) & set(plain)
+    assert EvalConfig.from_dict(plain) == EvalConfig()
+    cosmos = EvalConfig(jpeg_quality=95, proprio_layout="cosmos_policy").to_dict()
+    assert (cosmos["jpeg_quality"], cosmos["proprio_layout"]) == (95, "cosmos_policy") and "center_crop" not in cosmos

@@ -63,7 +63,13 @@ class CosmosPredict2Denoiser(nn.Module):
         missing_text: ``"error"`` (default) refuses a batch without ``text_embeddings``; ``"zeros"`` feeds
             ``num_text_tokens`` zero embeddings instead.
         num_text_tokens: L of those zero embeddings.
-        fps: frames per second given to the network's rotary embedding (the pipeline's default 16).
+        fps: frames per second given to the network's rotary embedding (default 16, what diffusers'
+            ``Cosmos2VideoToWorldPipeline`` passes). diffusers rescales the temporal RoPE positions by 24 / fps
+            whenever an fps is given; the released Cosmos Policy and the Predict2-2B line it was post-trained from
+            were trained with that modulation off (``rope_enable_fps_modulation=False``, NVlabs/cosmos-policy
+            ``_src/predict2/configs/video2world/experiment/resume_text2world/stage3_2B_ablation.py``), so configs
+            that load their weights set ``fps: null`` (``configs/cosmos/policy_libero.yaml``). The default stays
+            the pipeline's, which the tiny random configs and the pipeline-equivalence test use.
         unscaled_conditioning: feed the clean conditioning frames as they are (Predict2), not ``c_in x``.
         gradient_checkpointing: recompute each transformer block in the backward pass (diffusers'
             ``enable_gradient_checkpointing``): less activation memory for a 2B model, one config line.

@@ -26,6 +26,9 @@ from scvc_lightning.evaluation.policy import PROPRIO_LAYOUT_CHOICES as PROPRIO_L
 ENV_STEPS = ("lean", "robosuite")
 INIT_STATES = ("shared", "per_cell")  # initial states shared by every camera of a task, or drawn per cell
 ALL_BUCKETS = "all"  # ``buckets: all``: the nominal camera and every bucket of the carve spec
+# keys added with Cosmos Policy's conventions (issue 26) and their defaults, which change nothing
+CONVENTION_DEFAULTS: dict[str, Any] = {"text_cache": None, "image_orientation": None, "image_source_size": None,
+                                       "jpeg_quality": None, "center_crop": None, "proprio_layout": "scvc"}
 
 
 class EvalConfigError(SCVCError, ValueError):
@@ -199,7 +202,13 @@ class EvalConfig:
         return cls.from_dict(read_eval_yaml(path), str(path))
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The settings; the keys of :data:`CONVENTION_DEFAULTS` only when they differ from their defaults, so a run
+        directory written before they existed is the same evaluation (its fingerprint has not changed)."""
+        out = dataclasses.asdict(self)
+        for key, default in CONVENTION_DEFAULTS.items():
+            if out.get(key, default) == default:
+                out.pop(key, None)
+        return out
 
     @property
     def mask_spec(self) -> MaskSpec:
