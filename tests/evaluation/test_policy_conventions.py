@@ -122,3 +122,10 @@ def test_the_new_keys_leave_an_old_evaluations_fingerprint_as_it_was():
     assert EvalConfig.from_dict(plain) == EvalConfig()
     cosmos = EvalConfig(jpeg_quality=95, proprio_layout="cosmos_policy").to_dict()
     assert (cosmos["jpeg_quality"], cosmos["proprio_layout"]) == (95, "cosmos_policy") and "center_crop" not in cosmos
+
+
+def test_the_policys_proprio_layouts_are_the_simulators():
+    from scvc_lightning.evaluation.policy import PROPRIO_LAYOUT_CHOICES
+    from scvc_lightning.sim.hdf5_demos import PROPRIO_LAYOUTS
+
+    assert PROPRIO_LAYOUT_CHOICES == PROPRIO_LAYOUTS

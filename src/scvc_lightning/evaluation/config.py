@@ -179,7 +179,7 @@ class EvalConfig:
              "give the path of an scvc embed cache (.safetensors) or null")
         need(self.proprio_layout in PROPRIO_LAYOUTS, "proprio_layout", f"use one of {PROPRIO_LAYOUTS}")
         try:
-            self.image_convention
+            ImageConvention(self.image_orientation, self.image_source_size, self.jpeg_quality, self.center_crop)
         except ImageConventionError as exc:
             raise EvalConfigError(f"eval config: {exc}") from None
 

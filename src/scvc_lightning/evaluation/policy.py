@@ -95,6 +95,9 @@ class SCVCPolicy:
         image_convention: how observed images become the model's (module docstring); None: as rendered.
         proprio_layout: how the evaluation reads the proprio vector from the env (``scvc`` or ``cosmos_policy``);
             the policy checks the vector's length against the checkpoint's.
+
+    ``image_size`` is the (H, W) of the observations the policy takes (an evaluator renders its env at it): the
+    image convention's source size, else the checkpoint's ``model_image_size``.
     """
 
     def __init__(self, module: Any, *, num_execute_steps: int | None = None, num_sample_steps: int | None = None,

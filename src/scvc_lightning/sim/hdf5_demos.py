@@ -54,6 +54,7 @@ _DEMO = re.compile(r"^demo_(\d+)$")
 LAYOUTS = ("libero", "cosmos_policy")
 COSMOS_POLICY_MEMBERS = ("states", "actions", "robot_states")  # per demo, beside obs/*_rgb_jpeg
 COSMOS_POLICY_IMAGES = ("agentview_rgb_jpeg", "eye_in_hand_rgb_jpeg")
+PROPRIO_LAYOUTS = ("scvc", "cosmos_policy")  # scvc: sim.env.proprio (8-d); cosmos_policy: the release's (9-d)
 
 
 class DemoFileError(SCVCError, ValueError):
@@ -174,8 +175,6 @@ def proprio_reader(layout: str) -> Callable[[Any], np.ndarray]:
         raise DemoFileError(f"proprio layout {layout!r} is not one of {PROPRIO_LAYOUTS}")
     return readers[layout]
 
-
-PROPRIO_LAYOUTS = ("scvc", "cosmos_policy")  # scvc: sim.env.proprio (8-d); cosmos_policy: the release's (9-d)
 
 
 def fixture_poses(model_xml: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
