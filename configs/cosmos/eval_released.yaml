@@ -21,6 +21,6 @@ image_source_size: 256
 jpeg_quality: 95
 center_crop: 0.9
 proprio_layout: cosmos_policy
-weights: ema
+weights: current                 # one set of weights (the converter's choice, scvc_conversion.json): "single"
 workers: 1
 videos: 0
