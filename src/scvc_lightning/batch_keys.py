@@ -24,6 +24,11 @@ LANGUAGE = "language"              # list[str]
 EPISODE = "episode"                # int64 (B,)
 TIMESTEP = "timestep"              # int64 (B,)
 
+# Text embeddings (optional, attached in the main process by PairDataModule(text_cache=...) and by the policy from
+# an ``scvc embed`` cache, looked up by each row's LANGUAGE; never stored in the shards):
+TEXT_EMBEDDINGS = "text_embeddings"  # float32 (B, L, D), zero past each instruction's tokens
+TEXT_MASK = "text_mask"              # bool (B, L), True on an instruction's tokens
+
 # Stored latents (optional): per image batch key, its latents float32 (B, V, C, h, w) under LATENT_KEYS[key],
 # collated like the images (rollout rows: nominal in both slots).
 LATENT_KEYS = {IMAGE_CURRENT: "latent_image_current", IMAGE_FUTURE: "latent_image_future",

@@ -35,6 +35,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import torch
 
+from scvc_lightning.batch_keys import TEXT_EMBEDDINGS  # the key SCVCModule.conditioning hands the denoiser
 from scvc_lightning.benchmarks.common import Row, interleaved_times, ms, not_measured, paired_ratio, to_device
 
 # Cosmos Policy's LIBERO evaluation denoises the action chunk with 5 steps (`--num_denoising_steps_action 5`; it
@@ -43,7 +44,6 @@ from scvc_lightning.benchmarks.common import Row, interleaved_times, ms, not_mea
 RELEASED_ACTION_STEPS = 5
 IMAGE_SIZE = 224  # Cosmos Policy's input images (resized from the 256 px LIBERO-Cosmos-Policy renders)
 TEXT_TOKENS = 512  # T5 tokens per instruction, padded (the release's embeddings are (1, 512, 1024))
-TEXT_EMBEDDINGS = "text_embeddings"  # the batch key SCVCModule.conditioning hands the denoiser
 # The batch of the checkpointed step, in pairs (two transformer rows each). With checkpointing a row keeps its 28 block
 # inputs and, while one block is recomputed, that block's activations: about 0.5 GiB a row under bf16-mixed
 # (activation_estimate), so 8 pairs come to about 41 GiB with the 29 GiB of float32 weights, gradients and AdamW state

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from scvc_lightning.batch_keys import (  # noqa: F401  batch keys, re-exported: schema.X is what readers use
     IMAGE_CURRENT, IMAGE_FUTURE, WRIST_CURRENT, WRIST_FUTURE, PROPRIO, PROPRIO_FUTURE, ACTIONS, VALUE, IS_PAIR,
-    CAMERA, KEY, TASK, LANGUAGE, EPISODE, TIMESTEP, LATENT_KEYS, VECTOR_KEYS)
+    CAMERA, KEY, TASK, LANGUAGE, EPISODE, TIMESTEP, LATENT_KEYS, VECTOR_KEYS, TEXT_EMBEDDINGS, TEXT_MASK)
 
 # Member names on disk.
 NOMINAL_CURRENT = "nominal_current.png"
@@ -65,11 +65,6 @@ NOMINAL_CAMERA = (0.0, 0.0, 100.0, 0.0, 0.0)
 
 # Batch keys after collation: defined in scvc_lightning.batch_keys (below the maths that maps frames to them) and
 # re-exported above, so that schema.IMAGE_CURRENT and the rest read as before.
-
-# Text embeddings (optional, attached in the main process by PairDataModule(text_cache=...) and by the policy from
-# an ``scvc embed`` cache, looked up by each row's LANGUAGE; never stored in the shards):
-TEXT_EMBEDDINGS = "text_embeddings"  # float32 (B, L, D), zero past each instruction's tokens
-TEXT_MASK = "text_mask"              # bool (B, L), True on an instruction's tokens
 
 # Stored latents (optional): member latent_<image>.npy per image member, and per image batch key its latents
 # float32 (B, V, C, h, w) under LATENT_KEYS[key] (batch_keys), collated like the images (rollout rows: nominal in

@@ -159,12 +159,12 @@ def test_the_papers_workflow_runs_at_tiny_size(liberoplus_paths, tmp_path):
     assert all(r.extras["num_plans"] >= 1 for r in records)
 
     # ---- the released checkpoint's own audit: as a policy checkpoint, the wrist camera blanked -------------------------
-    from scvc_lightning.convert.policy_checkpoint import write_policy_checkpoint
-
     released = tmp_path / "models" / "cosmos_policy_libero.ckpt"
-    summary = write_policy_checkpoint(["--config", str(REPO / "configs/method.yaml"), "--config", str(policy)],
-                                      released, image_size=SIZE)
-    assert summary["layout"][2:4] == ["wrist", "scene"] and TASK in summary["trained_on_tasks"]
+    assert main(["convert", "policy-checkpoint", "--out", str(released), "--image-size", str(SIZE),
+                 "--config", str(REPO / "configs/method.yaml"), "--config", str(policy)]) == 0
+    trained = torch.load(released, map_location="cpu", weights_only=True)["scvc"]["trained_on"]
+    assert [f["name"] for f in torch.load(released, map_location="cpu", weights_only=True)["scvc"]["block_spec"][
+        "frames"]][2:4] == ["wrist", "scene"] and TASK in str(trained)
     from safetensors.torch import load_file
 
     converted = load_file(str(model_dir / "diffusion_pytorch_model.safetensors"))
