@@ -14,6 +14,11 @@ Rollout-mode rows (``is_pair`` False) pass single-view: supervised once with the
 masked out of the consistency term. ``unsupervised`` (B, T) removes further frames of single rows from the
 supervised sum (a rollout row's action chunk, which enters as conditioning); the element count that normalises
 every row stays that of a full row, so a supervised element weighs the same in every row.
+
+Blocks beyond frames (:class:`~scvc_lightning.blocks.BlockLayout`): a spec with named blocks of their own shapes
+(Cosmos3's action tokens (K, A) beside its video latents) hands the objective packed tensors (B, N) and per-element
+masks (N,). The function is the same: its dim 1 then runs over elements, each "frame" of one element, so both sums
+are still divided by the one count of supervised elements, whatever the sizes of the blocks they come from.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import torch
 from torch import nn
 
 from scvc_lightning import edm
-from scvc_lightning.blocks import BlockSpec, FrameRole
+from scvc_lightning.blocks import BlockLayout, BlockSpec, FrameRole
 from scvc_lightning.errors import SCVCError
 from scvc_lightning.preconditioning import EDMPreconditioning, Preconditioning
 
@@ -52,9 +57,22 @@ class ConsistencyTerms:
         return self.supervised + self.consistency
 
 
+@dataclass(frozen=True)
+class RoleMasks:
+    """The objective's masks over dim 1 of its tensors: (T,) over frames, or (N,) over the elements of a packed
+    :class:`~scvc_lightning.blocks.BlockLayout`."""
+
+    supervised: torch.Tensor
+    consistency: torch.Tensor
+    invariant: torch.Tensor
+    covariant: torch.Tensor
+    conditioning: torch.Tensor
+
+
 @dataclass
 class NoiseDraw:
-    """Noise levels (B,) and realisations (B, T, C, H, W) for the nominal (0) and perturbed (p) branches."""
+    """Noise levels (B,) and realisations (B, T, C, H, W), or packed (B, N), for the nominal (0) and perturbed (p)
+    branches."""
 
     sigma_0: torch.Tensor
     noise_0: torch.Tensor
@@ -112,7 +130,8 @@ def selective_consistency_loss(
     """Eq. (1) per sample.
 
     Args:
-        denoised_0, target_0: nominal-branch x0 prediction and target, (B, T, C, H, W).
+        denoised_0, target_0: nominal-branch x0 prediction and target, (B, T, C, H, W); or packed (B, N) with
+            the masks over elements (:class:`~scvc_lightning.blocks.BlockLayout`).
         denoised_p, target_p: perturbed-branch prediction and target, row-aligned with branch 0; rows where
             ``is_pair`` is False are ignored.
         sigma_0: (B,) noise level of branch 0; ``sigma_p`` the perturbed branch's (defaults to ``sigma_0``:
@@ -131,8 +150,9 @@ def selective_consistency_loss(
             f"shapes differ: D0 {tuple(denoised_0.shape)}, x0 {tuple(target_0.shape)}, "
             f"Dp {tuple(denoised_p.shape)}, xp {tuple(target_p.shape)}"
         )
-    if denoised_0.dim() < 3:
-        raise ValueError(f"latents are (B, T, ...) with T frames, got shape {tuple(denoised_0.shape)}")
+    if denoised_0.dim() < 2:
+        raise ValueError(f"latents are (B, T, ...) with T frames (or packed (B, N)), got shape "
+                         f"{tuple(denoised_0.shape)}")
     num_frames = denoised_0.shape[1]
     for name, mask in (("supervised_mask", supervised_mask), ("consistency_mask", consistency_mask)):
         if mask.shape != (num_frames,) or mask.dtype != torch.bool:
@@ -235,6 +255,9 @@ class SelectiveConsistency(nn.Module):
             :class:`~scvc_lightning.edm.HybridSchedule`).
         preconditioning: the denoiser's parameterisation, whose loss weight the objective uses
             (:mod:`scvc_lightning.preconditioning`; default EDM at ``sigma_data``).
+
+    With a spec that has blocks beyond frames, the tensors are packed (B, N) and ``forward`` takes their
+    ``layout`` (:meth:`BlockLayout.pack` builds them); every option works on them unchanged.
     """
 
     def __init__(
@@ -285,13 +308,43 @@ class SelectiveConsistency(nn.Module):
         self.register_buffer("invariant_mask", self.block_spec.mask((FrameRole.INVARIANT,)), persistent=False)
         self.register_buffer("covariant_mask", self.block_spec.mask((FrameRole.COVARIANT,)), persistent=False)
         self.register_buffer("conditioning_mask", self.block_spec.mask((FrameRole.CONDITIONING,)), persistent=False)
+        self._element_masks: dict[BlockLayout, RoleMasks] = {}
+
+    def masks(self, layout: BlockLayout | None = None) -> RoleMasks:
+        """The masks over frames (T,) (``layout`` None, a frame spec) or over the packed elements (N,) of
+        ``layout``; a spec with blocks needs its layout."""
+        if layout is None:
+            if self.block_spec.blocks:
+                raise ValueError(f"the block spec has blocks {[b.name for b in self.block_spec.blocks]} beside its "
+                                 "frames: pass their layout (scvc_lightning.blocks.BlockLayout) and packed (B, N) "
+                                 "tensors (BlockLayout.pack)")
+            return RoleMasks(self.supervised_mask, self.consistency_mask, self.invariant_mask, self.covariant_mask,
+                             self.conditioning_mask)
+        if layout.spec != self.block_spec:
+            raise ValueError(f"the layout is of spec {layout.spec.to_dict()}, the objective's is "
+                             f"{self.block_spec.to_dict()}")
+        device = self.supervised_mask.device
+        cached = self._element_masks.get(layout)
+        if cached is None or cached.supervised.device != device:
+            roles = ((FrameRole.INVARIANT, FrameRole.COVARIANT) if self.frames == "invariant_and_covariant"
+                     else (FrameRole.INVARIANT,))
+            cached = RoleMasks(layout.mask((FrameRole.INVARIANT, FrameRole.COVARIANT), device),
+                               layout.mask(roles, device), layout.mask((FrameRole.INVARIANT,), device),
+                               layout.mask((FrameRole.COVARIANT,), device),
+                               layout.mask((FrameRole.CONDITIONING,), device))
+            self._element_masks[layout] = cached
+        return cached
 
     def lambda_at(self, step: int, total_steps: int | None) -> float:
         return lambda_at(step, total_steps, self.lambda_cv, self.ramp_fraction)
 
     def draw_noise(self, target_0: torch.Tensor, generator: torch.Generator | None = None) -> NoiseDraw:
-        """One (sigma, n) per pair; with ``noise="independent"`` a second, independent draw for the perturbed branch."""
-        batch, num_frames, device = target_0.shape[0], target_0.shape[1], target_0.device
+        """One (sigma, n) per pair; with ``noise="independent"`` a second, independent draw for the perturbed branch.
+
+        The schedule's frame count (Cosmos Policy's sqrt(T) scaling) is the number of latent frames: dim 1 of a
+        frame sequence, the spec's frames for a packed (B, N) target."""
+        batch, device = target_0.shape[0], target_0.device
+        num_frames = self.block_spec.num_frames if self.block_spec.blocks else target_0.shape[1]
 
         def one():
             sigma = self.noise_schedule.sample(batch, num_frames=num_frames, generator=generator, device=device)
@@ -334,10 +387,17 @@ class SelectiveConsistency(nn.Module):
         step: int = 0,
         total_steps: int | None = None,
         unsupervised: torch.Tensor | None = None,
+        layout: BlockLayout | None = None,
     ) -> ConsistencyTerms:
+        """Eq. (1) per sample. Tensors (B, T, C, H, W), or packed (B, N) with their ``layout`` (then
+        ``unsupervised`` is per element, (B, N))."""
+        masks = self.masks(layout)
+        if layout is not None and denoised_0.shape[1:] != (layout.num_elements,):
+            raise ValueError(f"with a layout the tensors are packed (B, {layout.num_elements}), got "
+                             f"{tuple(denoised_0.shape)}; pack them with BlockLayout.pack")
         return selective_consistency_loss(
             denoised_0, target_0, denoised_p, target_p, sigma_0,
-            supervised_mask=self.supervised_mask, consistency_mask=self.consistency_mask,
+            supervised_mask=masks.supervised, consistency_mask=masks.consistency,
             lambda_cv=self.lambda_at(step, total_steps), sigma_data=self.sigma_data,
             sigma_p=sigma_p, is_pair=is_pair, unsupervised=unsupervised, preconditioning=self.preconditioning,
         )

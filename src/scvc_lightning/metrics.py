@@ -19,6 +19,10 @@ still disagree where they should agree.
 
 States are sums with ``dist_reduce_fx="sum"``, so DDP evaluation gives the ratio of global sums. Each class has a
 pure-function twin on one batch.
+
+With blocks beyond frames (a :class:`~scvc_lightning.blocks.BlockLayout`, e.g. Cosmos3's video latents and action
+tokens) the tensors are packed (B, N) and the masks run over elements: Pi_C is then the covariant video frames'
+elements, and the invariant disagreement is reported per invariant entry, frame or block (``action``).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from typing import Any, Sequence
 import torch
 from torchmetrics import Metric
 
-from scvc_lightning.blocks import BlockSpec, FrameRole
+from scvc_lightning.blocks import BlockLayout, BlockSpec, FrameRole
 
 DEFAULT_SIGMAS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 
@@ -37,7 +41,8 @@ def guard_sums(
     denoised_0: torch.Tensor, denoised_p: torch.Tensor, target_0: torch.Tensor, target_p: torch.Tensor,
     covariant_mask: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-pair squared norms (B,): ||Pi_C(D0 - Dp)||^2 and ||Pi_C(x0 - xp)||^2 over the covariant frames."""
+    """Per-pair squared norms (B,): ||Pi_C(D0 - Dp)||^2 and ||Pi_C(x0 - xp)||^2 over the covariant frames (mask
+    (T,) on (B, T, C, H, W)) or the covariant elements (mask (N,) on packed (B, N))."""
     mask = covariant_mask.to(denoised_0.device)
     num = (denoised_0[:, mask] - denoised_p[:, mask]).pow(2).flatten(1).sum(-1)
     den = (target_0[:, mask] - target_p[:, mask]).pow(2).flatten(1).sum(-1)
@@ -124,6 +129,7 @@ class CovariantGuardRatio(Metric):
         block_spec: which frames are covariant (preset name, dict or BlockSpec).
         floor: exclude pairs with ||Pi_C(x0 - xp)||^2 below it. None: no floor yet; the metric then also keeps
             every pair's den^2 so that :meth:`freeze_floor` can set it from this first evaluation.
+        layout: for a spec with blocks, the layout of the packed (B, N) tensors it is updated with.
     """
 
     is_differentiable = False
@@ -131,7 +137,7 @@ class CovariantGuardRatio(Metric):
     full_state_update = False
 
     def __init__(self, sigmas: Sequence[float] = DEFAULT_SIGMAS, block_spec: BlockSpec | str = "cosmos_scene_only",
-                 floor: float | None = None, **kwargs: Any) -> None:
+                 floor: float | None = None, layout: BlockLayout | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         sigmas = tuple(float(s) for s in sigmas)
         if not sigmas or any(s <= 0 for s in sigmas) or len(set(sigmas)) != len(sigmas):
@@ -143,7 +149,8 @@ class CovariantGuardRatio(Metric):
         if not self.block_spec.covariant:
             raise ValueError("the block spec has no covariant frame, so there is no covariant guard to compute")
         self.floor = floor
-        self.register_buffer("covariant_mask", self.block_spec.mask((FrameRole.COVARIANT,)), persistent=False)
+        self.register_buffer("covariant_mask", role_mask(self.block_spec, layout, FrameRole.COVARIANT),
+                             persistent=False)
         num = len(sigmas)
         self.add_state("num_sq", torch.zeros(num, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("den_sq", torch.zeros(num, dtype=torch.float64), dist_reduce_fx="sum")
@@ -153,7 +160,8 @@ class CovariantGuardRatio(Metric):
 
     def update(self, denoised_0: torch.Tensor, denoised_p: torch.Tensor, target_0: torch.Tensor,
                target_p: torch.Tensor, sigma: torch.Tensor | float, is_pair: torch.Tensor | None = None) -> None:
-        """Add a batch of pairs (B, T, C, H, W) evaluated at ``sigma`` ((B,) or a scalar on the grid)."""
+        """Add a batch of pairs (B, T, C, H, W), or packed (B, N), evaluated at ``sigma`` ((B,) or a scalar on the
+        grid)."""
         num_sq, den_sq, pair = guard_pair_sums(denoised_0, denoised_p, target_0, target_p, self.covariant_mask,
                                                is_pair=is_pair)
         bins = sigma_bins(sigma, self.sigmas, num_sq.shape[0]).to(num_sq.device)
@@ -181,16 +189,38 @@ class CovariantGuardRatio(Metric):
         return self.floor
 
 
+def role_mask(block_spec: BlockSpec, layout: BlockLayout | None, role: FrameRole) -> torch.Tensor:
+    """The (T,) frame mask of ``role``, or the (N,) element mask of a layout (required for a spec with blocks)."""
+    if layout is None:
+        if block_spec.blocks:
+            raise ValueError(f"the block spec has blocks {[b.name for b in block_spec.blocks]}: the metric needs the "
+                             "layout of its packed tensors (layout=BlockLayout...)")
+        return block_spec.mask((role,))
+    if layout.spec != block_spec:
+        raise ValueError("the layout is of another block spec than the metric's")
+    return layout.mask((role,))
+
+
 def invariant_disagreement(
     denoised_0: torch.Tensor, denoised_p: torch.Tensor, invariant_mask: torch.Tensor,
-    is_pair: torch.Tensor | None = None,
+    is_pair: torch.Tensor | None = None, layout: BlockLayout | None = None,
 ) -> torch.Tensor:
-    """Pure twin of :class:`InvariantDisagreement`: RMS of (D0 - Dp) per invariant frame over pairs and elements, (F,)."""
-    sum_sq, count = _disagreement_sums(denoised_0, denoised_p, invariant_mask, is_pair)
+    """Pure twin of :class:`InvariantDisagreement`: RMS of (D0 - Dp) per invariant frame over pairs and elements, (F,);
+    with a ``layout`` (packed (B, N) inputs) per invariant entry, frames and blocks, in packing order."""
+    sum_sq, count = _disagreement_sums(denoised_0, denoised_p, invariant_mask, is_pair, layout)
     return (sum_sq / count).sqrt()
 
 
-def _disagreement_sums(denoised_0, denoised_p, invariant_mask, is_pair):
+def _disagreement_sums(denoised_0, denoised_p, invariant_mask, is_pair, layout=None):
+    if layout is not None:  # packed (B, N): one sum per invariant entry
+        diff = denoised_0 - denoised_p
+        if is_pair is not None:
+            diff = diff[is_pair.to(diff.device).bool()]
+        segments = [seg for seg in layout.segments if seg.role is FrameRole.INVARIANT]
+        sum_sq = torch.stack([diff[:, seg.start:seg.stop].double().pow(2).sum() for seg in segments])
+        count = torch.tensor([float(diff.shape[0] * seg.size) for seg in segments], dtype=torch.float64,
+                             device=sum_sq.device)
+        return sum_sq, count
     diff = (denoised_0 - denoised_p)[:, invariant_mask.to(denoised_0.device)]  # (B, F, C, H, W)
     if is_pair is not None:
         diff = diff[is_pair.to(diff.device).bool()]
@@ -200,23 +230,27 @@ def _disagreement_sums(denoised_0, denoised_p, invariant_mask, is_pair):
 
 
 class InvariantDisagreement(Metric):
-    """RMS cross-view disagreement of each invariant frame over held-out pairs: {frame name: RMS}."""
+    """RMS cross-view disagreement of each invariant frame (and block, with a ``layout``) over held-out pairs:
+    {name: RMS}."""
 
     is_differentiable = False
     higher_is_better = False
     full_state_update = False
 
-    def __init__(self, block_spec: BlockSpec | str = "cosmos_scene_only", **kwargs: Any) -> None:
+    def __init__(self, block_spec: BlockSpec | str = "cosmos_scene_only", layout: BlockLayout | None = None,
+                 **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.block_spec = BlockSpec.coerce(block_spec)
-        self.frame_names = [f.name for f in self.block_spec.frames if f.role is FrameRole.INVARIANT]
-        self.register_buffer("invariant_mask", self.block_spec.mask((FrameRole.INVARIANT,)), persistent=False)
+        self.layout = layout
+        self.frame_names = [e.name for e in self.block_spec.entries if e.role is FrameRole.INVARIANT]
+        self.register_buffer("invariant_mask", role_mask(self.block_spec, layout, FrameRole.INVARIANT),
+                             persistent=False)
         num = len(self.frame_names)
         self.add_state("sum_sq", torch.zeros(num, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("num_elements", torch.zeros(num, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, denoised_0: torch.Tensor, denoised_p: torch.Tensor, is_pair: torch.Tensor | None = None) -> None:
-        sum_sq, count = _disagreement_sums(denoised_0, denoised_p, self.invariant_mask, is_pair)
+        sum_sq, count = _disagreement_sums(denoised_0, denoised_p, self.invariant_mask, is_pair, self.layout)
         self.sum_sq += sum_sq
         self.num_elements += count
 

@@ -13,16 +13,21 @@ minimiser; a second step confirms it. Tier 2 (a trained own-view network) lives 
 The check runs under either parameterisation (:mod:`scvc_lightning.preconditioning`): the loss weight w(sigma) of
 EDM or of Predict2's rectified flow multiplies a pair's supervised and consistency sums alike, so the minimiser
 and the law are the same; a weight applied to one sum only would move the ratio off the law.
+
+It also runs on a spec with blocks beyond frames (``block_spec="cosmos3_policy"``: the video frames and an action
+block of another size, packed (B, N) by :class:`~scvc_lightning.blocks.BlockLayout`): a covariant frame of 8
+elements and an invariant action block of 12, so any normalisation other than one count of supervised elements
+for both sums (one per block, or the consistency elements' own) moves the ratio off 1 / (1 + 4 lambda).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import torch
 
-from scvc_lightning.blocks import BlockSpec, FrameRole
+from scvc_lightning.blocks import BlockLayout, BlockSpec, FrameRole
 from scvc_lightning.consistency import SelectiveConsistency, selective_consistency_loss
 from scvc_lightning.metrics import guard_sums, pooled_ratio
 from scvc_lightning.preconditioning import Preconditioning, by_name
@@ -36,6 +41,8 @@ TIER1_TOLERANCE = 1e-9
 # "covariant": the consistency term on the covariant frame alone, where it covers 1 of 4 supervised frames, so a
 # normalisation by the consistency element count would show up as an effective 4x lambda.
 CONSISTENCY_SETTINGS = ("invariant_and_covariant", "covariant")
+TIER1_FRAME_SHAPE = (2, 2, 2)
+TIER1_BLOCK_SHAPE = (4, 3)  # a block of a spec with blocks: 12 elements against a frame's 8
 
 
 @dataclass(frozen=True)
@@ -47,32 +54,47 @@ class Minimiser:
     grad_norm: float  # max |gradient| at the returned point: ~1e-15 for an exact minimiser
 
 
-def consistency_mask_for(setting: str, block_spec: BlockSpec) -> torch.Tensor:
-    """The (T,) consistency mask of a tier-1 setting (see :data:`CONSISTENCY_SETTINGS`)."""
+def tier1_layout(block_spec: BlockSpec, block_shapes: Mapping[str, Sequence[int]] | None = None,
+                 frame_shape: Sequence[int] = TIER1_FRAME_SHAPE) -> BlockLayout | None:
+    """The packed layout tier 1 uses for a spec with blocks (each block :data:`TIER1_BLOCK_SHAPE` unless
+    ``block_shapes`` names it); None for a frame spec, whose targets stay (B, T, C, H, W)."""
+    if not block_spec.blocks:
+        return None
+    shapes = {b.name: tuple((block_shapes or {}).get(b.name, b.shape or TIER1_BLOCK_SHAPE)) for b in block_spec.blocks}
+    return BlockLayout.of(block_spec, frame_shape, shapes)
+
+
+def consistency_mask_for(setting: str, block_spec: BlockSpec, layout: BlockLayout | None = None) -> torch.Tensor:
+    """The consistency mask of a tier-1 setting (see :data:`CONSISTENCY_SETTINGS`): (T,), or (N,) over the
+    elements of ``layout``."""
     if setting == "invariant_and_covariant":
-        return SelectiveConsistency(block_spec, frames="invariant_and_covariant").consistency_mask
+        return SelectiveConsistency(block_spec, frames="invariant_and_covariant").masks(layout).consistency
     if setting == "covariant":
-        return block_spec.mask((FrameRole.COVARIANT,))
+        return block_spec.mask((FrameRole.COVARIANT,)) if layout is None else layout.mask((FrameRole.COVARIANT,))
     raise ValueError(f"setting must be one of {CONSISTENCY_SETTINGS}, got {setting!r}")
 
 
 def two_view_targets(
-    num_pairs: int, rho: float, block_spec: BlockSpec, frame_shape: Sequence[int] = (2, 2, 2), seed: int = 0,
+    num_pairs: int, rho: float, block_spec: BlockSpec, frame_shape: Sequence[int] = TIER1_FRAME_SHAPE, seed: int = 0,
+    layout: BlockLayout | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Float64 targets (B, T, C, H, W) for the two views and per-pair sigma (B,).
+    """Float64 targets (B, T, C, H, W) for the two views, or packed (B, N) with ``layout``, and per-pair sigma (B,).
 
-    Invariant frames carry the same target in both views, covariant frames differ: independent draws for
+    Invariant entries carry the same target in both views, covariant ones differ: independent draws for
     ``rho == 0``, ``up = -u0`` for ``rho == -1`` (the pointwise law does not depend on rho; both are built to
-    show it). Conditioning frames differ across views, as the current scene image does.
+    show it). Conditioning entries differ across views, as the current scene image does.
     """
     if rho not in (0.0, -1.0):
         raise ValueError(f"tier 1 builds rho = 0 or rho = -1 covariant content, got rho={rho!r}")
+    if layout is None and block_spec.blocks:
+        raise ValueError("a spec with blocks needs its packed layout (tier1_layout(spec))")
     g = torch.Generator().manual_seed(seed)
-    shape = (num_pairs, block_spec.num_frames, *frame_shape)
+    shape = (num_pairs, block_spec.num_frames, *frame_shape) if layout is None else layout.shape(num_pairs)
     target_0 = torch.randn(shape, generator=g, dtype=torch.float64)
     target_p = torch.randn(shape, generator=g, dtype=torch.float64)
-    inv = block_spec.mask((FrameRole.INVARIANT,))
-    cov = block_spec.mask((FrameRole.COVARIANT,))
+    masks = block_spec if layout is None else layout
+    inv = masks.mask((FrameRole.INVARIANT,))
+    cov = masks.mask((FrameRole.COVARIANT,))
     target_p[:, inv] = target_0[:, inv]
     if rho == -1.0:
         target_p[:, cov] = -target_0[:, cov]
@@ -92,7 +114,8 @@ def exact_minimiser(
     num_newton_steps: int = 2,
     preconditioning: Preconditioning | None = None,
 ) -> Minimiser:
-    """Minimise ``selective_consistency_loss(...).loss.sum()`` over the supervised frames of D0 and Dp exactly.
+    """Minimise ``selective_consistency_loss(...).loss.sum()`` over the supervised frames (or, packed (B, N) with
+    element masks, the supervised elements) of D0 and Dp exactly.
 
     Newton's method with the exact Hessian: the objective is quadratic, so the first step is exact up to
     rounding and later steps only polish it. Use float64 inputs; sizes up to a few thousand free values.
@@ -138,23 +161,27 @@ def run_tier1(
     seed: int = 0,
     block_spec: BlockSpec | str = "cosmos_scene_only",
     preconditioning: Preconditioning | str = "edm",
+    block_shapes: Mapping[str, Sequence[int]] | None = None,
 ) -> list[ShrinkageCell]:
     """R(lambda)/R(0) of the exact minimisers on the covariant block against 1 / (1 + 4 lambda), with the loss
-    weight of ``preconditioning`` (an instance or a name of :data:`~scvc_lightning.preconditioning.PARAMETERISATIONS`)."""
+    weight of ``preconditioning`` (an instance or a name of :data:`~scvc_lightning.preconditioning.PARAMETERISATIONS`).
+    A spec with blocks runs on packed targets (:func:`tier1_layout`, ``block_shapes`` per block name)."""
     spec = BlockSpec.coerce(block_spec)
     pre = by_name(preconditioning) if isinstance(preconditioning, str) else preconditioning
     lambdas = tuple(lambdas) if 0.0 in lambdas else (0.0, *lambdas)
+    layout = tier1_layout(spec, block_shapes)
     with single_thread():
         return [cell for setting in settings for rho in rhos
-                for cell in _tier1_cells(spec, setting, rho, lambdas, num_pairs, seed, pre)]
+                for cell in _tier1_cells(spec, setting, rho, lambdas, num_pairs, seed, pre, layout)]
 
 
 def _tier1_cells(spec: BlockSpec, setting: str, rho: float, lambdas: Sequence[float], num_pairs: int,
-                 seed: int, preconditioning: Preconditioning) -> list[ShrinkageCell]:
-    supervised = spec.mask((FrameRole.INVARIANT, FrameRole.COVARIANT))
-    covariant = spec.mask((FrameRole.COVARIANT,))
-    consistency = consistency_mask_for(setting, spec)
-    target_0, target_p, sigma = two_view_targets(num_pairs, rho, spec, seed=seed)
+                 seed: int, preconditioning: Preconditioning, layout: BlockLayout | None = None) -> list[ShrinkageCell]:
+    masks = spec if layout is None else layout
+    supervised = masks.mask((FrameRole.INVARIANT, FrameRole.COVARIANT))
+    covariant = masks.mask((FrameRole.COVARIANT,))
+    consistency = consistency_mask_for(setting, spec, layout)
+    target_0, target_p, sigma = two_view_targets(num_pairs, rho, spec, seed=seed, layout=layout)
     ratios = {}
     for lam in lambdas:
         m = exact_minimiser(target_0, target_p, sigma, supervised_mask=supervised, consistency_mask=consistency,
