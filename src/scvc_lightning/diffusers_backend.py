@@ -1,7 +1,9 @@
-"""The one module that imports diffusers (the ``cosmos`` extra): Cosmos-Predict2's transformer and the Wan VAE.
+"""The one module that imports diffusers (the ``cosmos`` extra): Cosmos-Predict2's transformer, the Wan VAE, and
+Cosmos3's omni transformer with the position helpers and text tokenizer its pipeline uses.
 
 Everything Cosmos in the package (:class:`~scvc_lightning.denoisers.cosmos.CosmosPredict2Denoiser`,
-:class:`~scvc_lightning.wan.WanVAECodec`) gets its diffusers classes here, at construction time, so importing
+:class:`~scvc_lightning.denoisers.cosmos3.Cosmos3Denoiser`, :class:`~scvc_lightning.wan.WanVAECodec`) gets its
+diffusers classes here, at construction time, so importing
 scvc_lightning never imports diffusers and a missing extra gives one message naming the install command.
 
 Models come either from a config (random initialisation from a seed, nothing read or downloaded: the tiny CI
@@ -99,3 +101,33 @@ def load_pretrained(cls: type, pretrained: str, subfolder: str | None, local_fil
             "point `pretrained` at a diffusers model directory (the one holding config.json and the weights, or "
             "its parent with `subfolder`), e.g. a local copy of nvidia/Cosmos-Predict2-2B-Video2World"
         ) from exc
+
+
+def cosmos3_transformer_class() -> type:
+    """diffusers' ``Cosmos3OmniTransformer`` (Cosmos3's joint text / vision / action transformer)."""
+    return require_diffusers("Cosmos3Denoiser").Cosmos3OmniTransformer
+
+
+def cosmos3_position_ids() -> tuple[Any, Any]:
+    """The 3D mRoPE position-id builders of diffusers' ``Cosmos3OmniPipeline``: (text tokens, VAE-grid tokens),
+    ``get_3d_mrope_ids_text_tokens`` and ``get_3d_mrope_ids_vae_tokens``, the functions the pipeline lays its joint
+    sequence out with."""
+    require_diffusers("Cosmos3Denoiser")
+    from diffusers.pipelines.cosmos import pipeline_cosmos3_omni as pipeline
+
+    return pipeline.get_3d_mrope_ids_text_tokens, pipeline.get_3d_mrope_ids_vae_tokens
+
+
+def load_tokenizer(path: str, local_files_only: bool = True) -> Any:
+    """The pipeline's text tokenizer (``transformers.AutoTokenizer``) from a local directory, e.g. the
+    ``text_tokenizer`` folder of a Cosmos3 pipeline; nothing downloads unless ``local_files_only`` is False."""
+    require_diffusers("Cosmos3Denoiser")
+    from transformers import AutoTokenizer
+
+    try:
+        return AutoTokenizer.from_pretrained(path, local_files_only=local_files_only)
+    except (OSError, ValueError) as exc:
+        raise FileNotFoundError(
+            f"cannot load the Cosmos3 text tokenizer from {path!r} ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0][:300]}); point `tokenizer` at the pipeline's text_tokenizer directory "
+            "(e.g. a local copy of nvidia/Cosmos3-Nano/text_tokenizer)") from exc

@@ -3,11 +3,17 @@
 It wires a :class:`BlockSpec`, a frame codec, a denoiser and :class:`SelectiveConsistency`: per batch it builds
 both branches' latent sequences, draws one (sigma, n) per pair, runs both branches in ONE batched forward, and
 reduces the per-sample terms of Eq. (1). The constructor signature is the LightningCLI config.
+
+A spec with blocks beyond frames (:meth:`BlockSpec.cosmos3_policy`: video latents and native action tokens) runs
+the same step on packed (B, N) tensors (:class:`~scvc_lightning.blocks.BlockLayout`, built from the first batch's
+shapes): the frames from the codec, each block from its normalised batch vector, a denoiser that takes blocks
+(``takes_blocks``, e.g. :class:`~scvc_lightning.denoisers.Cosmos3Denoiser`) called with the layout.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import warnings
 from typing import Any, Literal, Mapping
@@ -21,7 +27,7 @@ from torchmetrics import MeanMetric
 
 from scvc_lightning.metric_keys import ACTION_MAE_KEY, ACTION_MAE_PERTURBED_KEY, VS_MEAN_SUFFIX
 from scvc_lightning.metrics import guard_sums, pooled_ratio
-from scvc_lightning.blocks import SOURCES, BlockSpec, FrameRole
+from scvc_lightning.blocks import SOURCES, BlockLayout, BlockSpec, FrameRole
 from scvc_lightning.checkpoints import TRAINED_ON_KEY, TrainedOn, trained_on_of
 from scvc_lightning.consistency import SelectiveConsistency, check_invariant_targets
 from scvc_lightning.data import schema
@@ -175,6 +181,16 @@ class SCVCModule(L.LightningModule):
         if val_action_batches is not None and val_action_batches < 0:
             raise ValueError(f"val_action_batches must be >= 0 or None (all), got {val_action_batches}")
         self.block_spec = BlockSpec.coerce(block_spec)
+        takes_blocks = bool(getattr(denoiser, "takes_blocks", False))
+        if self.block_spec.blocks and not takes_blocks:
+            raise ValueError(f"the block spec has blocks {[b.name for b in self.block_spec.blocks]} beside its frames, "
+                             f"but the denoiser ({type(denoiser).__name__ if denoiser is not None else 'the default'}) "
+                             "takes latent frames only; use a denoiser that takes blocks "
+                             "(scvc_lightning.denoisers.Cosmos3Denoiser) or a frame preset")
+        if takes_blocks and not self.block_spec.blocks:
+            raise ValueError(f"{type(denoiser).__name__} generates blocks beside the frames (video latents and action "
+                             "tokens), but the block spec has frames only; use a spec with blocks "
+                             "(model.block_spec: cosmos3_policy)")
         if denoiser is None:
             denoiser = ReferenceDenoiser(num_frames=self.block_spec.num_frames, sigma_data=sigma_data)
         own = getattr(denoiser, "sigma_data", None)
@@ -211,6 +227,7 @@ class SCVCModule(L.LightningModule):
         self.normalizer: VectorNormalizer | None = None
         self.frame_shape: tuple[int, int, int] | None = None
         self.vector_shapes: dict[str, tuple[int, ...]] | None = None  # e.g. actions (K, A), from the first batch
+        self._layout: BlockLayout | None = None  # a spec with blocks: its packing, from the first batch's shapes
         self._warned_ramp = False
         self.single_view = single_view
         self.use_stored_latents = use_stored_latents
@@ -364,6 +381,61 @@ class SCVCModule(L.LightningModule):
         return LatentAssembler(self.block_spec, self.codec, self.normalizer, self.frame_shape,
                                use_stored=self.use_stored_latents)
 
+    def block_layout(self, batch: Mapping[str, Any] | None = None) -> BlockLayout | None:
+        """The packing of a spec with blocks (None for frames only), from the frame and vector shapes: known after
+        the first batch or from a checkpoint; ``batch`` sets them when they are not yet known."""
+        if not self.block_spec.blocks:
+            return None
+        if self._layout is None:
+            if (self.frame_shape is None or self.vector_shapes is None) and batch is not None:
+                self.assembler(batch)
+            if self.frame_shape is None or self.vector_shapes is None:
+                raise RuntimeError("the block layout needs the frame and vector shapes: run a batch through the module "
+                                   "(or load a checkpoint written after training) first")
+            layout = BlockLayout.of(self.block_spec, self.frame_shape, self.vector_shapes)
+            check = getattr(self.denoiser, "check_layout", None)
+            if check is not None:
+                check(layout)
+            self._layout = layout
+        return self._layout
+
+    def latent_shape(self, num_rows: int) -> tuple[int, ...]:
+        """The shape of ``num_rows`` latent sequences: (B, T, C, H, W), or packed (B, N) for a spec with blocks."""
+        layout = self.block_layout()
+        if layout is not None:
+            return layout.shape(num_rows)
+        if self.frame_shape is None:
+            raise RuntimeError("the module does not know its latent frame shape yet: run a batch through it first")
+        return (int(num_rows), self.block_spec.num_frames, *self.frame_shape)
+
+    def network(self) -> Any:
+        """The denoiser as the samplers call it, ``(x_sigma, sigma, cond)``: itself, or bound to the block layout."""
+        layout = self.block_layout()
+        return self.denoiser if layout is None else functools.partial(self.denoiser, layout=layout)
+
+    def assemble(self, asm: LatentAssembler, batch: Mapping[str, Any], views: torch.Tensor,
+                 rows: torch.Tensor) -> torch.Tensor:
+        """Clean latents of ``views`` for batch ``rows``: the frame sequence (N, T, C, H, W), or, for a spec with
+        blocks, it packed with each block's normalised batch vector (N, total elements)."""
+        frames = asm.assemble(batch, views, rows)
+        layout = self.block_layout(batch)
+        if layout is None:
+            return frames
+        rows = rows.to(frames.device)
+        blocks = {b.name: self.normalizer.normalize(b.key, batch[b.key][rows].float()) for b in self.block_spec.blocks}
+        return layout.pack(frames, blocks)
+
+    def read_vector(self, asm: LatentAssembler, latents: torch.Tensor, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """A vector output (frame or block, by name or source) of ``latents`` back in raw units, (N, *shape)."""
+        layout = self.block_layout()
+        if layout is None:
+            return asm.read_vector(latents, name, shape)
+        frames, blocks = layout.unpack(latents)
+        for b in self.block_spec.blocks:
+            if name in (b.name, b.source):
+                return self.normalizer.denormalize(b.key, blocks[b.name].reshape(latents.shape[0], *shape))
+        return asm.read_vector(frames, name, shape)
+
     def frame_layout(self) -> tuple[tuple[str, ...], tuple[int, ...]]:
         """Per frame its kind ("blank", "image", "vector") and the length of the vector tiled into it (else 0)."""
         kinds, lengths = [], []
@@ -375,13 +447,26 @@ class SCVCModule(L.LightningModule):
         return tuple(kinds), tuple(lengths)
 
     def _action_frame_mask(self) -> torch.Tensor:
-        return torch.tensor([f.source == "action" for f in self.block_spec.frames], device=self.device)
+        """The action chunk's entries: (T,) over frames, or (N,) over a layout's elements."""
+        layout = self.block_layout()
+        if layout is None:
+            return torch.tensor([f.source == "action" for f in self.block_spec.frames], device=self.device)
+        return layout.per_element(layout.entry_flags(lambda seg: seg.source == "action")).to(self.device)
 
     def conditioning(self, batch: Mapping[str, Any], rows: torch.Tensor,
                      conditioning_mask: torch.Tensor | None = None) -> Conditioning:
-        """The :class:`Conditioning` of batch ``rows``; ``conditioning_mask`` (len(rows), T) for per-row clean frames."""
+        """The :class:`Conditioning` of batch ``rows``; ``conditioning_mask`` (len(rows), T) for per-row clean frames
+        ((len(rows), N) per element for a spec with blocks)."""
         text = batch.get(schema.LANGUAGE)
         emb = batch.get("text_embeddings")
+        layout = self.block_layout(batch)
+        if layout is not None:  # per element of the packed blocks; frame kinds do not apply
+            return Conditioning(
+                frame_roles=layout.role_ids(self.device),
+                conditioning_mask=(self.objective.masks(layout).conditioning if conditioning_mask is None
+                                   else conditioning_mask),
+                text=None if text is None else [text[i] for i in rows.tolist()],
+                text_embeddings=None if emb is None else emb[rows])
         kinds, lengths = self.frame_layout()
         return Conditioning(
             frame_roles=self.block_spec.role_ids(self.device),
@@ -418,6 +503,9 @@ class SCVCModule(L.LightningModule):
                                         for f in self.block_spec.frames], device=self.device)
         if not bool(image_invariant.any()) or not pair_rows.numel():
             return
+        layout = self.block_layout()
+        if layout is not None:  # the frames of the packed blocks
+            target_0, target_pp = layout.unpack(target_0)[0], layout.unpack(target_pp)[0]
         keys = batch.get(schema.KEY)
         check_invariant_targets(target_0[pair_rows], target_pp, image_invariant,
                                 torch.ones(pair_rows.numel(), dtype=torch.bool, device=self.device),
@@ -432,21 +520,23 @@ class SCVCModule(L.LightningModule):
         ``generator`` draws the noise (on the module's device), ``perm_generator`` (CPU) the derangement."""
         self._check_finite(batch)
         asm = self.assembler(batch)
+        layout = self.block_layout(batch)
+        masks = self.objective.masks(layout)
         is_demo = batch[schema.IS_PAIR].to(self.device).bool()
         is_pair = torch.zeros_like(is_demo) if self.single_view else is_demo
         batch_size = is_pair.shape[0]
         perm = self.objective.pair_permutation(is_pair, generator=perm_generator)
         pair_rows = is_pair.nonzero().flatten()
         all_rows = torch.arange(batch_size, device=self.device)
-        target_0 = asm.assemble(batch, torch.zeros(batch_size, dtype=torch.long), all_rows)  # (B, T, C, H, W)
-        target_pp = asm.assemble(batch, torch.ones(pair_rows.numel(), dtype=torch.long), perm[pair_rows])  # (P, ...)
+        target_0 = self.assemble(asm, batch, torch.zeros(batch_size, dtype=torch.long), all_rows)  # (B, T, C, H, W)
+        target_pp = self.assemble(asm, batch, torch.ones(pair_rows.numel(), dtype=torch.long), perm[pair_rows])
         if self.check_targets and self.objective.pairing == "matched":
             self._check_targets(batch, target_0, target_pp, pair_rows)
         # a rollout row's action chunk is a clean input, not a target (Cosmos Policy's world-model samples)
-        unsupervised = torch.zeros(batch_size, self.block_spec.num_frames, dtype=torch.bool, device=self.device)
+        unsupervised = torch.zeros(batch_size, masks.conditioning.shape[0], dtype=torch.bool, device=self.device)
         if self.rollout_actions == "conditioning":
             unsupervised = (~is_demo)[:, None] & self._action_frame_mask()[None]
-        cond_0 = self.objective.conditioning_mask[None] | unsupervised  # (B, T)
+        cond_0 = masks.conditioning[None] | unsupervised  # (B, T), or (B, N) over a layout's elements
         cond_rows = torch.cat([cond_0, cond_0[pair_rows]])  # pair rows are demos: the shared mask
         draw = self.objective.draw_noise(target_0, generator=generator)
         sigma_pp, noise_pp = draw.sigma_p[pair_rows], draw.noise_p[pair_rows]
@@ -457,7 +547,7 @@ class SCVCModule(L.LightningModule):
             sigma, rows = torch.cat([sigma, sigma_pp]), torch.cat([rows, perm[pair_rows]])
             clean = torch.cat([clean, target_pp])
         cond = self.conditioning(batch, rows, conditioning_mask=cond_rows)
-        denoised = denoise(self.denoiser, x_sigma, sigma, clean, cond, self.sigma_conditioning)  # ONE forward
+        denoised = denoise(self.network(), x_sigma, sigma, clean, cond, self.sigma_conditioning)  # ONE forward
         denoised_0, denoised_pp = denoised[:batch_size], denoised[batch_size:]
         denoised_p, target_p, sigma_p = denoised_0, target_0, draw.sigma_0  # single-view rows: the nominal branch
         if pair_rows.numel():
@@ -468,7 +558,7 @@ class SCVCModule(L.LightningModule):
         step = int(self.global_step) if self._trainer is not None else 0
         terms = self.objective(denoised_0, target_0, denoised_p, target_p, draw.sigma_0, sigma_p, is_pair,
                                step=step, total_steps=total_steps,
-                               unsupervised=unsupervised if bool(unsupervised.any()) else None)
+                               unsupervised=unsupervised if bool(unsupervised.any()) else None, layout=layout)
         return {"terms": terms, "is_pair": is_pair, "pair_rows": pair_rows, "denoised_0": denoised_0,
                 "denoised_p": denoised_p, "target_0": target_0, "target_p": target_p}
 
@@ -523,7 +613,7 @@ class SCVCModule(L.LightningModule):
         comparable = self.objective.pairing == "matched" and self.objective.noise == "shared"
         if pr.numel() and comparable:
             num, den = guard_sums(out["denoised_0"][pr], out["denoised_p"][pr], out["target_0"][pr],
-                                        out["target_p"][pr], self.objective.covariant_mask)
+                                        out["target_p"][pr], self.objective.masks(self.block_layout()).covariant)
             ratio = pooled_ratio(num.detach(), den)
             if bool(torch.isfinite(ratio)):
                 self.log(f"{stage}/covariant_guard", ratio, **log)
@@ -553,12 +643,12 @@ class SCVCModule(L.LightningModule):
         pair_rows = rows[is_pair]
         views = torch.cat([torch.zeros(b, dtype=torch.long), torch.ones(pair_rows.numel(), dtype=torch.long)])
         all_rows = torch.cat([rows, pair_rows])
-        clean = asm.assemble(batch, views, all_rows)
-        latents = sample(self.denoiser, clean, self.conditioning(batch, all_rows), self.num_sample_steps,
+        clean = self.assemble(asm, batch, views, all_rows)
+        latents = sample(self.network(), clean, self.conditioning(batch, all_rows), self.num_sample_steps,
                          sigma_min=self.sample_sigma_min, sigma_max=self.sample_sigma_max, generator=generator,
                          sigma_conditioning=self.sigma_conditioning, heun=self.sampler == "heun")
         truth = batch[schema.ACTIONS].to(self.device).float()[all_rows]  # (N, K, A)
-        predicted = asm.read_vector(latents, "action", tuple(truth.shape[1:]))
+        predicted = self.read_vector(asm, latents, "action", tuple(truth.shape[1:]))
         error = (predicted - truth).abs().flatten(1).mean(1)
         out = {"nominal": error[:b], "perturbed": error[b:]}
         mean = self.normalizer.mean.get(schema.ACTIONS)
@@ -589,17 +679,18 @@ class SCVCModule(L.LightningModule):
     # ---- inference ------------------------------------------------------------------------------------------------
     @torch.no_grad()
     def pair_targets(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Both views' clean latent sequences (B, T, C, H, W) and ``is_pair`` (B,); rows that are not pairs get
-        their nominal view in both slots."""
+        """Both views' clean latent sequences (B, T, C, H, W) (packed (B, N) for a spec with blocks) and ``is_pair``
+        (B,); rows that are not pairs get their nominal view in both slots."""
         asm = self.assembler(batch)
         is_pair = batch[schema.IS_PAIR].to(self.device).bool()
         rows = torch.arange(is_pair.shape[0], device=self.device)
-        target_0 = asm.assemble(batch, torch.zeros(rows.numel(), dtype=torch.long), rows)
-        return target_0, asm.assemble(batch, is_pair.long(), rows), is_pair
+        target_0 = self.assemble(asm, batch, torch.zeros(rows.numel(), dtype=torch.long), rows)
+        return target_0, self.assemble(asm, batch, is_pair.long(), rows), is_pair
 
     @torch.no_grad()
     def denoise_pairs(self, batch: Mapping[str, Any], sigma: torch.Tensor, noise: torch.Tensor) -> dict[str, torch.Tensor]:
-        """x0 predictions of both views of every row at a given sigma (B,) and shared noise (B, T, C, H, W).
+        """x0 predictions of both views of every row at a given sigma (B,) and shared noise (B, T, C, H, W)
+        (:meth:`latent_shape`).
 
         Rows that are not pairs get their nominal view in both slots. Used by the guard and the verifiers."""
         target_0, target_p, is_pair = self.pair_targets(batch)
@@ -609,7 +700,7 @@ class SCVCModule(L.LightningModule):
         noise = noise.to(self.device)
         clean = torch.cat([target_0, target_p])
         cond = self.conditioning(batch, torch.cat([rows, rows]))
-        denoised = denoise(self.denoiser, torch.cat([target_0 + s * noise, target_p + s * noise]),
+        denoised = denoise(self.network(), torch.cat([target_0 + s * noise, target_p + s * noise]),
                            torch.cat([sigma, sigma]).to(self.device), clean, cond, self.sigma_conditioning)
         return {"denoised_0": denoised[:b], "denoised_p": denoised[b:], "target_0": target_0, "target_p": target_p,
                 "is_pair": is_pair}
@@ -617,27 +708,32 @@ class SCVCModule(L.LightningModule):
     @torch.no_grad()
     def predict_latents(self, batch: Mapping[str, Any], view: int = 0, generator: torch.Generator | None = None,
                         num_steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Sample the latent sequence given the conditioning frames of ``view``; (B, T, C, H, W).
+        """Sample the latent sequence given the conditioning frames of ``view``; (B, T, C, H, W), or packed (B, N).
 
-        The initial noise comes from ``generator`` or, per row, from ``noise`` (unit variance, (B, T, C, H, W))."""
+        The initial noise comes from ``generator`` or, per row, from ``noise`` (unit variance, of
+        :meth:`latent_shape`)."""
         asm = self.assembler(batch)
         b = batch[schema.ACTIONS].shape[0]
         rows = torch.arange(b, device=self.device)
-        clean = asm.assemble(batch, torch.full((b,), view, dtype=torch.long), rows)
-        return sample(self.denoiser, clean, self.conditioning(batch, rows), num_steps or self.num_sample_steps,
+        clean = self.assemble(asm, batch, torch.full((b,), view, dtype=torch.long), rows)
+        return sample(self.network(), clean, self.conditioning(batch, rows), num_steps or self.num_sample_steps,
                       sigma_min=self.sample_sigma_min, sigma_max=self.sample_sigma_max, generator=generator,
                       sigma_conditioning=self.sigma_conditioning, noise=noise, heun=self.sampler == "heun")
 
     def decode_outputs(self, batch: Mapping[str, Any], latents: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Read the action chunk, future proprio, value and future scene back out of sampled latents."""
+        """Read the action chunk, future proprio, value and future scene back out of sampled latents (frames, or the
+        packed blocks of a spec with blocks: the action block is the chunk)."""
         asm = self.assembler(batch)
+        layout = self.block_layout(batch)
+        frames = latents if layout is None else layout.unpack(latents)[0]
         out: dict[str, torch.Tensor] = {}
-        for f in self.block_spec.frames:
-            if f.source in ("action", "future_proprio", "value"):
-                key = {"action": schema.ACTIONS, "future_proprio": schema.PROPRIO_FUTURE, "value": schema.VALUE}[f.source]
-                out[key] = asm.read_vector(latents, f.name, tuple(batch[key].shape[1:]))
-            elif f.source in ("future_scene", "future_wrist"):
-                out[f.name] = self.codec.decode(latents[:, f.index])
+        keys = {"action": schema.ACTIONS, "future_proprio": schema.PROPRIO_FUTURE, "value": schema.VALUE}
+        for e in self.block_spec.entries:
+            if e.source in keys:
+                key = keys[e.source]
+                out[key] = self.read_vector(asm, latents, e.name, tuple(batch[key].shape[1:]))
+            elif e.source in ("future_scene", "future_wrist"):
+                out[e.name] = self.codec.decode(frames[:, e.index])
         return out
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:

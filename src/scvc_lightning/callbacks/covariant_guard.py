@@ -19,6 +19,10 @@ the first evaluation and stored in the callback state, so every later evaluation
 same pairs. Near 1 the future scene stays view-specific; the selective method and the control should stay there,
 the wrong-coordinate ablation should fall (method-notes, "The covariant guard").
 
+With blocks beyond frames (a spec like ``cosmos3_policy``: video latents and action tokens, packed by the module's
+:class:`~scvc_lightning.blocks.BlockLayout`) the ratio is the same sums over the covariant video frames' elements,
+and the invariant disagreement is reported per invariant block (``guard/invariant_disagreement/action``).
+
 It runs at the end of a validation loop and measures the averaged (EMA) weights when the run averages them,
 whatever the order of the callbacks (:func:`~scvc_lightning.callbacks.ema.averaged_weights`): the weights that are
 validated, checkpointed and evaluated.
@@ -177,31 +181,46 @@ class CovariantGuard(Callback):
         values.update({f"{INVARIANT_PREFIX}{k}": float(v) for k, v in disagreement.compute().items()})
         return values
 
+    @staticmethod
+    def _layout(pl_module: L.LightningModule, batch) -> Any:
+        """The module's block layout for a spec with blocks (packed tensors), else None."""
+        layout_of = getattr(pl_module, "block_layout", None)
+        return None if layout_of is None else layout_of(batch)
+
     def _data_floor(self, pl_module: L.LightningModule, loader) -> float:
         sigmas = self.grid(pl_module)
-        guard = CovariantGuardRatio(sigmas, pl_module.block_spec, floor=None).to(pl_module.device)
+        guard = None
         for batch_idx, batch in enumerate(loader):
             if self.max_batches is not None and batch_idx >= self.max_batches:
                 break
             batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
+            if guard is None:
+                guard = CovariantGuardRatio(sigmas, pl_module.block_spec, floor=None,
+                                            layout=self._layout(pl_module, batch)).to(pl_module.device)
             target_0, target_p, is_pair = pl_module.pair_targets(batch)
             for sigma in sigmas:
                 sig = torch.full((is_pair.shape[0],), sigma, device=pl_module.device)
                 guard.update(target_0, target_p, target_0, target_p, sig, is_pair=is_pair)
+        if guard is None:
+            raise RuntimeError("CovariantGuard: the held-out loader gave no batch")
         return guard.freeze_floor(self.floor_quantile)
 
     def _measure(self, pl_module: L.LightningModule, loader) -> tuple[CovariantGuardRatio, InvariantDisagreement]:
         spec = pl_module.block_spec
         sigmas = self.grid(pl_module)
-        guard = CovariantGuardRatio(sigmas, spec, floor=self.floor).to(pl_module.device)
-        disagreement = InvariantDisagreement(spec).to(pl_module.device)
+        guard = disagreement = None
         gen = torch.Generator(device=pl_module.device)
         for batch_idx, batch in enumerate(loader):
             if self.max_batches is not None and batch_idx >= self.max_batches:
                 break
             batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
             num_rows = batch["is_pair"].shape[0]
-            shape = (num_rows, spec.num_frames, *pl_module.assembler(batch).frame_shape)
+            frame_shape = pl_module.assembler(batch).frame_shape
+            layout = self._layout(pl_module, batch)
+            if guard is None:
+                guard = CovariantGuardRatio(sigmas, spec, floor=self.floor, layout=layout).to(pl_module.device)
+                disagreement = InvariantDisagreement(spec, layout=layout).to(pl_module.device)
+            shape = (num_rows, spec.num_frames, *frame_shape) if layout is None else layout.shape(num_rows)
             for sigma_idx, sigma in enumerate(sigmas):
                 # the same noise for the same held-out pair, sigma and seed: shared by both views, every checkpoint
                 gen.manual_seed(derive_seed(self.seed, batch_idx, sigma_idx))
@@ -211,4 +230,6 @@ class CovariantGuard(Callback):
                 guard.update(out["denoised_0"], out["denoised_p"], out["target_0"], out["target_p"], sig,
                              is_pair=out["is_pair"])
                 disagreement.update(out["denoised_0"], out["denoised_p"], out["is_pair"])
+        if guard is None:
+            raise RuntimeError("CovariantGuard: the held-out loader gave no batch")
         return guard, disagreement

@@ -236,7 +236,7 @@ class SCVCPolicy:
         batch = {k: torch.cat([r[k] for r in rows]) if isinstance(v, torch.Tensor) else [x for r in rows for x in r[k]]
                  for k, v in rows[0].items()}
         # Row i's initial noise is what predict_latents draws from generators[i] for a batch of one.
-        shape = (1, len(self.module.block_spec.frames), *self.module.frame_shape)  # (1, T, C, h, w)
+        shape = self.module.latent_shape(1)  # (1, T, C, h, w), or (1, N) for a spec with blocks (Cosmos3)
         noise = torch.cat([torch.randn(shape, generator=g, device=g.device).to(self.module.device)
                            for g in generators])
         was_training = self.module.training
