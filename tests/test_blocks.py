@@ -58,3 +58,88 @@ def test_bad_role_and_source_are_named():
         Frame("x", 0, "invariant", "lidar")
     with pytest.raises(ValueError, match="unknown BlockSpec preset 'nope'"):
         BlockSpec.preset("nope")
+
+
+# ---- blocks beyond frames -----------------------------------------------------------------------------------------
+
+import torch  # noqa: E402
+
+from scvc_lightning.blocks import Block, BlockLayout  # noqa: E402
+
+
+def test_cosmos3_policy_has_the_video_frames_and_an_invariant_action_block():
+    spec = BlockSpec.preset("cosmos3_policy")
+    assert [(f.name, f.role) for f in spec.frames] == [("scene", FrameRole.CONDITIONING),
+                                                       ("future_scene", FrameRole.COVARIANT)]
+    assert [(b.name, b.role, b.key) for b in spec.blocks] == [("action", FrameRole.INVARIANT, "actions")]
+    assert [e.name for e in spec.entries] == ["scene", "future_scene", "action"]
+    assert spec.sources() == {"scene", "future_scene", "action"}
+    assert BlockSpec.from_yaml(spec.to_yaml()) == spec and BlockSpec.coerce(spec.to_dict()) == spec
+    shaped = BlockSpec(frames=spec.frames, blocks=(Block("action", "invariant", "action", shape=[16, 7]),))
+    assert shaped.to_dict()["blocks"][0]["shape"] == [16, 7] and BlockSpec.from_dict(shaped.to_dict()) == shaped
+
+
+def test_a_frame_specs_dict_is_what_it_always_was():
+    """No 'blocks' key for frames only, so every stored checkpoint's spec compares equal after the change."""
+    for spec in (BlockSpec.cosmos_scene_only(), BlockSpec.cosmos_wrist("wrist_moves")):
+        assert list(spec.to_dict()) == ["frames"] and spec.blocks == ()
+        assert BlockSpec.from_dict({"frames": spec.to_dict()["frames"]}) == spec
+
+
+def test_the_layout_packs_frames_then_blocks_and_unpacks_them_as_views():
+    spec = BlockSpec(frames=BlockSpec.cosmos3_policy().frames,
+                     blocks=(Block("action", "invariant", "action"), Block("value", "invariant", "value")))
+    layout = BlockLayout.of(spec, (2, 3, 1), {"actions": (4, 5), "value": (1,)})
+    assert [(s.name, s.start, s.stop) for s in layout.segments] == [("scene", 0, 6), ("future_scene", 6, 12),
+                                                                    ("action", 12, 32), ("value", 32, 33)]
+    assert layout.num_elements == 33 and layout.shape(4) == (4, 33)
+    g = torch.Generator().manual_seed(0)
+    frames, action, value = torch.randn(4, 2, 2, 3, 1, generator=g), torch.randn(4, 4, 5, generator=g), torch.randn(
+        4, 1, generator=g)
+    packed = layout.pack(frames, {"action": action, "value": value})
+    assert torch.equal(packed, torch.cat([frames.flatten(1), action.flatten(1), value], 1))
+    back, blocks = layout.unpack(packed)
+    assert torch.equal(back, frames) and torch.equal(blocks["action"], action) and torch.equal(blocks["value"], value)
+    assert back.data_ptr() == packed.data_ptr()  # a view
+    assert layout.mask(["invariant"]).tolist() == [False] * 12 + [True] * 21
+    assert layout.mask(["covariant"]).tolist() == [False] * 6 + [True] * 6 + [False] * 21
+    assert layout.role_ids().tolist() == [0] * 6 + [2] * 6 + [1] * 21
+    per_row = layout.per_element(torch.tensor([[True, False, False, True]]))
+    assert per_row.shape == (1, 33) and per_row[0].tolist() == [True] * 6 + [False] * 26 + [True]
+
+
+def test_a_frame_only_layout_packs_the_sequence_as_its_own_flattening():
+    spec = BlockSpec.cosmos_scene_only()
+    layout = BlockLayout.of(spec, (2, 2, 2), {})
+    x = torch.randn(3, 7, 2, 2, 2)
+    assert torch.equal(layout.pack(x, {}), x.flatten(1))
+    assert torch.equal(layout.mask(["invariant"]), spec.mask(["invariant"]).repeat_interleave(8))
+
+
+@pytest.mark.parametrize("build, message", [
+    (lambda: Block("a", "invariant", "scene"), "block 'a': source 'scene' is not a vector source"),
+    (lambda: Block("a", "sideways", "action"), "block 'a': role 'sideways'"),
+    (lambda: Block("a", "invariant", "action", shape=(0, 7)), "shape must be positive sizes"),
+    (lambda: BlockSpec(frames=(Frame("a", 0, "conditioning", "scene"),), blocks=(Block("a", "invariant", "action"),)),
+     "block name 'a' is also a frame's"),
+    (lambda: BlockSpec(frames=(Frame("s", 0, "conditioning", "scene"),), blocks=(Block("a", "covariant", "action"),)),
+     "at least one frame must be invariant, or a block"),
+    (lambda: BlockSpec(blocks=(Block("a", "invariant", "action"),)), "needs at least one frame"),
+    (lambda: BlockSpec.from_dict({"frames": [], "extras": []}), "takes 'frames' and 'blocks', got also ['extras']"),
+    (lambda: BlockLayout.of(BlockSpec.cosmos3_policy(), (2, 2, 2), {}), "no shape for block 'action'"),
+    (lambda: BlockLayout(BlockSpec(frames=BlockSpec.cosmos3_policy().frames,
+                                   blocks=(Block("action", "invariant", "action", shape=(16, 7)),)), (2, 2, 2), ((8, 7),)),
+     "declared with shape (16, 7) but its data has shape (8, 7)"),
+])
+def test_malformed_blocks_and_layouts_are_named(build, message):
+    with pytest.raises((ValueError, KeyError)) as err:
+        build()
+    assert message in str(err.value)
+
+
+def test_pack_and_unpack_refuse_wrong_shapes():
+    layout = BlockLayout.of(BlockSpec.cosmos3_policy(), (2, 2, 2), {"actions": (4, 3)})
+    with pytest.raises(ValueError, match=r"block 'action' has shape \(2, 4, 4\), the layout \(2, \(4, 3\)\)"):
+        layout.pack(torch.zeros(2, 2, 2, 2, 2), {"action": torch.zeros(2, 4, 4)})
+    with pytest.raises(ValueError, match=r"expected packed \(B, 28\)"):
+        layout.unpack(torch.zeros(2, 27))

@@ -198,3 +198,71 @@ def test_invariant_target_check_fires_on_a_mismatched_pair():
 def test_bad_options_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         SelectiveConsistency(SPEC, **kwargs)
+
+
+# ---- blocks beyond frames -----------------------------------------------------------------------------------------
+
+from scvc_lightning.blocks import BlockLayout  # noqa: E402
+
+
+def mixed_layout(action_shape=(4, 3)):
+    """cosmos3_policy with frames of 8 elements and an action block of another size."""
+    return BlockLayout.of(BlockSpec.cosmos3_policy(), (2, 2, 2), {"actions": action_shape})
+
+
+@pytest.mark.parametrize("action_shape", [(4, 3), (16, 7), (1, 1)])
+def test_on_blocks_of_any_size_both_sums_share_the_supervised_element_count(action_shape):
+    """Per element exactly 1/2|D0-u0|^2 + 1/2|Dp-up|^2 + lambda|D0-Dp|^2 over the supervised elements (future frame
+    and action block), whatever the action block's size: the objective written out here by hand."""
+    layout = mixed_layout(action_shape)
+    g = torch.Generator().manual_seed(0)
+    b = 3
+    d0, u0, dp, up = (torch.randn(layout.shape(b), generator=g, dtype=torch.float64) for _ in range(4))
+    sigma = torch.rand(b, generator=g, dtype=torch.float64) + 0.5
+    scvc = SelectiveConsistency("cosmos3_policy", lambda_cv=0.7, ramp_fraction=0.0)
+    terms = scvc(d0, u0, dp, up, sigma, layout=layout)
+    sup = torch.zeros(layout.num_elements, dtype=torch.bool)
+    sup[8:] = True  # the future frame and the action block
+    action = torch.zeros_like(sup)
+    action[16:] = True
+    w = edm.loss_weight(sigma, 0.5)
+    count = 8 + math.prod(action_shape)
+    expected_sup = w * 0.5 * (((d0 - u0) ** 2)[:, sup].sum(1) + ((dp - up) ** 2)[:, sup].sum(1)) / count
+    expected_cons = 0.7 * w * ((d0 - dp) ** 2)[:, action].sum(1) / count
+    torch.testing.assert_close(terms.supervised, expected_sup)
+    torch.testing.assert_close(terms.consistency, expected_cons)
+
+
+def test_blocks_need_their_layout_and_packed_tensors():
+    scvc = SelectiveConsistency("cosmos3_policy")
+    x = torch.zeros(2, 28)
+    with pytest.raises(ValueError, match=r"blocks \['action'\] beside its frames: pass their layout"):
+        scvc(x, x, x, x, torch.ones(2))
+    with pytest.raises(ValueError, match=r"packed \(B, 28\), got \(2, 2, 2, 2, 2\)"):
+        y = torch.zeros(2, 2, 2, 2, 2)
+        scvc(y, y, y, y, torch.ones(2), layout=mixed_layout())
+    with pytest.raises(ValueError, match="the layout is of spec"):
+        SelectiveConsistency("cosmos_scene_only").masks(mixed_layout())
+
+
+def test_noise_on_blocks_is_shared_per_pair_and_scaled_by_the_latent_frame_count():
+    from scvc_lightning.edm import LogNormalSchedule
+
+    layout = mixed_layout()
+    target = torch.zeros(layout.shape(5))
+    scvc = SelectiveConsistency("cosmos3_policy", noise_schedule=LogNormalSchedule(frame_scaling=True))
+    draw = scvc.draw_noise(target, generator=torch.Generator().manual_seed(0))
+    assert draw.noise_0.shape == (5, 28) and draw.noise_p is draw.noise_0 and draw.sigma_p is draw.sigma_0
+    # the schedule sees the 2 latent frames, not the 28 packed elements
+    again = LogNormalSchedule(frame_scaling=True).sample(5, num_frames=2, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(draw.sigma_0, again.to(draw.sigma_0.dtype))
+    independent = SelectiveConsistency("cosmos3_policy", noise="independent").draw_noise(target)
+    assert not torch.equal(independent.noise_0, independent.noise_p)
+
+
+def test_wrong_coordinate_on_blocks_covers_the_future_frame_too():
+    layout = mixed_layout()
+    masks = SelectiveConsistency("cosmos3_policy", frames="invariant_and_covariant").masks(layout)
+    assert masks.consistency.tolist() == [False] * 8 + [True] * 20
+    assert SelectiveConsistency("cosmos3_policy").masks(layout).consistency.tolist() == [False] * 16 + [True] * 12
+    assert masks.conditioning.tolist() == [True] * 8 + [False] * 20

@@ -112,3 +112,31 @@ def test_invariant_disagreement_is_the_rms_per_frame():
     assert pure.tolist() == pytest.approx([float(v) for v in out.values()])
     only_pairs = invariant_disagreement(d0, dp, SPEC.mask(["invariant"]), is_pair=torch.tensor([True, False, False]))
     assert float(only_pairs[0]) == pytest.approx(math.sqrt(1 / 2))
+
+
+# ---- blocks beyond frames -----------------------------------------------------------------------------------------
+
+def test_the_guard_and_the_disagreement_on_packed_blocks():
+    """On cosmos3_policy the ratio is the future frame's, as for the same frame in a frame sequence, and the
+    disagreement is the action block's RMS."""
+    from scvc_lightning.blocks import BlockLayout
+
+    layout = BlockLayout.of(BlockSpec.cosmos3_policy(), (2, 2, 2), {"actions": (4, 3)})
+    g = torch.Generator().manual_seed(0)
+    d0, dp, t0, tp = (torch.randn(layout.shape(6), generator=g) for _ in range(4))
+    metric = CovariantGuardRatio(sigmas=(0.5, 2.0), block_spec="cosmos3_policy", layout=layout)
+    sigma = torch.tensor([0.5, 0.5, 2.0, 2.0, 2.0, 0.5])
+    metric.update(d0, dp, t0, tp, sigma)
+    got = metric.compute()
+    future = slice(8, 16)
+    for s in (0.5, 2.0):
+        rows = sigma == s
+        expected = ((d0 - dp)[rows, future].pow(2).sum() / (t0 - tp)[rows, future].pow(2).sum()).sqrt()
+        assert float(got[f"sigma_{s:g}"]) == pytest.approx(float(expected), rel=1e-6)
+    disagreement = InvariantDisagreement("cosmos3_policy", layout=layout)
+    disagreement.update(d0, dp)
+    rms = disagreement.compute()
+    assert list(rms) == ["action"]
+    assert float(rms["action"]) == pytest.approx(float((d0 - dp)[:, 16:].pow(2).mean().sqrt()), rel=1e-6)
+    with pytest.raises(ValueError, match="needs the layout of its packed tensors"):
+        CovariantGuardRatio(block_spec="cosmos3_policy")

@@ -64,3 +64,44 @@ def test_tier1_holds_under_the_rectified_flow_weight():
     assert len(cells) == 3 * 2 * len(CONSISTENCY_SETTINGS)
     for cell in cells:
         assert cell.measured == pytest.approx(1.0 / (1.0 + 4.0 * cell.lambda_cv), rel=1e-9), cell
+
+
+# ---- blocks beyond frames -----------------------------------------------------------------------------------------
+
+from scvc_lightning.verify.shrinkage import TIER1_BLOCK_SHAPE, tier1_layout  # noqa: E402
+from scvc_lightning.consistency import selective_consistency_loss  # noqa: E402
+
+
+@pytest.mark.parametrize("preconditioning", ["edm", "rectified_flow"])
+def test_tier1_holds_on_a_spec_with_blocks_of_another_size(preconditioning):
+    """cosmos3_policy packed: a covariant frame of 8 elements beside an invariant action block of 12."""
+    spec = BlockSpec.cosmos3_policy()
+    layout = tier1_layout(spec)
+    assert layout.block_shapes == (TIER1_BLOCK_SHAPE,) and layout.frame_numel == 8
+    cells = run_tier1(block_spec=spec, preconditioning=preconditioning)
+    assert len(cells) == 3 * 2 * len(CONSISTENCY_SETTINGS)
+    for cell in cells:
+        assert cell.measured == pytest.approx(1.0 / (1.0 + 4.0 * cell.lambda_cv), rel=1e-9), cell
+
+
+@pytest.mark.parametrize("lam", [0.5, 2.0])
+def test_mixed_spec_minimiser_is_the_closed_form_and_another_count_would_miss_it(lam):
+    spec = BlockSpec.cosmos3_policy()
+    layout = tier1_layout(spec, {"action": (5, 3)})
+    sup, cov, inv = (layout.mask(r) for r in (("invariant", "covariant"), ("covariant",), ("invariant",)))
+    u0, up, sigma = two_view_targets(4, 0.0, spec, seed=3, layout=layout)
+    assert torch.equal(u0[:, inv], up[:, inv]) and not torch.equal(u0[:, cov], up[:, cov])
+    m = exact_minimiser(u0, up, sigma, supervised_mask=sup, consistency_mask=cov, lambda_cv=lam)
+    mean, half_diff = (u0 + up) / 2, (u0 - up) / (2 * (1 + 4 * lam))
+    torch.testing.assert_close(m.denoised_0[:, cov], (mean + half_diff)[:, cov], rtol=0, atol=1e-12)
+    torch.testing.assert_close(m.denoised_p[:, inv], up[:, inv], rtol=0, atol=1e-12)
+    # the same objective with the consistency sum over its own 8 elements instead of the 23 supervised ones would
+    # weigh lambda by 23 / 8: its minimiser shrinks to 1 / (1 + 4 (23/8) lambda), not the law
+    ratio = int(sup.sum()) / int(cov.sum())
+    wrong = exact_minimiser(u0, up, sigma, supervised_mask=sup, consistency_mask=cov, lambda_cv=lam * ratio)
+    shrink = float(((wrong.denoised_0 - wrong.denoised_p)[:, cov].norm() / (u0 - up)[:, cov].norm()))
+    assert shrink == pytest.approx(1 / (1 + 4 * lam * ratio), rel=1e-9)
+    assert abs(shrink - 1 / (1 + 4 * lam)) > 0.05
+    terms = selective_consistency_loss(m.denoised_0, u0, m.denoised_p, up, sigma, supervised_mask=sup,
+                                       consistency_mask=cov, lambda_cv=lam, sigma_data=0.5)
+    assert bool((terms.consistency > 0).all())
