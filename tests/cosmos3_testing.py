@@ -39,3 +39,20 @@ def fit_tiny_cosmos3(root: Path, **model):
     cli = lightning_cli(["--config", str(METHOD), "--config", str(TINY3), "--config", str(overlay)], run=False)
     cli.trainer.fit(cli.model, datamodule=cli.datamodule)
     return cli, root / "ckpt" / "last.ckpt"
+
+
+def word_tokenizer(directory: Path, text: str) -> int:
+    """A word-level tokenizer over the words of ``text`` (and the chat and special tokens the Cosmos3 prompt uses),
+    with a chat template, saved as a ``transformers`` directory; returns its vocabulary size. Nothing downloads."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    words = ["<unk>", "<|endoftext|>", "<|vision_start|>", "<|im_start|>", "<|im_end|>", "system", "user",
+             "assistant", *dict.fromkeys(text.split())]
+    backend = Tokenizer(models.WordLevel(vocab={w: i for i, w in enumerate(words)}, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, unk_token="<unk>", eos_token="<|endoftext|>")
+    tokenizer.chat_template = ("{% for m in messages %}<|im_start|> {{ m['role'] }} {{ m['content'] }} <|im_end|> "
+                               "{% endfor %}{% if add_generation_prompt %}<|im_start|> assistant {% endif %}")
+    tokenizer.save_pretrained(directory)
+    return len(words)

@@ -143,3 +143,10 @@ def test_pack_and_unpack_refuse_wrong_shapes():
         layout.pack(torch.zeros(2, 2, 2, 2, 2), {"action": torch.zeros(2, 4, 4)})
     with pytest.raises(ValueError, match=r"expected packed \(B, 28\)"):
         layout.unpack(torch.zeros(2, 27))
+
+
+def test_zero_rows_pack_and_unpack():
+    """The perturbed branch of a batch without pairs has no rows."""
+    layout = BlockLayout.of(BlockSpec.cosmos3_policy(), (2, 2, 2), {"actions": (4, 3)})
+    packed = layout.pack(torch.zeros(0, 2, 2, 2, 2), {"action": torch.zeros(0, 4, 3)})
+    assert packed.shape == (0, 28) and layout.unpack(packed)[1]["action"].shape == (0, 4, 3)

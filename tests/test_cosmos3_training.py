@@ -222,3 +222,42 @@ def test_the_checkpoint_plans_as_a_policy_from_its_action_block(fitted):
     lane = policy.lane(seed=0)
     batched = policy.plan_batch([obs], [lane.generator])[0]
     np.testing.assert_allclose(batched.actions, plan.actions, rtol=1e-4, atol=1e-4)
+
+
+def test_the_nano_config_loads_a_local_pipeline_directory(tmp_path, monkeypatch):
+    """configs/cosmos3/nano.yaml with COSMOS3_NANO pointing at a pipeline layout (transformer/, text_tokenizer/) of a
+    tiny model saved with save_pretrained: the weights and the tokenizer arrive, nothing downloads, and a step runs
+    once a codec gives the transformer's 48 latent channels (space-to-depth by 4 stands in for the Wan 2.2 VAE)."""
+    import yaml
+    from cosmos3_testing import CONFIGS, METHOD, word_tokenizer
+
+    from scvc_lightning.cli import lightning_cli
+    from scvc_lightning.denoisers import Cosmos3Denoiser
+
+    vocab = word_tokenizer(tmp_path / "model" / "text_tokenizer", "lift the red cube")
+    source = Cosmos3Denoiser(frame_channels=48, seed=5, transformer={"vocab_size": vocab})
+    source.transformer.save_pretrained(tmp_path / "model" / "transformer")
+    monkeypatch.setenv("COSMOS3_NANO", str(tmp_path / "model"))
+    cfg = tmp_path / "local.yaml"
+    cfg.write_text(yaml.safe_dump({"trainer": {"accelerator": "cpu", "logger": False},
+                                   "model": {"codec": {"class_path": "scvc_lightning.latents.SpaceToDepthCodec",
+                                                       "init_args": {"factor": 4}}}}))
+    nano = CONFIGS / "cosmos3" / "nano.yaml"
+    cli = lightning_cli(["--config", str(METHOD), "--config", str(nano), "--config", str(cfg)], run=False)
+    model = cli.model
+    for name, value in source.transformer.state_dict().items():
+        assert torch.equal(model.denoiser.transformer.state_dict()[name], value), name
+    assert model.denoiser.tokenizer is not None and model.denoiser.transformer.gradient_checkpointing
+    assert model.block_spec == BlockSpec.cosmos3_policy() and model.sampler == "euler"
+    model.set_normalization(make_stats())
+    batch = make_batch(batch_size=3, num_rollout=1, image_size=16)
+    assert torch.isfinite(model.pair_forward(batch)["terms"].loss).all()
+    ids = model.denoiser.token_ids("lift the red cube", 17, 64, 64)
+    assert ids[-1] == model.denoiser.tokenizer.convert_tokens_to_ids("<|vision_start|>")
+    # without a codec of 48 channels the denoiser names the mismatch
+    (tmp_path / "plain.yaml").write_text("trainer: {accelerator: cpu, logger: false}\n")
+    plain = lightning_cli(["--config", str(METHOD), "--config", str(nano), "--config", str(tmp_path / "plain.yaml")],
+                          run=False).model
+    plain.set_normalization(make_stats())
+    with pytest.raises(ValueError, match=r"C = 192 channels but the transformer takes latent_channel = 48"):
+        plain.pair_forward(make_batch(batch_size=2, num_rollout=0, image_size=16))

@@ -437,13 +437,13 @@ class BlockLayout:
         expected = (self.spec.num_frames, *self.frame_shape)
         if tuple(frames.shape[1:]) != expected:
             raise ValueError(f"pack: frames have shape {tuple(frames.shape)}, the layout (B, {expected})")
-        parts = [frames.reshape(frames.shape[0], -1)]
+        rows = frames.shape[0]  # may be 0: the perturbed branch of a batch without pairs
+        parts = [frames.reshape(rows, self.spec.num_frames * self.frame_numel)]
         for b, shape in zip(self.spec.blocks, self.block_shapes):
             x = blocks[b.name]
-            if tuple(x.shape) != (frames.shape[0], *shape):
-                raise ValueError(f"pack: block {b.name!r} has shape {tuple(x.shape)}, the layout "
-                                 f"({frames.shape[0]}, {shape})")
-            parts.append(x.reshape(x.shape[0], -1).to(frames.dtype))
+            if tuple(x.shape) != (rows, *shape):
+                raise ValueError(f"pack: block {b.name!r} has shape {tuple(x.shape)}, the layout ({rows}, {shape})")
+            parts.append(x.reshape(rows, math.prod(shape)).to(frames.dtype))
         return torch.cat(parts, dim=1)
 
     def unpack(self, packed: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

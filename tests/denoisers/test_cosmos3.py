@@ -15,6 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from cosmos3_testing import word_tokenizer
 
 from scvc_lightning.blocks import Block, BlockLayout, BlockSpec, Frame
 from scvc_lightning.denoisers import Conditioning, Cosmos3Denoiser
@@ -177,8 +178,6 @@ def test_the_two_image_layout_puts_the_future_scene_at_the_end_of_the_chunk_in_t
 def test_the_caption_and_token_ids_are_the_pipelines(tmp_path):
     from diffusers import Cosmos3OmniPipeline
     from diffusers.pipelines.cosmos import pipeline_cosmos3_omni as pipeline
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
 
     for view_point in (*VIEW_POINT_FRAMING, None):
         for description, frames, fps, h, w in (("lift the red cube", 17, 20.0, 256, 256),
@@ -194,15 +193,8 @@ def test_the_caption_and_token_ids_are_the_pipelines(tmp_path):
     # a word-level tokenizer over the words of the prompt, with a chat template, saved and loaded as a directory
     caption = policy_caption("lift the red cube", view_point="third_person_view", num_frames=17, fps=20.0,
                              height=64, width=64)
-    words = ["<unk>", "<|endoftext|>", "<|vision_start|>", "<|im_start|>", "<|im_end|>", "system", "user",
-             "assistant", *dict.fromkeys((VIDEO_SYSTEM_PROMPT + " " + caption).split())]
-    backend = Tokenizer(models.WordLevel(vocab={w: i for i, w in enumerate(words)}, unk_token="<unk>"))
-    backend.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, unk_token="<unk>", eos_token="<|endoftext|>")
-    tokenizer.chat_template = ("{% for m in messages %}<|im_start|> {{ m['role'] }} {{ m['content'] }} <|im_end|> "
-                               "{% endfor %}{% if add_generation_prompt %}<|im_start|> assistant {% endif %}")
-    tokenizer.save_pretrained(tmp_path / "text_tokenizer")
-    den = small(tokenizer=str(tmp_path / "text_tokenizer"), transformer={"vocab_size": len(words)})
+    vocab = word_tokenizer(tmp_path / "text_tokenizer", VIDEO_SYSTEM_PROMPT + " " + caption)
+    den = small(tokenizer=str(tmp_path / "text_tokenizer"), transformer={"vocab_size": vocab})
     ids = den.token_ids("lift the red cube", 17, 64, 64)
     stand_in = SimpleNamespace(
         config=SimpleNamespace(default_use_system_prompt=True), text_tokenizer=den.tokenizer,
