@@ -3,7 +3,7 @@
 # a 2-step single-view reference fit, two arms (lambda 0, the control, and lambda 2, the method) x 3 seeds of
 # 2 steps each from it, one evaluation of each on one held-out carve bucket, the report. Its numbers mean nothing;
 # it checks that the experiment engine runs on a backbone whose invariant block is not a frame
-# (tests/experiment/test_cosmos3_grid.py runs it, well under a minute on 2 CPU cores):
+# (tests/experiment/test_cosmos3_grid.py runs it):
 #   scvc experiment run configs/experiment/grid_smoke_cosmos3.yaml --out runs/grid_smoke_cosmos3
 # Paths are relative to this file.
 data:

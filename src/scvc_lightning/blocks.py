@@ -169,9 +169,8 @@ class BlockSpec:
         extra = sorted(set(data) - {"frames", "blocks"})
         if extra:
             raise ValueError(f"BlockSpec dict takes 'frames' and 'blocks', got also {extra}")
-        blocks = tuple(Block(**{**dict(b), **({"shape": tuple(b["shape"])} if b.get("shape") is not None else {})})
-                       for b in data.get("blocks") or ())
-        return cls(frames=tuple(Frame(**dict(f)) for f in data["frames"]), blocks=blocks)
+        return cls(frames=tuple(Frame(**dict(f)) for f in data["frames"]),
+                   blocks=tuple(Block(**dict(b)) for b in data.get("blocks") or ()))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (a checkpoint's ``block_spec``); ``blocks`` appears only when there are blocks, so a frame
