@@ -3,7 +3,7 @@
     guard/covariant_ratio              pooled over the sigma grid (:class:`~scvc_lightning.metrics.CovariantGuardRatio`)
     guard/covariant_ratio/sigma_<s>    at one sigma of the grid
     guard/reference                    1 / (1 + 4 lambda), the level wrong-coordinate consistency drives the ratio toward
-    guard/invariant_disagreement/<f>   RMS cross-view disagreement of invariant frame <f>
+    guard/invariant_disagreement/<f>   RMS cross-view disagreement of invariant frame or block <f> (Cosmos3: action)
 
 and the validation action metric that ``SCVCModule`` logs beside it (sampled action chunks on held-out rows, the
 eval sampler, a fixed seed), which the guard dashboard draws in its own panel:

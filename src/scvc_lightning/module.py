@@ -338,6 +338,7 @@ class SCVCModule(L.LightningModule):
             raise ValueError(f"checkpoint BlockSpec {stored.to_dict()} differs from the module's {self.block_spec.to_dict()}")
         if state["normalization"] is not None:
             self.set_normalization(state["normalization"])
+        self._layout = None  # rebuilt from the stored shapes at first use
         if state["frame_shape"] is not None:
             self.frame_shape = tuple(state["frame_shape"])
         if state.get("vector_shapes"):
