@@ -160,6 +160,7 @@ def fitted(tmp_path_factory):
     return fit_tiny_cosmos3(tmp_path_factory.mktemp("cosmos3_fit"))
 
 
+@pytest.mark.slow
 def test_scvc_fit_with_the_cosmos3_overlay_trains_and_the_guard_reads_the_video_block(fitted):
     cli, ckpt = fitted
     assert cli.trainer.global_step == 2 and ckpt.is_file()
@@ -178,6 +179,7 @@ def test_scvc_fit_with_the_cosmos3_overlay_trains_and_the_guard_reads_the_video_
     assert stored["block_spec"]["blocks"] == [{"name": "action", "role": "invariant", "source": "action"}]
 
 
+@pytest.mark.slow
 def test_the_guard_ratio_is_the_future_scene_frames_own(fitted):
     """The logged pooled ratio recomputed from the module's pair predictions over the future-scene frame alone."""
     from scvc_lightning.callbacks.ema import averaged_weights
@@ -204,6 +206,7 @@ def test_the_guard_ratio_is_the_future_scene_frames_own(fitted):
     assert guard.last["guard/covariant_ratio"] == pytest.approx((num / den) ** 0.5, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_the_checkpoint_plans_as_a_policy_from_its_action_block(fitted):
     from scvc_lightning.evaluation.policy import Observation, SCVCPolicy
 
@@ -224,6 +227,7 @@ def test_the_checkpoint_plans_as_a_policy_from_its_action_block(fitted):
     np.testing.assert_allclose(batched.actions, plan.actions, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_the_nano_config_loads_a_local_pipeline_directory(tmp_path, monkeypatch):
     """configs/cosmos3/nano.yaml with COSMOS3_NANO pointing at a pipeline layout (transformer/, text_tokenizer/) of a
     tiny model saved with save_pretrained: the weights and the tokenizer arrive, nothing downloads, and a step runs
