@@ -84,8 +84,7 @@ def test_both_branches_run_in_one_denoiser_call_with_shared_noise_and_rollout_ac
     assert layout == m.block_layout() and x.shape == (8, layout.num_elements)
     clean = torch.cat([out["target_0"], out["target_p"][:3]])
     generated = ~cond.row_mask(8)
-    pairs = torch.arange(3)
-    for j in pairs.tolist():  # the perturbed branch of pair j is row 5 + j: the same sigma and the same noise
+    for j in range(3):  # the perturbed branch of pair j is row 5 + j: the same sigma and the same noise
         torch.testing.assert_close(sigma[5 + j][generated[5 + j]], sigma[j][generated[j]])
         noise_p = ((x[5 + j] - clean[5 + j]) / sigma[5 + j])[generated[5 + j]]
         noise_0 = ((x[j] - clean[j]) / sigma[j])[generated[j]]
@@ -108,7 +107,6 @@ def test_independent_noise_wrong_coordinate_and_derangement_run_on_the_blocks():
     assert not torch.allclose(sigma[6, -1], sigma[0, -1])  # a second draw for the perturbed branch
 
     wrong = module(frames="invariant_and_covariant", lambda_cv=2.0)
-    layout_masks = None
     with torch.no_grad():
         out = wrong.pair_forward(batch, generator=torch.Generator().manual_seed(1))
         layout_masks = wrong.objective.masks(wrong.block_layout())
