@@ -41,12 +41,13 @@ def test_shipped_checkpoints_load_with_their_block_spec_unchanged(name):
 
 
 def test_every_fit_config_still_parses(monkeypatch, tmp_path):
-    from lightning.pytorch.cli import LightningCLI
-
+    """Each fit config over method.yaml parses as `scvc fit` parses it (the package's CLI class, omegaconf+ mode,
+    relative interpolation), without building the model: pretrained configs need weights."""
     from scvc_lightning.data.datamodule import PairDataModule
+    from scvc_lightning.lightning_cli import SCVCLightningCLI, relative_interpolation
     from scvc_lightning.module import SCVCModule
 
-    class ParseOnly(LightningCLI):
+    class ParseOnly(SCVCLightningCLI):
         def instantiate_classes(self) -> None:  # pretrained configs need weights; the parse is what is checked
             pass
 
@@ -57,7 +58,9 @@ def test_every_fit_config_still_parses(monkeypatch, tmp_path):
     assert {CONFIGS / "cosmos3" / "tiny.yaml", CONFIGS / "cosmos3" / "nano.yaml", method} <= set(configs)
     for path in configs:
         args = ["--config", str(method)] + ([] if path == method else ["--config", str(path)])
-        cli = ParseOnly(SCVCModule, PairDataModule, run=False, parser_kwargs={"parser_mode": "omegaconf"}, args=args)
+        with relative_interpolation():
+            cli = ParseOnly(SCVCModule, PairDataModule, run=False, parser_kwargs={"parser_mode": "omegaconf+"},
+                            args=args)
         spec = BlockSpec.coerce(cli.config.model.block_spec)
         expected = "cosmos3_policy" if path.parent.name == "cosmos3" else None
         if expected is not None:

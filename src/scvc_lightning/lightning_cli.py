@@ -168,7 +168,9 @@ class SCVCLightningCLI(LightningCLI):
 
 
 @contextlib.contextmanager
-def _relative_interpolation() -> Iterator[None]:
+def relative_interpolation() -> Iterator[None]:
+    """omegaconf interpolations in configs resolve relative to the key they are in (``${model.lambda_cv}`` from a
+    logger's init_args), as `scvc fit` parses them."""
     from jsonargparse import set_parsing_settings
 
     try:  # the setting's getter is not public API; the setting itself is (jsonargparse >= 4.42)
@@ -189,7 +191,7 @@ def lightning_cli(args: list[str] | None = None, run: bool = True) -> SCVCLightn
     from scvc_lightning.data.datamodule import PairDataModule
     from scvc_lightning.module import SCVCModule
 
-    with quiet_known_messages(), _relative_interpolation(), warnings.catch_warnings():
+    with quiet_known_messages(), relative_interpolation(), warnings.catch_warnings():
         # A caller in Python (scvc experiment, the tests) passes `args` on purpose while sys.argv holds its own
         # command line; LightningCLI warns about having both, which is what launch_fit means to do.
         warnings.filterwarnings("ignore", message=r"LightningCLI's args parameter is intended", category=UserWarning)
