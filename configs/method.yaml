@@ -48,6 +48,9 @@ model:
     init_args:
       lr: 0.0003
       weight_decay: 0.01
+      foreach: true       # one kernel per step for all parameters: 0.97 of the step time on 2 CPU cores, the same
+                          # parameters to float rounding (docs/benchmarks.md, tests/test_step_equivalence.py);
+                          # fused (0.95) would refuse trainer.gradient_clip_val under bf16-mixed (configs/scale)
   denoiser:
     class_path: scvc_lightning.denoisers.ReferenceDenoiser
     init_args:

@@ -1,9 +1,12 @@
 # The positive control (docs/results.md): a single-view reference policy on the DART Lift shards.
 # Overlay on the method config (the model, denoiser and callbacks come from there):
 #   scvc render --config configs/lift/render_dart.yaml --workers 2
-#   OMP_NUM_THREADS=1 scvc fit --config configs/method.yaml --config configs/lift/reference.yaml
-# OMP_NUM_THREADS=1 because on a 2-core machine shared with the loader worker, torch's second thread spins and
-# slows the step several-fold (measured, docs/results.md).
+#   scvc fit --config configs/method.yaml --config configs/lift/reference.yaml
+# Threads: on 2 idle cores, torch's 2 threads beside the one loader worker run this step in 0.73 of the time of 1
+# thread (141 against 194 ms, `python -m scvc_lightning.benchmarks.step_options`, docs/benchmarks.md); on cores
+# shared with other jobs the second thread competes, and OMP_NUM_THREADS=1 is faster. The shipped
+# checkpoints/lift_reference.ckpt was trained with OMP_NUM_THREADS=1: its bytes are reproduced only with that
+# (another thread count sums in another order, checkpoints/README.md).
 trainer:
   max_steps: 8000
   val_check_interval: 500
