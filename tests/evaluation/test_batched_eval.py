@@ -13,7 +13,6 @@ step, and every such check is shown to fail on a run whose lanes swap their plan
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -218,14 +217,14 @@ def test_liberoplus_lock_step_records_equal_one_at_a_time_records(tmp_path, monk
     """The shipped LIBERO reference on two base tasks of two suites (two scenes), one succeeding and one failing:
     lock-step lanes with the lean step give the records and renders of one-at-a-time episodes with robosuite's
     step (equivalence.py), and so do two spawned workers; the same check fails on lanes that swap their plans."""
+    from scvc_testing import missing_extra
+
     from scvc_lightning.sim.liberoplus.installation import LiberoPlusMissingError, ensure_liberoplus
 
     try:
         ensure_liberoplus()
     except LiberoPlusMissingError as exc:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must install the liberoplus extra: {exc}")
-        pytest.skip(f"the liberoplus extra is not installed here: {exc}")
+        missing_extra("liberoplus", str(exc))  # skips with the reason, fails under CI
     config = REPO / "configs" / "eval_liberoplus.yaml"
     args = ["eval", "--config", str(config), "--ckpt", str(LIBERO_CKPT), "--tasks", *LIBERO_SHIPPED_TASKS,
             "--trials", "1", "--max-steps", "150", "--num-execute-steps", "8", "--videos", "2", "--no-progress"]

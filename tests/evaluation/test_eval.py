@@ -131,7 +131,8 @@ def test_mask_fills():
     assert not fill_image(shape, "black").any() and fill_image(shape, "black").dtype == np.uint8
     assert (fill_image(shape, "gray") == GRAY_LEVEL).all()
     noise = fill_image(shape, "noise", rng)
-    assert noise.dtype == np.uint8 and noise.min() >= 0 and noise.max() <= 255
+    assert noise.dtype == np.uint8 and noise.shape == shape
+    assert noise.min() <= 5 and noise.max() >= 250  # the whole range of 0..255, not a narrow band
     assert noise.std() > 60  # uniform on 0..255 has std 73.9
     assert abs(float(noise.mean()) - 127.5) < 5
     scene = np.full(shape, 7, np.uint8)

@@ -15,7 +15,7 @@ def test_interleaving_alternates_order_and_counts_rounds() -> None:
     fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
     times = common.interleaved_times(fns, num_rounds=4, num_warmup=1, device=torch.device("cpu"))
     assert calls == ["a", "b"] + ["a", "b", "b", "a", "b", "a", "a", "b"]  # warm-up, then AB BA BA AB
-    assert [len(t) for t in times.values()] == [4, 4] and all(x >= 0 for t in times.values() for x in t)
+    assert [len(t) for t in times.values()] == [4, 4] and all(x > 0 for t in times.values() for x in t)
 
 
 def test_paired_ratio_is_the_median_of_round_ratios() -> None:
