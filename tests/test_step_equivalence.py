@@ -14,20 +14,29 @@ float rounding, checked against the plain step's own numbers and against indepen
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from scvc_lightning.consistency import selective_consistency_loss
+from scvc_lightning.sampling import replace_frames
+
 REFERENCE = Path(__file__).parent / "reference_data" / "fit_step"
-sys.path.insert(0, str(REFERENCE))
 
-from make_step_reference import CASES, NUM_HEAD, step  # noqa: E402
 
-from scvc_lightning.consistency import selective_consistency_loss  # noqa: E402
-from scvc_lightning.sampling import replace_frames  # noqa: E402
+def _load_generator():
+    """The reference's generator script, loaded by file path (the suite edits no sys.path)."""
+    spec = importlib.util.spec_from_file_location("make_step_reference", REFERENCE / "make_step_reference.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_GENERATOR = _load_generator()
+CASES, NUM_HEAD, step = _GENERATOR.CASES, _GENERATOR.NUM_HEAD, _GENERATOR.step
 
 RELATIVE = 1e-5
 
@@ -143,8 +152,9 @@ def test_adamw_implementations_reach_the_same_parameters(option):
 def test_a_compiled_denoiser_gives_the_eager_losses_and_gradients():
     """model.compile traces the denoiser (the eager backend: the graph capture inductor compiles, without codegen)
     and keeps the state_dict's keys; its step is the eager step up to float rounding."""
-    from make_step_reference import small_module
     from scvc_testing import make_batch
+
+    small_module = _GENERATOR.small_module
 
     def one_step(**options):
         module = small_module(lambda_cv=2.0, **options)

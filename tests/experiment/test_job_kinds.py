@@ -330,3 +330,46 @@ def test_the_aa_check_on_real_records_of_two_groups_of_control_seeds(tiny, tmp_p
     expected = (100.0 if shifted else 0.0) - control.mean()
     assert moved["hierarchical"]["delta"] == pytest.approx(expected) and abs(expected) >= 50.0
     assert not moved["hierarchical"]["low"] <= 0.0 <= moved["hierarchical"]["high"], moved["hierarchical"]
+
+
+# ---- power before running, from this pilot's records ------------------------------------------------------------
+
+
+def test_power_reads_the_pilots_records_and_prices_designs_from_its_jobs(tiny, tmp_path, capsys):
+    """``scvc experiment power`` on this experiment as a pilot: its differences are the episode files' (method seed
+    s minus control seed s, cell by cell, trial by trial), its costs the done.json seconds, its choice one of the
+    candidates; a lambda the pilot did not train is refused by name."""
+    from scvc_lightning.commands.experiment import main
+    from scvc_lightning.report.power import estimate_components
+
+    config_path = tiny.out.parent / "tiny.yaml"
+    report = tmp_path / "power"
+    assert main(["power", str(config_path), "--out", str(tiny.out), "--bucket", BUCKET, "--lambda", "2",
+                 "--seeds", "3,6", "--cells", "2,4", "--trials", "2", "--checkpoints", "1", "--budget-hours", "100",
+                 "--simulations", "20", "--resamples", "200", "--report-dir", str(report)]) == 0
+    assert "chosen:" in capsys.readouterr().out
+    summary = json.loads((report / "power.json").read_text())
+
+    def outcomes(lam: float) -> np.ndarray:  # (S, C, K) from the episode files
+        rows = []
+        for s in tiny.config.grid.seeds:
+            episodes = read_episodes(tiny.evaluation(Arm("v", lam, s)).run_dir(tiny.out) / "episodes.jsonl")
+            cells = sorted({r["task_id"] for r in episodes})
+            rows.append([[float(r["success"]) for r in sorted((e for e in episodes if e["task_id"] == c),
+                                                                 key=lambda e: e["trial"])] for c in cells])
+        return np.array(rows)
+
+    d = 100.0 * (outcomes(2.0) - outcomes(0.0))
+    assert d.shape == (3, 2, 2)
+    expected = estimate_components(d[None]).to_dict()
+    assert summary["components"].pop("pilot_shape") == expected.pop("pilot_shape") == {
+        "checkpoints": 1, "seeds": 3, "cells": 2, "trials": 2}
+    assert summary["components"] == pytest.approx(expected)
+    fit_seconds = [json.loads((tiny.out / a.fit_job / "done.json").read_text())["seconds"] for a in tiny.layout.arms]
+    assert summary["costs"]["fit_seconds"] == pytest.approx(float(np.median(fit_seconds)))
+    assert summary["costs"]["arms"] == 2 and summary["costs"]["buckets"] == 1
+    assert {(r["seeds"], r["cells"]) for r in summary["choice"]["designs"]} == {(3, 2), (3, 4), (6, 2), (6, 4)}
+    assert summary["choice"]["chosen"] in summary["choice"]["designs"]
+    assert (report / "power.md").read_text().count("**chosen**") == 1 and (report / "power.png").stat().st_size > 0
+    assert main(["power", str(config_path), "--out", str(tiny.out), "--lambda", "0.5"]) == 2
+    assert "lambda 0.5" in capsys.readouterr().err

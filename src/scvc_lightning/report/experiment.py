@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -54,11 +54,13 @@ def _records(run_dir: str) -> list[Any]:
     return read_records(Path(run_dir) / "episodes.jsonl")
 
 
-def outcome_table(layout: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[tuple, dict[str, Any]]:
+def outcome_table(layout: Any, inputs: Mapping[str, Mapping[str, Any]],
+                  evaluations: Sequence[Any] | None = None) -> dict[tuple, dict[str, Any]]:
     """(variant, lambda, seed, step, bucket) -> {"cells": [...], "tasks": [...] (each cell's simulator or base task),
-    "y": (C, K) 0/1, "seeds": (C, K) episode seeds}, from the records of every evaluation's result job."""
+    "y": (C, K) 0/1, "seeds": (C, K) episode seeds}, from the records of every evaluation's result job (of
+    ``evaluations`` only, when given)."""
     table: dict[tuple, dict[str, Any]] = {}
-    for ev in layout.evaluations():
+    for ev in layout.evaluations() if evaluations is None else evaluations:
         by_bucket: dict[str, dict[str, dict[int, Any]]] = defaultdict(lambda: defaultdict(dict))
         for r in _records(inputs[ev.result_job]["run"]):
             by_bucket[r.bucket][r.task_id][r.trial] = r
