@@ -105,3 +105,18 @@ def test_a_pilot_that_cannot_separate_the_seed_spread_is_refused():
         estimate_components(np.zeros((3, 4, 5)))
     with pytest.raises(PilotError, match="at least 2 seeds"):
         Design(seeds=1, cells=2, trials=3)
+
+
+def test_pooled_components_average_the_buckets_and_keep_the_endpoints_mean_and_shape():
+    from scvc_lightning.report.power import pool_components
+
+    endpoint = components(mean=-4.0, seed=0.0, cell=30.0)
+    other = components(mean=9.0, seed=50.0, cell=10.0, episode=700.0, checkpoint_correlation=0.3,
+                       pilot_shape=(2, 3, 2, 5), residuals=(0.5, -0.5))
+    pooled = pool_components([endpoint, other], endpoint)
+    assert (pooled.mean, pooled.pilot_shape) == (-4.0, endpoint.pilot_shape)
+    assert (pooled.seed, pooled.cell, pooled.episode) == (25.0, 20.0, 800.0)
+    assert pooled.checkpoint_correlation == pytest.approx(0.4)
+    assert len(pooled.residuals) == len(endpoint.residuals) + 2
+    with pytest.raises(PilotError, match="at least one bucket"):
+        pool_components([], endpoint)

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     power.add_argument("--parallel", type=int, help="jobs at a time (default: the pilot's executor.max_parallel)")
     power.add_argument("--arm-steps", type=int, help="steps each arm of the design trains (default: the pilot's); "
                                                       "a fit then costs the pilot's in proportion")
+    power.add_argument("--components", choices=("pooled", "endpoint"), default="pooled",
+                       help="the spread to plan with: the mean of every carve bucket's estimates (default; steadier "
+                            "with few seeds) or the endpoint bucket's own")
     power.add_argument("--simulations", type=int, default=200, help="simulated experiments per design (200)")
     power.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples per simulation (1000)")
     power.add_argument("--report-dir", help="where power.md/json/png go (default: OUT/power)")
@@ -63,7 +66,7 @@ def _ints(text: str, flag: str) -> list[int]:
 
 def power(config, args) -> int:
     from scvc_lightning.report.power import (candidate_designs, choose_design, estimate_components, pilot_costs,
-                                             pilot_differences, write_power)
+                                             pilot_differences, pool_components, write_power)
 
     layout = Layout.of(config)
     variant = args.variant or next(iter(config.grid.variants))
@@ -71,9 +74,17 @@ def power(config, args) -> int:
     lambda_cv = args.lambda_cv if args.lambda_cv is not None else max(lambdas, default=0.0)
     bucket = args.bucket or ("c2_azimuth/extrap" if "c2_azimuth/extrap" in config.endpoints.primary
                              else config.endpoints.primary[0])
-    d, source = pilot_differences(config, layout, {job.name: job for job in plan(config)}, args.out, bucket=bucket,
-                                  lambda_cv=lambda_cv, variant=variant)
-    components = estimate_components(d)
+    jobs = {job.name: job for job in plan(config)}
+    d, source = pilot_differences(config, layout, jobs, args.out, bucket=bucket, lambda_cv=lambda_cv,
+                                  variant=variant)
+    components = own = estimate_components(d)
+    if args.components == "pooled":
+        buckets = [b for b in source["buckets"] if b != bucket]
+        parts = [own] + [estimate_components(pilot_differences(config, layout, jobs, args.out, bucket=b,
+                                                               lambda_cv=lambda_cv, variant=variant)[0])
+                         for b in buckets]
+        components = pool_components(parts, own)
+        source["pooled_buckets"] = [bucket, *buckets]
     costs = pilot_costs(layout, args.out, buckets=source["num_buckets"],
                         parallel=args.parallel or config.executor.max_parallel, arms=args.arms or len(lambdas),
                         nominal_trials=config.eval.nominal_trials if "nominal" in config.eval.suites else 0)
@@ -87,11 +98,11 @@ def power(config, args) -> int:
     choice = choose_design(components, costs, designs, target=args.target, budget_hours=args.budget_hours,
                            simulations=args.simulations, resamples=args.resamples, confidence=config.stats.confidence,
                            seed=config.stats.seed, progress=True)
-    summary = {"source": source, "components": components.to_dict(), "costs": dataclasses.asdict(costs),
-               "choice": choice}
+    summary = {"source": source, "components": components.to_dict(), "endpoint_components": own.to_dict(),
+               "costs": dataclasses.asdict(costs), "choice": choice}
     paths = write_power(summary, args.report_dir or f"{args.out}/power")
     chosen = choice["chosen"]
-    print(f"pilot {source['bucket']}, lambda {lambda_cv}: seed sd {components.seed ** 0.5:.1f}, cell sd "
+    print(f"pilot {source['bucket']}, lambda {lambda_cv} ({args.components} components): seed sd {components.seed ** 0.5:.1f}, cell sd "
           f"{components.cell ** 0.5:.1f}, seed x cell sd {components.seed_cell ** 0.5:.1f}, episode sd "
           f"{components.episode ** 0.5:.1f} points")
     print(f"chosen: {chosen['seeds']} seeds x {chosen['cells']} cells x {chosen['trials']} trials x "

@@ -129,6 +129,19 @@ def estimate_components(differences: np.ndarray) -> Components:
                       cell_estimable=num_cells > 1, residuals=standardised)
 
 
+def pool_components(parts: Sequence[Components], endpoint: Components) -> Components:
+    """The components averaged over several buckets' estimates (``parts``, the endpoint's among them), with the
+    endpoint's mean and shape: a 3-seed pilot estimates each bucket's seed and cell spread with a few degrees of
+    freedom (often zero after truncation); their mean over the buckets of one scene is steadier."""
+    if not parts:
+        raise PilotError("pooling needs at least one bucket's components")
+    mean_of = lambda name: float(np.mean([getattr(c, name) for c in parts]))  # noqa: E731
+    return Components(mean=endpoint.mean, seed=mean_of("seed"), cell=mean_of("cell"), seed_cell=mean_of("seed_cell"),
+                      episode=mean_of("episode"), checkpoint_correlation=mean_of("checkpoint_correlation"),
+                      pilot_shape=endpoint.pilot_shape, cell_estimable=all(c.cell_estimable for c in parts),
+                      residuals=tuple(x for c in parts for x in c.residuals))
+
+
 @dataclass(frozen=True, order=True)
 class Design:
     """Seeds per arm, camera cells per bucket, initial states per cell, evaluated checkpoints."""
@@ -286,6 +299,7 @@ def pilot_differences(config: Any, layout: Any, jobs: Mapping[str, Any], out: st
         per_step.append(100.0 * (ym - yc))
     source = {"variant": variant, "lambda": lambda_cv, "bucket": bucket, "seeds": list(seeds), "checkpoints": steps,
               "cells": cells, "trial_groups": len(set(groups)), "out": str(out),
+              "buckets": sorted({key[4] for key in table if key[4] != NOMINAL_BUCKET}),
               "num_buckets": len({key[4] for key in table if key[4] != NOMINAL_BUCKET})}
     return np.stack(per_step), source
 
@@ -294,6 +308,7 @@ def pilot_costs(layout: Any, out: str | Path, *, buckets: int, parallel: int, ar
                 nominal_trials: int = 0) -> Costs:
     """The pilot's job-seconds: the median fit, and an episode as its bucket evaluations ran (their parts' and
     merges' seconds over their episodes)."""
+    from scvc_lightning.evaluation.records import read_records
     from scvc_lightning.jobs import DONE_FILENAME
 
     fits, eval_seconds, episodes = [], 0.0, 0
@@ -310,8 +325,6 @@ def pilot_costs(layout: Any, out: str | Path, *, buckets: int, parallel: int, ar
                 continue
             eval_seconds += sum(float(json.loads(r.read_text()).get("seconds", 0.0)) for r in records)
             result = json.loads(records[-1].read_text())["outputs"]
-            from scvc_lightning.evaluation.records import read_records
-
             episodes += len(read_records(Path(result["run"]) / "episodes.jsonl"))
     if not fits or not episodes:
         raise PilotError(f"the pilot under {out} has no finished fit or bucket evaluation to price a design from")
@@ -325,10 +338,16 @@ def markdown(summary: Mapping[str, Any]) -> str:
     lines = [f"# Power of the paired hierarchical interval: {summary['source']['bucket']}, lambda "
              f"{summary['source']['lambda']} against its control", "",
              f"Pilot: {shape['seeds']} seeds x {shape['cells']} cells x {shape['trials']} trials x "
-             f"{shape['checkpoints']} checkpoints; mean difference {comp['mean']:+.1f} points.", "",
-             "| component | variance (points^2) | sd (points) |", "|---|---:|---:|"]
+             f"{shape['checkpoints']} checkpoints; mean difference {comp['mean']:+.1f} points. Components: "
+             + (f"the mean over {len(summary['source']['pooled_buckets'])} buckets' estimates (the endpoint's own "
+                f"below)" if summary["source"].get("pooled_buckets") else "the endpoint's own") + ".", "",
+             "| component | variance (points^2) | sd (points) |" + (" endpoint alone: variance |"
+                                                                   if summary.get("endpoint_components") else ""),
+             "|---|---:|---:|" + ("---:|" if summary.get("endpoint_components") else "")]
+    own = summary.get("endpoint_components")
     for name in ("seed", "cell", "seed_cell", "episode"):
-        lines.append(f"| {name} | {comp[name]:.1f} | {np.sqrt(comp[name]):.1f} |")
+        lines.append(f"| {name} | {comp[name]:.1f} | {np.sqrt(comp[name]):.1f} |"
+                     + (f" {own[name]:.1f} |" if own else ""))
     lines += ["", f"Checkpoint correlation of an episode's residual: {comp['checkpoint_correlation']:.2f}"
                   + ("" if shape["checkpoints"] > 1 else " (one checkpoint in the pilot: assumed)") + ".",
               f"Costs (job-seconds measured in the pilot): a fit of {summary['source'].get('arm_steps', '?')} steps "
@@ -388,4 +407,5 @@ def write_power(summary: Mapping[str, Any], out_dir: str | Path) -> dict[str, st
 
 __all__ = ["Components", "Costs", "Design", "PilotError", "Simulated", "candidate_designs", "choose_design",
            "estimate_components", "expected_variance", "normal_half_width", "pilot_costs", "pilot_differences",
+           "pool_components",
            "simulate_design", "write_power"]
