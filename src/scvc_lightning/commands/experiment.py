@@ -102,9 +102,9 @@ def power(config, args) -> int:
                "costs": dataclasses.asdict(costs), "choice": choice}
     paths = write_power(summary, args.report_dir or f"{args.out}/power")
     chosen = choice["chosen"]
-    print(f"pilot {source['bucket']}, lambda {lambda_cv} ({args.components} components): seed sd {components.seed ** 0.5:.1f}, cell sd "
-          f"{components.cell ** 0.5:.1f}, seed x cell sd {components.seed_cell ** 0.5:.1f}, episode sd "
-          f"{components.episode ** 0.5:.1f} points")
+    print(f"pilot {source['bucket']}, lambda {lambda_cv} ({args.components} components): seed sd "
+          f"{components.seed ** 0.5:.1f}, cell sd {components.cell ** 0.5:.1f}, seed x cell sd "
+          f"{components.seed_cell ** 0.5:.1f}, episode sd {components.episode ** 0.5:.1f} points")
     print(f"chosen: {chosen['seeds']} seeds x {chosen['cells']} cells x {chosen['trials']} trials x "
           f"{chosen['checkpoints']} checkpoints: half-width {chosen['simulated']['mean_half_width']:.1f} points "
           f"(coverage {chosen['simulated']['coverage']:.2f}), {chosen['wall_hours']:.2f} h"
