@@ -104,3 +104,19 @@ def write_synthetic_shards(root, *, image_size: int = 16, num_train_shards: int 
         samples = [sample(10_000 + j, "heldout", "demo") for j in range(num_heldout)]
         update_index(root, write_shard_atomic(root / "heldout-0000.tar", samples, "heldout"))
     return root
+
+
+def write_text_cache(path, texts: dict[str, int], *, length: int, width: int, seed: int = 0):
+    """A T5-style embedding cache at ``path``: one (length, width) entry per instruction, random in its first ``n``
+    tokens (``texts[instruction] = n``, its mask) and zero after them."""
+    from scvc_lightning.text.cache import EmbeddingCache
+
+    g = torch.Generator().manual_seed(seed)
+    embeddings = {}
+    for text, n in texts.items():
+        emb = torch.zeros(length, width)
+        emb[:n] = torch.randn(n, width, generator=g)
+        embeddings[text] = emb
+    cache = EmbeddingCache(embeddings, dict(texts), "test-t5", width, length)
+    cache.save(path, "float32")
+    return cache

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from scvc_testing import write_synthetic_shards
+from scvc_testing import write_synthetic_shards, write_text_cache
 
 from scvc_lightning.data import schema
 from scvc_lightning.data.datamodule import PairDataModule
@@ -21,16 +21,8 @@ from scvc_lightning.text.cache import EmbeddingCache, MissingInstructionError
 LANGUAGE = "lift the red cube"  # every row of the synthetic shards
 
 
-def write_cache(path: Path, texts: dict[str, int], length: int = 8, width: int = 4) -> EmbeddingCache:
-    g = torch.Generator().manual_seed(1)
-    embeddings = {}
-    for text, n in texts.items():
-        emb = torch.zeros(length, width)
-        emb[:n] = torch.randn(n, width, generator=g)
-        embeddings[text] = emb
-    cache = EmbeddingCache(embeddings, dict(texts), "test-t5", width, length)
-    cache.save(path, "float32")
-    return cache
+def write_cache(path: Path, texts: dict[str, int]) -> EmbeddingCache:
+    return write_text_cache(path, texts, length=8, width=4, seed=1)
 
 
 def first_batch(data: PairDataModule) -> dict:

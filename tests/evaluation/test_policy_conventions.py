@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from scvc_testing import write_text_cache
 from test_policy import IMAGE_SIZE, build_tiny_checkpoint, observation
 
 from scvc_lightning.data import schema
@@ -25,16 +26,8 @@ def tiny_ckpt(tmp_path_factory) -> Path:
     return build_tiny_checkpoint(tmp_path_factory.mktemp("conventions_ckpt"))
 
 
-def write_cache(path: Path, texts: dict[str, int], length: int = 6, width: int = 5) -> EmbeddingCache:
-    g = torch.Generator().manual_seed(0)
-    embeddings = {}
-    for text, n in texts.items():
-        emb = torch.zeros(length, width)
-        emb[:n] = torch.randn(n, width, generator=g)
-        embeddings[text] = emb
-    cache = EmbeddingCache(embeddings, dict(texts), "test-t5", width, length)
-    cache.save(path, "float32")
-    return cache
+def write_cache(path: Path, texts: dict[str, int]) -> EmbeddingCache:
+    return write_text_cache(path, texts, length=6, width=5, seed=0)
 
 
 def test_the_instruction_embedding_and_its_mask_come_from_the_cache(tiny_ckpt, tmp_path):
