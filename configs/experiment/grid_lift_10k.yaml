@@ -3,7 +3,8 @@
 # before running"): the paper_lr recipe's control, lambda 0.1 and lambda 2 for 10,000 arm steps from the shipped
 # reference, 3 seeds, evaluated at steps 5,000 and 10,000 on the nominal camera and every carve bucket with 16
 # official tuples x 20 initial states per cell. Expected half-width on c2_azimuth/extrap 8.9 points (target 8 not
-# reachable within 12 hours), about 10.9 hours on 2 cores at the pilot's job costs. NOT RUN yet.
+# reachable within 12 hours), about 10.9 hours on 2 cores at the pilot's job costs. Every job resumes
+# where it stopped, so the run spans sessions: run the same command again after an interruption.
 #   scvc experiment run configs/experiment/grid_lift_10k.yaml --out runs/grid_lift_10k
 # Paths are relative to this file.
 data:
@@ -14,7 +15,7 @@ arms:
   base: ../method.yaml
   steps: 10000
   checkpoints: [5000, 10000]
-  checkpoint_every: 5000
+  checkpoint_every: 1000        # a fit cut off resumes from at most 1,000 steps back (about 5 minutes)
   batch_size: 16                # pairs: 32 rows, as the reference's batch of 32 single views
   val_every: 5000
   limit_val_batches: 8
