@@ -367,3 +367,16 @@ def test_augmentation_changes_each_views_pixels_alike_and_leaves_the_invariant_t
     latents = {**batch, S.LATENT_KEYS[S.IMAGE_CURRENT]: torch.zeros(1)}
     with pytest.raises(ValueError, match="use_stored_latents: false"):
         module.augmented(latents, index=0)
+
+
+def test_a_random_shift_moves_the_pixels_and_keeps_the_invariant_targets():
+    from scvc_lightning.augment import RandomShift
+
+    module = make_module(augmentation=RandomShift(pad=2), lambda_cv=2.0)
+    batch = make_batch()
+    out = module.augmented(batch, index=3)
+    assert not torch.equal(out[S.IMAGE_CURRENT], batch[S.IMAGE_CURRENT])
+    for key in (S.ACTIONS, S.PROPRIO, S.PROPRIO_FUTURE, S.VALUE):
+        assert out[key] is batch[key]
+    terms = module.pair_forward(out)["terms"]  # the invariant-target check runs inside and passes
+    assert torch.isfinite(terms.loss).all()

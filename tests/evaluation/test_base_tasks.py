@@ -94,15 +94,63 @@ def test_the_instruction_bias_starts_as_a_no_op_and_then_conditions_every_token(
         ReferenceDenoiser(frame_channels=12, dim=16, depth=1, num_heads=2, instruction_bias=True)
 
 
-def test_the_biased_libero_reference_config_builds_the_biased_denoiser():
+
+def test_text_film_starts_as_the_plain_network_and_scales_and_shifts_each_blocks_input():
+    """text_film: zero at the start (the plain network's output); with weights, the input of block k is the
+    previous block's output times (1 + gamma_k) plus beta_k, both read from the instruction's token, computed here
+    from the embedding table by hand."""
+    from scvc_lightning.denoisers.base import Conditioning
+    from scvc_lightning.denoisers.reference import ReferenceDenoiser
+
+    known = ["pick up the black bowl next to the ramekin and place it on the plate",
+             "pick up the black bowl on the ramekin and place it on the plate"]
+    torch.manual_seed(0)
+    plain = ReferenceDenoiser(frame_channels=12, dim=16, depth=2, num_heads=2, instructions=known).eval()
+    with torch.no_grad():
+        plain.network.patch_out.weight.normal_(0, 0.1)
+        plain.network.vector_out.normal_(0, 0.1)
+    film = ReferenceDenoiser(frame_channels=12, dim=16, depth=2, num_heads=2, instructions=known,
+                             text_film=True).eval()
+    missing = film.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing == ["network.text_film.weight", "network.text_film.bias"]
+    x, sigma = torch.randn(2, 7, 12, 8, 8), torch.full((2, 7), 1.5)
+    cond = Conditioning(frame_roles=torch.zeros(7, dtype=torch.long), conditioning_mask=torch.zeros(7, dtype=bool),
+                        text=known)
+    with torch.no_grad():
+        torch.testing.assert_close(film(x, sigma, cond), plain(x, sigma, cond), rtol=0, atol=1e-6)
+        film.network.text_film.weight.normal_(0, 0.2)
+        film.network.text_film.bias.normal_(0, 0.2)
+    seen = {}
+    layers = film.network.blocks.layers
+    hooks = [layer.register_forward_pre_hook(lambda m, a, kw, k=k: seen.__setitem__(("in", k), a[0]),
+                                             with_kwargs=True) for k, layer in enumerate(layers)]
+    hooks += [layer.register_forward_hook(lambda m, a, out, k=k: seen.__setitem__(("out", k), out))
+              for k, layer in enumerate(layers)]
+    with torch.no_grad():
+        moved = film(x, sigma, cond)
+    for h in hooks:
+        h.remove()
+    context = film.network.instruction_embed.weight  # one token per instruction: its mean is itself
+    params = (context @ film.network.text_film.weight.T + film.network.text_film.bias).reshape(2, 2, 2, 16)
+    torch.testing.assert_close(seen[("in", 1)], seen[("out", 0)] * (1 + params[:, 1, 0, None]) + params[:, 1, 1, None])
+    assert not torch.allclose(moved, plain(x, sigma, cond), atol=1e-3)
+
+
+@pytest.mark.parametrize("overlay", ["reference_bias.yaml", "reference_film.yaml", "reference_shift.yaml"])
+def test_each_libero_reference_overlay_builds_its_option_and_nothing_else(overlay):
     from pathlib import Path
 
+    from scvc_lightning.augment import RandomShift
     from scvc_lightning.cli import lightning_cli
 
     repo = Path(__file__).resolve().parents[2]
-    configs = ["method.yaml", "libero/model.yaml", "libero/reference.yaml", "libero/reference_bias.yaml"]
+    configs = ["method.yaml", "libero/model.yaml", "libero/reference.yaml", f"libero/{overlay}"]
     argv = [a for c in configs for a in ("--config", str(repo / "configs" / c))]
     cli = lightning_cli([*argv, "--data.shards", str(repo / "shards")], run=False)
     network = cli.model.denoiser.network
-    assert network.instruction_bias is not None and network.instruction_bias.num_embeddings == 6
+    options = {"reference_bias.yaml": network.instruction_bias is not None,
+               "reference_film.yaml": network.text_film is not None,
+               "reference_shift.yaml": isinstance(cli.model.augmentation, RandomShift)}
+    assert [name for name, on in options.items() if on] == [overlay]
+    assert network.instruction_embed.num_embeddings == 6
     assert cli.model.single_view and cli.trainer.max_steps == 10000

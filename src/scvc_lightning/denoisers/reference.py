@@ -90,7 +90,7 @@ class FrameTransformer(nn.Module):
                  dim: int, depth: int, num_heads: int, text_vocab_size: int, max_text_tokens: int,
                  text_embed_dim: int | None, max_vector_length: int, preconditioning: Preconditioning,
                  vector_preconditioning: Preconditioning, instructions: list[str] | None = None,
-                 instruction_bias: bool = False, text_pooling: str = "tokens") -> None:
+                 instruction_bias: bool = False, text_pooling: str = "tokens", text_film: bool = False) -> None:
         super().__init__()
         if text_pooling not in TEXT_POOLINGS:
             raise ValueError(f"text_pooling must be one of {TEXT_POOLINGS}, got {text_pooling!r}")
@@ -138,6 +138,12 @@ class FrameTransformer(nn.Module):
                                            batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(dim)
+        # FiLM: the instruction scales and shifts the residual stream before every block; zero at the start, so the
+        # network begins as the one without it
+        self.text_film = nn.Linear(dim, 2 * depth * dim) if text_film else None
+        if self.text_film is not None:
+            nn.init.zeros_(self.text_film.weight)
+            nn.init.zeros_(self.text_film.bias)
 
     def _text_tokens(self, cond: Conditioning, batch: int, device: torch.device):
         if cond.text_embeddings is not None:
@@ -162,6 +168,18 @@ class FrameTransformer(nn.Module):
         ids, pad = ids.to(device), pad.to(device)
         pad[:, 0] = False  # keep one (zero) token so an empty instruction never masks a whole row
         return self.text_embed(ids), pad
+
+    def _film_blocks(self, seq: torch.Tensor, pad: torch.Tensor, text: torch.Tensor,
+                     text_pad: torch.Tensor) -> torch.Tensor:
+        """The blocks with FiLM from the instruction: its tokens' mean (over the unpadded ones) gives each block a
+        scale ``1 + gamma`` and a shift ``beta`` of every token of the residual stream it reads."""
+        keep = (~text_pad).to(text.dtype)[..., None]  # (B, L, 1)
+        context = (text * keep).sum(1) / keep.sum(1).clamp_min(1.0)  # (B, dim)
+        film = self.text_film(context).unflatten(1, (len(self.blocks.layers), 2, -1))  # (B, depth, 2, dim)
+        for k, layer in enumerate(self.blocks.layers):
+            seq = seq * (1.0 + film[:, k, 0, None]) + film[:, k, 1, None]
+            seq = layer(seq, src_key_padding_mask=pad)
+        return seq
 
     def _layout(self, cond: Conditioning) -> tuple[tuple[str, ...], tuple[int, ...]]:
         kinds = cond.frame_kinds or ("image",) * self.num_frames
@@ -217,7 +235,10 @@ class FrameTransformer(nn.Module):
             tokens = [token + self.instruction_bias(ids)[:, None] for token in tokens]
         seq = torch.cat([text, *tokens], dim=1)
         pad = torch.cat([text_pad, torch.zeros(b, seq.shape[1] - text.shape[1], dtype=torch.bool, device=device)], 1)
-        out = self.norm(self.blocks(seq, src_key_padding_mask=pad))
+        if self.text_film is None:
+            out = self.norm(self.blocks(seq, src_key_padding_mask=pad))
+        else:
+            out = self.norm(self._film_blocks(seq, pad, text, text_pad))
         blank = x_sigma.new_zeros(b, c, h, w)  # blank frames: zeros (conditioning; replaced by the clean frame)
         denoised = [blank] * t
         start = text.shape[1]
@@ -272,6 +293,11 @@ class ReferenceDenoiser(nn.Module):
         instruction_bias: with ``instructions``, also add a learned per-instruction vector to every frame token
             (as the noise level is), not only one token the others may attend to. Tasks that share a scene (two
             libero_spatial tasks with the same two bowls) differ only in the instruction.
+        text_film: FiLM from the instruction: the mean of its tokens (the learned instruction token, the hashed
+            words or the projected precomputed embeddings) scales and shifts the residual stream before every
+            block, a per-block ``(1 + gamma, beta)`` learned from zero (the network starts as the one without).
+            Conditioning every layer, not only a token the others may attend to, is how image-based multi-task
+            policies make the instruction steer (tasks that share a scene, issue 28).
         text_embed_dim: width of precomputed text embeddings (``text_embeddings`` in the batch, e.g. the T5 cache
             of ``scvc embed`` that ``data.text_cache`` attaches), if used; a batch with them conditions on them
             instead of the hashed words.
@@ -308,6 +334,7 @@ class ReferenceDenoiser(nn.Module):
         instructions: list[str] | None = None,
         instruction_bias: bool = False,
         text_pooling: Literal["tokens", "mean"] = "tokens",
+        text_film: bool = False,
     ) -> None:
         super().__init__()
         if preconditioning is None:
@@ -323,7 +350,7 @@ class ReferenceDenoiser(nn.Module):
                                         num_heads, text_vocab_size, max_text_tokens, text_embed_dim,
                                         max_vector_length, preconditioning,
                                         vector_preconditioning(preconditioning, vector_sigma_data), instructions,
-                                        instruction_bias, text_pooling)
+                                        instruction_bias, text_pooling, text_film)
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.network(x_sigma, sigma, cond)
