@@ -17,7 +17,8 @@ against its variant's control (lambda 0) with the same seeds:
   share seeds, cells and initial states; the paired hierarchical interval is the one the claims rest on;
 * the held-out guard of every fit at its last validation.
 
-Outputs: ``report.md``, ``results.json`` (every number), ``dose_response.png``, ``endpoints.png``.
+Outputs: ``report.md``, ``results.json`` (every number), ``dose_response.png``, ``endpoints.png`` and, with
+several checkpoints, ``budget.png`` (each endpoint's difference against the arm's training step).
 
 The experiment hands the report its config (:class:`scvc_lightning.experiment.ExperimentConfig`: the grid, the
 checkpoints, the endpoints, the statistics' settings) and its layout (:class:`scvc_lightning.experiment.Layout`:
@@ -398,7 +399,52 @@ def figures(config: Any, results: Mapping[str, Any], out: Path) -> dict[str, str
     FigureCanvasAgg(fig)
     forest = out / "endpoints.png"
     fig.savefig(forest, dpi=110)
-    return {"dose_response": str(dose), "endpoints": str(forest)}
+    written = {"dose_response": str(dose), "endpoints": str(forest)}
+    if len(config.arms.checkpoints) > 1:
+        written["budget"] = str(_budget_figure(results, shown, out / "budget.png"))
+    return written
+
+
+def budget_series(results: Mapping[str, Any], bucket: str) -> list[dict[str, Any]]:
+    """The difference on ``bucket`` at each evaluated checkpoint, per variant and lambda: ``label``, ``steps`` and
+    each step's hierarchical ``delta``, ``low``, ``high`` (the report's ``per_step`` columns)."""
+    series = []
+    for variant, by_lambda in results["variants"].items():
+        for lam, data in by_lambda.items():
+            per_step = data["rows"].get(bucket, {}).get("per_step") or {}
+            steps = sorted(per_step, key=int)
+            if steps:
+                series.append({"label": f"{variant} lambda {lam}", "steps": [int(st) for st in steps],
+                               **{k: [per_step[st][k] for st in steps] for k in ("delta", "low", "high")}})
+    return series
+
+
+def _budget_figure(results: Mapping[str, Any], shown: list[str], path: Path) -> Path:
+    """Each endpoint's difference at each evaluated checkpoint (its own hierarchical interval), one line per
+    variant and lambda: how the method-minus-control difference moves with the training budget."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.2 * len(shown), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    for ax, bucket in zip(axes, shown):
+        series = budget_series(results, bucket)
+        for k, line in enumerate(series):
+            dodge = (k - (len(series) - 1) / 2) * 0.01 * line["steps"][-1]  # overlapping intervals side by side
+            d, lo, hi = np.asarray(line["delta"]), np.asarray(line["low"]), np.asarray(line["high"])
+            ax.errorbar(np.asarray(line["steps"]) + dodge, d, yerr=[d - lo, hi - d], fmt="o-", capsize=3,
+                        label=line["label"])
+        ax.axhline(0, color="k", lw=0.8)
+        if series:
+            ax.set_xticks(sorted({st for line in series for st in line["steps"]}))
+        ax.set_title(bucket, fontsize=9)
+        ax.set_xlabel("arm training step")
+        ax.set_ylabel("method - control (points, 95%)")
+        if ax.get_legend_handles_labels()[1]:
+            ax.legend(fontsize=7)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110)
+    return path
 
 
 def per_run(config: Any, layout: Any, inputs: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -487,8 +533,10 @@ def write_report(config: Any, layout: Any, out: Path, inputs: Mapping[str, Mappi
     write_atomic(out / "report.md", markdown(config, results) + "\n" + per_run_markdown(config, results["per_run"])
                  + "\n" + costs_markdown(results["costs"])
                  + f"\n![dose response]({Path(paths['dose_response']).name})\n\n"
-                   f"![endpoints]({Path(paths['endpoints']).name})\n")
+                   f"![endpoints]({Path(paths['endpoints']).name})\n"
+                 + (f"\n![the difference against the training step]({Path(paths['budget']).name})\n"
+                    if "budget" in paths else ""))
     return {"report": str(out / "report.md"), "results": str(out / "results.json"), **paths}
 
 
-__all__ = ["analyse", "compare", "contrast", "markdown", "outcome_table", "write_report"]
+__all__ = ["analyse", "budget_series", "compare", "contrast", "markdown", "outcome_table", "write_report"]
