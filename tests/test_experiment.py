@@ -85,6 +85,24 @@ def test_the_first_stage_of_the_grid_is_its_paper_lr_jobs_job_for_job():
         assert job.to_dict() == full[job.name].to_dict(), job.name
 
 
+
+def test_the_lift_pilot_is_the_control_and_lambda_2_of_the_paper_lr_stage_job_for_job():
+    """configs/experiment/pilot_lift.yaml (issue 28): its fits and evaluations are the paper_lr stage's, so the
+    pilot's records are the stage's and its costs price the stage's recipe; grid_lift_10k.yaml holds the design its
+    power analysis chose (docs/results.md): 3 seeds, 16 tuples x 20 states per cell, steps 5,000 and 10,000."""
+    experiments = REPO / "configs" / "experiment"
+    stage = {j.name: j for j in plan(load_experiment(experiments / "grid_lift_paper_lr.yaml"))}
+    pilot = [j for j in plan(load_experiment(experiments / "pilot_lift.yaml")) if j.kind != "report"]
+    assert sum(j.kind == "fit" for j in pilot) == 6
+    assert {j.settings["lambda_cv"] for j in pilot if j.kind == "fit"} == {0.0, 2.0}
+    for job in pilot:
+        assert job.name in stage and job.to_dict() == stage[job.name].to_dict(), job.name
+    design = load_experiment(experiments / "grid_lift_10k.yaml")
+    assert design.grid.seeds == (0, 1, 2) and design.arms.steps == 10000
+    assert design.arms.checkpoints == (5000, 10000) and design.grid.variants["paper_lr"].lambdas == (0.0, 0.1, 2.0)
+    assert design.eval.settings["tuples_per_bucket"] == 16 and design.eval.settings["trials"] == 20
+
+
 def test_the_mild_camera_grid_is_the_paper_lr_grid_on_other_shards():
     """configs/experiment/grid_lift_mild.yaml (issue 19, item 9): job for job the paper_lr stage with the variant
     renamed and the training shards swapped for the mild-camera ones; fits, evaluations and buckets unchanged."""
